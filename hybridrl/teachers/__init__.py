@@ -1,0 +1,1 @@
+"""Model-based controllers: PID, LQR, two-timescale MPC, pressure loops, estimator, IK."""
