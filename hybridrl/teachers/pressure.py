@@ -1,0 +1,115 @@
+"""Inner pressure loops: P_cmd -> valve flow mdot under a controller that commands pressure.
+
+Every loop has ``reset(batch)``, ``flow(p, x, P_cmd) -> mdot`` and a bool attribute ``ideal``.
+
+* ``FeedbackLinearizingLoop`` (the paper's "modeled" loop): inverts eq. (4) so that the chamber
+  reads P' = lambda_P (P_cmd - P) (``plant.chamber.feedback_linearizing_flow``), lambda_P = 50 1/s.
+* ``NaivePILoop``: a model-free PI on the pressure error, mdot = kp e + ki int e, with
+  conditional-integration anti-windup at the flow limit +-mdot_max.  It ignores the volume term
+  of eq. (4) (the piston's L' pumping) and the variation of V(L); RQ1 compares it to the others.
+* ``IdealLoop`` (``ideal = True``): pressure equals its command instantly.  The closed-loop runner
+  sets the plant's P := P_cmd at the start of every step; ``flow`` returns zeros, so within the
+  step only the adiabatic volume term moves P.
+
+Shapes: x [B, 6N], P_cmd [B, N] (Pa gauge, clipped to [0, P_max]) -> mdot [B, N] (kg/s).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..plant.chamber import feedback_linearizing_flow
+from ..plant.dynamics import split_state
+from ..plant.params import ArmParams
+
+
+def _clip_cmd(p: ArmParams, P_cmd: torch.Tensor) -> torch.Tensor:
+    return P_cmd.clamp(0.0, p.P_max)
+
+
+class FeedbackLinearizingLoop:
+    """Modeled loop: mdot = [V lambda_P (P_cmd - P) + kappa (P + P_atm) A L'] / (kappa RgT), eq. (4).
+
+    Saturated at +-mdot_max; where it is not saturated, P' = lambda_P (P_cmd - P) exactly in the
+    continuous model (first-order convergence at rate lambda_P).
+    """
+
+    ideal = False
+
+    def __init__(self, lambda_P: float = 50.0):
+        if not lambda_P > 0:
+            raise ValueError(f"lambda_P={lambda_P!r} must be > 0 (1/s)")
+        self.lambda_P = float(lambda_P)
+
+    def reset(self, batch: int) -> None:
+        pass
+
+    def flow(self, p: ArmParams, x: torch.Tensor, P_cmd: torch.Tensor) -> torch.Tensor:
+        """x: [B, 6N], P_cmd: [B, N] -> mdot [B, N]."""
+        q, qd, P, _ = split_state(p, x)
+        return feedback_linearizing_flow(p, q[..., 1::2], qd[..., 1::2], P, _clip_cmd(p, P_cmd),
+                                         self.lambda_P)
+
+
+class NaivePILoop:
+    """PI on the pressure error e = P_cmd - P: mdot = kp e + ki I, I' = e (discrete, step dt).
+
+    Anti-windup by conditional integration: the integrator is frozen on a channel whose
+    unsaturated output lies beyond +-mdot_max and whose error pushes it further out.  The
+    integrator is also clipped so that ki |I| <= mdot_max (it alone can never demand more than
+    the valve's full flow).
+
+    Default gains (units kg/(s Pa) and kg/(s^2 Pa)): kp = 1e-7, ki = 1e-6.  With the chamber
+    gain kappa RgT / V ~ 5.0e8 Pa/kg at the home length, the loop on the pure-integrator chamber
+    has characteristic polynomial s^2 + 50 s + 500 (poles -11 and -39 1/s): the same nominal
+    bandwidth as the modeled loop's lambda_P = 50 1/s, but no compensation of the L' term.
+    """
+
+    ideal = False
+
+    def __init__(self, kp: float = 1e-7, ki: float = 1e-6, dt: float = 0.005):
+        if not (kp >= 0 and ki >= 0 and dt > 0):
+            raise ValueError(f"need kp >= 0, ki >= 0, dt > 0; got kp={kp!r}, ki={ki!r}, dt={dt!r}")
+        self.kp, self.ki, self.dt = float(kp), float(ki), float(dt)
+        self.I = None
+
+    def reset(self, batch: int) -> None:
+        self.I = None
+
+    def flow(self, p: ArmParams, x: torch.Tensor, P_cmd: torch.Tensor) -> torch.Tensor:
+        """x: [B, 6N], P_cmd: [B, N] -> mdot [B, N]."""
+        _, _, P, _ = split_state(p, x)
+        e = _clip_cmd(p, P_cmd) - P
+        if self.I is None or self.I.shape != e.shape:
+            self.I = torch.zeros_like(e)
+        I_new = self.I + self.dt * e
+        if self.ki > 0:
+            lim = p.mdot_max / self.ki
+            I_new = I_new.clamp(-lim, lim)
+        m_try = self.kp * e + self.ki * I_new
+        wind = ((m_try > p.mdot_max) & (e > 0)) | ((m_try < -p.mdot_max) & (e < 0))
+        self.I = torch.where(wind, self.I, I_new)
+        return (self.kp * e + self.ki * self.I).clamp(-p.mdot_max, p.mdot_max)
+
+
+class IdealLoop:
+    """P = P_cmd instantly: the runner writes P := P_cmd before each step; the flow is zero."""
+
+    ideal = True
+
+    def reset(self, batch: int) -> None:
+        pass
+
+    def flow(self, p: ArmParams, x: torch.Tensor, P_cmd: torch.Tensor) -> torch.Tensor:
+        """x: [B, 6N], P_cmd: [B, N] -> zeros [B, N]."""
+        return torch.zeros_like(P_cmd)
+
+
+PRESSURE_LOOPS = {"modeled": FeedbackLinearizingLoop, "naive_pi": NaivePILoop, "ideal": IdealLoop}
+
+
+def make_pressure_loop(name: str, **kwargs):
+    """Build a loop by name: "modeled" | "naive_pi" | "ideal" (kwargs go to its constructor)."""
+    if name not in PRESSURE_LOOPS:
+        raise ValueError(f"unknown pressure loop {name!r}; allowed: {sorted(PRESSURE_LOOPS)}")
+    return PRESSURE_LOOPS[name](**kwargs)
