@@ -1,0 +1,69 @@
+import torch
+
+from hybridrl.plant import forward_kinematics, presets
+from hybridrl.teachers.ik import (IKConfig, canonicalize_first, canonicalize_pressure_aware,
+                                  feasibility_box, holding_feasible, solve_ik)
+
+
+def _goals(p, G, seed):
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = feasibility_box(p)
+    q = lo + (hi - lo) * torch.rand(G, p.nq, generator=g, dtype=torch.float64)
+    return forward_kinematics(p, q)
+
+
+def test_ik_reaches_goal_within_box():
+    p = presets(3)
+    goals = _goals(p, 24, 0)
+    c = canonicalize_first(p, goals)
+    assert c.ok.float().mean() > 0.9
+    lo, hi = feasibility_box(p)
+    ok = c.ok
+    assert ((c.q[ok] >= lo - 1e-12) & (c.q[ok] <= hi + 1e-12)).all()
+    err = (forward_kinematics(p, c.q[ok]) - goals[ok]).norm(dim=-1)
+    assert (err < IKConfig().tol).all()
+
+
+def test_canonical_posture_is_a_function_of_the_goal():
+    p = presets(3)
+    goals = _goals(p, 12, 1)
+    a = canonicalize_first(p, goals)
+    b = canonicalize_first(p, goals.flip(0)[3:])  # other batch composition and order
+    assert torch.equal(a.q.flip(0)[3:], b.q)
+    c = canonicalize_first(p, goals[5:6])  # batch of one
+    assert torch.equal(a.q[5:6], c.q)
+
+
+def test_pressure_aware_prefers_low_pressure():
+    p = presets(3)
+    goals = _goals(p, 16, 2)
+    cfg = IKConfig()
+    pa = canonicalize_pressure_aware(p, goals, cfg)
+    first = canonicalize_first(p, goals, cfg)
+    both = pa.ok & first.ok
+    # the chosen posture never holds at a higher peak pressure than the p_low bound when the
+    # N = 2 rule's posture already does, and is otherwise the lowest-pressure candidate
+    pa_max = pa.P0.max(-1).values
+    assert (pa_max[both] <= torch.maximum(first.P0.max(-1).values[both],
+                                          torch.full_like(pa_max[both], cfg.p_low))).all()
+    # deterministic
+    again = canonicalize_pressure_aware(p, goals, cfg)
+    assert torch.equal(pa.q, again.q)
+    # every posture below p_low is holdable within the 80 % limits
+    low = pa.ok & (pa_max < cfg.p_low)
+    assert holding_feasible(p, pa.q[low], 0.8).all()
+
+
+def test_unreachable_goal_is_rejected():
+    p = presets(2)
+    far = torch.tensor([[1.0, 0.0, 0.2]], dtype=torch.float64)
+    c = canonicalize_first(p, far)
+    assert not c.ok.any() and c.candidate.item() == -1
+
+
+def test_solve_ik_respects_box_under_projection():
+    p = presets(2)
+    lo, hi = feasibility_box(p)
+    goal = forward_kinematics(p, hi.unsqueeze(0)) * 1.5  # beyond reach: pushes every bound
+    q, err, conv = solve_ik(p, goal, torch.tensor([0.0, p.L_rest] * 2, dtype=torch.float64), lo, hi)
+    assert ((q >= lo) & (q <= hi)).all() and not conv.any()
