@@ -1,0 +1,408 @@
+"""The batched goal-reaching environment (paper, "Learning a Real-Time Policy").
+
+``HybridArmEnv`` is a TorchRL ``EnvBase`` whose ``_step`` is stateless: the plant state, the goal
+and the episode counters travel in the tensordict (keys below), the physical parameters live in
+the env's ``ArmParams``, and all ``B`` envs of the batch step in one call of
+``hybridrl.plant.step``.  Specs are written once, in ``_make_specs``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data.tensor_specs import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs.common import EnvBase
+
+from ..actions import action_to_commands
+from ..plant.chamber import feedback_linearizing_flow
+from ..plant.integrate import step as plant_step
+from ..plant.kinematics import (collision_potential, collision_report, forward_kinematics,
+                                max_reach)
+from ..plant.linearize import equilibrium_state
+from ..plant.params import ArmParams, presets
+from .goals import UniformGoalSampler
+
+ACTION_MODES = ("normalized", "raw")
+
+# Keys of the tensordicts the env reads and writes (flags and counters are [B, 1]).
+OBS, ACHIEVED, DESIRED, STATE, GOAL_Q = "observation", "achieved_goal", "desired_goal", "state", "goal_q"
+EPISODE_STEP, IN_TOL, U = "episode_step", "in_tol_steps", "u"
+INFO_FLAGS = ("settled", "collision", "collision_adjacent", "collision_non_adjacent", "diverged")
+DIST = "dist"
+
+
+def default_state_bounds(p: ArmParams) -> dict:
+    """Physical bounds beyond which a state counts as diverged (SI units).
+
+    * ``theta_dot``: 1000 rad/s, four times the no-load terminal speed tau_max / damp_theta of a
+      joint (250 rad/s with the nominal 0.02 N m s/rad);
+    * ``L_dot``: 20 m/s (the stroke is 25 mm; the end stops remove velocity into them);
+    * ``P``: gauge pressure in [-P_atm, 10 P_max] (500 kPa nominal: a chamber far above its
+      rating has burst; raw mass-flow commands reach it through pressure runaway);
+    * ``z``: |z| <= 1.5 (Bouc-Wen keeps |z| <= 1; beyond it the state is corrupt);
+    * ``L``: the extension box [L_min, L_max] widened by 1 mm (the integrator clips to it).
+    """
+    return {"theta_dot": 1000.0, "L_dot": 20.0, "P_lo": -p.P_atm, "P_hi": 10.0 * p.P_max,
+            "z": 1.5, "L_lo": p.L_min - 1e-3, "L_hi": p.L_max + 1e-3}
+
+
+class HybridArmEnv(EnvBase):
+    """Goal reaching with the coupled hybrid rigid-pneumatic arm, batched (``batch_size=[B]``).
+
+    Each episode starts at home (theta = 0, L = L_rest, at rest at its static equilibrium with the
+    holding pressures, ``linearize.equilibrium_state``) with a goal p_goal drawn by
+    ``goal_sampler`` (default: forward kinematics of uniform collision-free configurations with
+    lengths above rest, ``UniformGoalSampler``).  One step is 5 ms of plant time.
+
+    **Action** (``action: [B, 2N]``, q order, per segment ``[a_tau_i, a_P_i]``):
+
+    * ``action_mode="normalized"`` (the MDP's): a in [-1, 1]^{2N} maps to tau_i = a_tau_i tau_max
+      and P_cmd_i = (a_P_i + 1)/2 P_max (``hybridrl.actions.action_to_commands``); the inner
+      feedback-linearizing pressure loop (``chamber.feedback_linearizing_flow``, lambda_P = 50 1/s,
+      flow clipped at mdot_max) turns P_cmd into the valve flow, evaluated at the current state
+      once per step.
+    * ``action_mode="raw"`` (for the model-based controllers): a = u = [tau_i, mdot_i] in
+      [-tau_max, tau_max] x [-mdot_max, mdot_max] (N m, kg/s).  The |a|^2 reward term uses the
+      normalized action [tau / tau_max, mdot / mdot_max].
+
+    Out-of-range actions are clamped to the action spec (``strict_actions=True`` raises
+    ValueError instead); non-finite actions and wrong shapes raise ValueError.
+
+    **Observation** ``observation: [B, D]`` = [x_slow, p_ee, p_goal] (+ [P / P_max] with
+    ``obs_pressure``), x_slow per segment [theta, theta_dot, L, L_dot] (4N), or
+    [sin theta, cos theta, theta_dot, L, L_dot] (5N) with ``obs_sincos``.  ``env.obs_layout``
+    maps each block's name to its slice.  D = 4N + 6 (+N with sincos, +N with pressure).
+
+    **Reward** (paper, "Goal-conditioned MDP"), with s = ``max_reach(p)`` and Phi the collision
+    potential with its 0.15 rad margin (``kinematics.collision_potential``)::
+
+        r = -|p_ee - p_goal| / s - 0.01 |a|^2 - min(10 Phi(q), 20) + 10 [settled]
+            - 100 [collision or divergence]
+
+    **Episode end.** ``terminated`` on settle (|p_ee - p_goal| < ``tol`` = 10 mm for
+    ``settle_steps`` = 20 consecutive steps), collision (``collision_report``: adjacent or
+    non-adjacent bellows) or divergence (a non-finite state or one beyond
+    ``default_state_bounds``); ``truncated`` after ``max_steps`` = 500 steps.  A diverged env's
+    state is replaced by its last finite state (the step's input; home if that was not finite),
+    so that NaN never enters the batch; the other envs are unaffected.
+
+    =========================  ============  ===================================================
+    key (``[B, ...]``)         unit          meaning
+    =========================  ============  ===================================================
+    ``observation [D]``        rad, rad/s,   [x_slow, p_ee, p_goal] (+ P / P_max), see above
+                               m, m/s, m, -
+    ``achieved_goal [3]``      m             end-effector position p_ee (for HER relabelling)
+    ``desired_goal [3]``       m             goal p_goal (state: travels into the next step)
+    ``goal_q [2N]``            rad, m        the configuration the sampler drew p_goal from
+    ``state [6N]``             SI            plant state, per segment [theta, theta_dot, L,
+                                             L_dot, P (Pa gauge), z (rad)]
+    ``u [2N]``                 N m, kg/s     plant input [tau_i, mdot_i] applied in the step
+                                             that led here (zeros after reset)
+    ``dist [1]``               m             |p_ee - p_goal|
+    ``episode_step [1]``       steps         steps taken in this episode (int64)
+    ``in_tol_steps [1]``       steps         consecutive steps inside ``tol`` (int64)
+    ``settled [1]``            bool          in tolerance for ``settle_steps`` steps
+    ``collision [1]``          bool          ``collision_adjacent | collision_non_adjacent``
+    ``collision_adjacent``     bool          a pitch joint at its bellows' touching angle
+    ``collision_non_adjacent`` bool          capsules of non-adjacent bellows overlap (N >= 3)
+    ``diverged [1]``           bool          state non-finite or beyond the bounds
+    ``action [2N]``            -, or N m,    normalized [a_tau, a_P] or raw [tau, mdot]
+                               kg/s
+    ``reward [1]``             -             the reward above
+    =========================  ============  ===================================================
+
+    Args:
+        params: the *plant's* ``ArmParams`` (a perturbed plant is just another ArmParams), or N
+            for ``presets(N)`` (N in 1..5).
+        batch_size: number of envs B (int or ``[B]``).
+        action_mode: ``"normalized"`` or ``"raw"``.
+        device, dtype: where and in which precision the batch runs.
+        max_steps: episode length before truncation (paper: 500).
+        goal_sampler: object with ``sample(n, generator, dtype, device) -> (p_goal [n, 3],
+            q_goal [n, 2N])``; default ``UniformGoalSampler(params)``.
+        seed: seed of the env's own ``torch.Generator`` (None: drawn from the global RNG).
+        obs_pressure: append P / P_max to the observation (the paper's model-free variant).
+        obs_sincos: encode joint angles as (sin theta, cos theta).
+        strict_actions: raise on out-of-range actions instead of clamping.
+        lambda_P: inner pressure-loop rate (1/s).
+        tol: settle tolerance (m); settle_steps: consecutive steps inside it.
+        collision_margin: margin (rad) of the collision potential Phi.
+        state_bounds: overrides of ``default_state_bounds`` (dict, same keys).
+    """
+
+    batch_locked = True
+    _supports_set_state = True
+
+    def __init__(self, params: ArmParams | int = 3, batch_size=(1,), action_mode: str = "normalized",
+                 device="cpu", dtype: torch.dtype = torch.float32, max_steps: int = 500,
+                 goal_sampler=None, seed: int | None = None, obs_pressure: bool = False,
+                 obs_sincos: bool = False, strict_actions: bool = False, lambda_P: float = 50.0,
+                 tol: float = 0.010, settle_steps: int = 20, collision_margin: float = 0.15,
+                 state_bounds: dict | None = None):
+        if isinstance(params, bool) or not isinstance(params, (int, ArmParams)):
+            raise TypeError(f"params must be an ArmParams or an int N, got {type(params).__name__}")
+        p = presets(params) if isinstance(params, int) else params
+        if isinstance(batch_size, int):
+            batch_size = (batch_size,)
+        batch_size = torch.Size(batch_size)
+        if len(batch_size) != 1 or batch_size[0] < 1:
+            raise ValueError(f"batch_size={tuple(batch_size)} must be [B] with B >= 1")
+        if action_mode not in ACTION_MODES:
+            raise ValueError(f"action_mode={action_mode!r}; allowed: {ACTION_MODES}")
+        if not isinstance(max_steps, int) or max_steps < 1:
+            raise ValueError(f"max_steps={max_steps!r} must be a positive integer")
+        if not isinstance(settle_steps, int) or settle_steps < 1:
+            raise ValueError(f"settle_steps={settle_steps!r} must be a positive integer")
+        for name, v in (("lambda_P", lambda_P), ("tol", tol), ("collision_margin", collision_margin)):
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}={v!r} must be a finite positive number")
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype={dtype}; allowed: torch.float32, torch.float64")
+        super().__init__(device=device, batch_size=batch_size)
+        self.params = p
+        self.action_mode = action_mode
+        self.dtype = dtype
+        self.max_steps = max_steps
+        self.obs_pressure = bool(obs_pressure)
+        self.obs_sincos = bool(obs_sincos)
+        self.strict_actions = bool(strict_actions)
+        self.lambda_P = float(lambda_P)
+        self.tol = float(tol)
+        self.settle_steps = settle_steps
+        self.collision_margin = float(collision_margin)
+        self.reach = max_reach(p)
+        bounds = default_state_bounds(p)
+        if state_bounds:
+            unknown = set(state_bounds) - set(bounds)
+            if unknown:
+                raise ValueError(f"unknown state_bounds keys {sorted(unknown)}; "
+                                 f"allowed: {sorted(bounds)}")
+            bounds.update({k: float(v) for k, v in state_bounds.items()})
+        self.state_bounds = bounds
+        self.goal_sampler = UniformGoalSampler(p, margin=collision_margin) \
+            if goal_sampler is None else goal_sampler
+        # home: theta = 0, L = L_rest, at rest with the holding pressures (float64, then cast)
+        q_home = torch.zeros(p.nq, dtype=torch.float64)
+        q_home[1::2] = p.L_rest
+        x_home, u_home = equilibrium_state(p, q_home)
+        kw = dict(dtype=dtype, device=self.device)
+        self.x_home = x_home.to(**kw)
+        self.q_home = q_home.to(**kw)
+        self.u_home = u_home.to(**kw)  # [tau_0, mdot = 0]
+        nN = p.n
+        if action_mode == "normalized":
+            lo, hi = -torch.ones(p.nq, **kw), torch.ones(p.nq, **kw)
+        else:
+            hi = torch.tensor([p.tau_max, p.mdot_max] * nN, **kw)
+            lo = -hi
+        self._a_lo, self._a_hi = lo, hi
+        self._a_scale = hi  # raw -> normalized for the |a|^2 term (ones in normalized mode)
+        self._pin = torch.tensor([6 * i + k for i in range(nN) for k in (0, 2)], device=self.device)
+        self._slow = torch.tensor([6 * i + k for i in range(nN) for k in range(4)], device=self.device)
+        self.obs_layout = self._layout()
+        self._make_specs()
+        self.set_seed(seed)
+
+    # ------------------------------------------------------------------------------------------
+    # specs (written once)
+    # ------------------------------------------------------------------------------------------
+    def _layout(self) -> dict:
+        n = self.params.n
+        w = 5 * n if self.obs_sincos else 4 * n
+        out = {"x_slow": slice(0, w), "p_ee": slice(w, w + 3), "p_goal": slice(w + 3, w + 6)}
+        if self.obs_pressure:
+            out["P"] = slice(w + 6, w + 6 + n)
+        return out
+
+    @property
+    def obs_dim(self) -> int:
+        return max(s.stop for s in self.obs_layout.values())
+
+    def _make_specs(self):
+        B, p, dt, dev = self.batch_size, self.params, self.dtype, self.device
+        one = (*B, 1)
+        flag = lambda: Categorical(n=2, shape=one, dtype=torch.bool, device=dev)  # noqa: E731
+        cont = lambda *s: Unbounded(shape=(*B, *s), dtype=dt, device=dev)  # noqa: E731
+        count = lambda: Unbounded(shape=one, dtype=torch.int64, device=dev)  # noqa: E731
+        state = {STATE: cont(p.nx), DESIRED: cont(3), GOAL_Q: cont(p.nq),
+                 EPISODE_STEP: count(), IN_TOL: count()}
+        obs = {OBS: cont(self.obs_dim), ACHIEVED: cont(3), U: cont(p.nq), DIST: cont(1),
+               **{k: flag() for k in INFO_FLAGS}}
+        self.observation_spec = Composite({**obs, **{k: v.clone() for k, v in state.items()}},
+                                          shape=B, device=dev)
+        self.state_spec = Composite(state, shape=B, device=dev)
+        self.action_spec = Bounded(low=self._a_lo.expand(*B, p.nq).clone(),
+                                   high=self._a_hi.expand(*B, p.nq).clone(),
+                                   shape=(*B, p.nq), dtype=dt, device=dev)
+        self.reward_spec = Unbounded(shape=one, dtype=dt, device=dev)
+        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(),
+                                   shape=B, device=dev)
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            seed = int(torch.empty((), dtype=torch.int64).random_().item())
+        rng = torch.Generator(device=self.device)
+        rng.manual_seed(int(seed))
+        self.rng = rng
+
+    # ------------------------------------------------------------------------------------------
+    # helpers
+    # ------------------------------------------------------------------------------------------
+    def home_action(self) -> torch.Tensor:
+        """The action [B, 2N] that holds home: holding torques and, in normalized mode, the
+        holding pressures as P_cmd (raw mode: holding torques and zero flow)."""
+        p = self.params
+        tau0 = self.u_home[0::2]
+        if self.action_mode == "raw":
+            a = self.u_home.clone()
+        else:
+            P0 = self.x_home[4::6]
+            a = torch.stack([tau0 / p.tau_max, 2 * P0 / p.P_max - 1], -1).flatten()
+        return a.expand(*self.batch_size, p.nq).clone()
+
+    def _q(self, x: torch.Tensor) -> torch.Tensor:
+        return x[..., self._pin]
+
+    def _observe(self, x: torch.Tensor, goal: torch.Tensor):
+        """x: [B, 6N], goal: [B, 3] -> (observation [B, D], p_ee [B, 3], q [B, 2N])."""
+        p = self.params
+        q = self._q(x)
+        p_ee = forward_kinematics(p, q)
+        xs = x[..., self._slow]
+        if self.obs_sincos:
+            s = xs.unflatten(-1, (p.n, 4))
+            th = s[..., 0]
+            xs = torch.stack([th.sin(), th.cos(), s[..., 1], s[..., 2], s[..., 3]], -1).flatten(-2)
+        parts = [xs, p_ee, goal]
+        if self.obs_pressure:
+            parts.append(x[..., 4::6] / p.P_max)
+        return torch.cat(parts, -1), p_ee, q
+
+    def _in_bounds(self, x: torch.Tensor) -> torch.Tensor:
+        """x: [B, 6N] -> [B] bool: finite and within ``state_bounds``."""
+        b = self.state_bounds
+        s = x.unflatten(-1, (self.params.n, 6))
+        ok = torch.isfinite(x).all(-1)
+        ok &= (s[..., 1].abs() <= b["theta_dot"]).all(-1)
+        ok &= ((s[..., 2] >= b["L_lo"]) & (s[..., 2] <= b["L_hi"])).all(-1)
+        ok &= (s[..., 3].abs() <= b["L_dot"]).all(-1)
+        ok &= ((s[..., 4] >= b["P_lo"]) & (s[..., 4] <= b["P_hi"])).all(-1)
+        ok &= (s[..., 5].abs() <= b["z"]).all(-1)
+        return ok
+
+    def _check_action(self, a: torch.Tensor) -> torch.Tensor:
+        want = (*self.batch_size, self.params.nq)
+        if tuple(a.shape) != want:
+            raise ValueError(f"action has shape {tuple(a.shape)}, expected {want} = [B, 2N]")
+        a = a.to(self.dtype)
+        finite = torch.isfinite(a).all(-1)
+        if not bool(finite.all()):
+            bad = (~finite).nonzero().flatten().tolist()
+            raise ValueError(f"non-finite action in envs {bad[:10]}"
+                             f"{' ...' if len(bad) > 10 else ''}: {a[bad[:3]].tolist()}")
+        out = (a < self._a_lo) | (a > self._a_hi)
+        if self.strict_actions and bool(out.any()):
+            bad = out.any(-1).nonzero().flatten().tolist()
+            raise ValueError(f"action out of range in envs {bad[:10]}: {a[bad[:3]].tolist()}; "
+                             f"allowed [{self._a_lo.tolist()}, {self._a_hi.tolist()}] "
+                             f"({self.action_mode} mode)")
+        return torch.minimum(torch.maximum(a, self._a_lo), self._a_hi)
+
+    def _plant_input(self, x: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Clamped action [B, 2N] -> plant input u = [tau_i, mdot_i] [B, 2N]."""
+        if self.action_mode == "raw":
+            return a
+        p = self.params
+        tau, P_cmd = action_to_commands(p, a)
+        s = x.unflatten(-1, (p.n, 6))
+        mdot = feedback_linearizing_flow(p, s[..., 2], s[..., 3], s[..., 4], P_cmd, self.lambda_P)
+        return torch.stack([tau, mdot], -1).flatten(-2)
+
+    def _outcome(self, x, goal, in_tol_prev):
+        """Kinematic outcome of state x: observation, flags and the counter of steps in tol."""
+        obs, p_ee, q = self._observe(x, goal)
+        dist = (p_ee - goal).norm(dim=-1, keepdim=True)
+        in_tol = torch.where(dist < self.tol, in_tol_prev + 1, torch.zeros_like(in_tol_prev))
+        adj, non = collision_report(self.params, q)
+        return obs, p_ee, q, dist, in_tol, adj.unsqueeze(-1), non.unsqueeze(-1)
+
+    # ------------------------------------------------------------------------------------------
+    # EnvBase
+    # ------------------------------------------------------------------------------------------
+    def _step(self, td: TensorDictBase) -> TensorDictBase:
+        p = self.params
+        a = self._check_action(td.get("action"))
+        x = td.get(STATE)
+        goal = td.get(DESIRED)
+        # a non-finite incoming state (corrupted outside the env) is diverged and restarts at home
+        bad_in = ~torch.isfinite(x).all(-1)
+        x_safe = torch.where(bad_in.unsqueeze(-1), self.x_home, x)
+        u = self._plant_input(x_safe, a)
+        x_new = plant_step(p, x_safe, u)
+        diverged = bad_in | ~self._in_bounds(x_new)
+        x_new = torch.where(diverged.unsqueeze(-1), x_safe, x_new)
+        diverged = diverged.unsqueeze(-1)
+        obs, p_ee, q, dist, in_tol, adj, non = self._outcome(x_new, goal, td.get(IN_TOL))
+        settled = in_tol >= self.settle_steps
+        collision = adj | non
+        a_n = a / self._a_scale
+        Phi = collision_potential(p, q, margin=self.collision_margin).unsqueeze(-1)
+        reward = (-dist / self.reach - 0.01 * (a_n * a_n).sum(-1, keepdim=True)
+                  - (10.0 * Phi).clamp_max(20.0) + 10.0 * settled.to(self.dtype)
+                  - 100.0 * (collision | diverged).to(self.dtype))
+        terminated = settled | collision | diverged
+        k = td.get(EPISODE_STEP) + 1
+        truncated = (k >= self.max_steps) & ~terminated
+        return TensorDict({
+            OBS: obs, ACHIEVED: p_ee, DESIRED: goal, GOAL_Q: td.get(GOAL_Q), STATE: x_new, U: u,
+            DIST: dist, EPISODE_STEP: k, IN_TOL: in_tol, "settled": settled,
+            "collision": collision, "collision_adjacent": adj, "collision_non_adjacent": non,
+            "diverged": diverged, "reward": reward, "terminated": terminated,
+            "truncated": truncated, "done": terminated | truncated,
+        }, batch_size=self.batch_size, device=self.device)
+
+    def _reset(self, td: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        p, B = self.params, self.batch_size[0]
+        kw = dict(dtype=self.dtype, device=self.device)
+        mask = td.get("_reset", None) if td is not None else None
+        mask = torch.ones(B, dtype=torch.bool, device=self.device) if mask is None \
+            else mask.reshape(B).to(torch.bool)
+        idx = mask.nonzero().flatten()
+
+        def prior(key, default):  # the input's value where present (kept for envs not reset)
+            v = td.get(key, None) if td is not None else None
+            return default.clone() if v is None else v.to(default.dtype).clone()
+
+        if kwargs.get("set_state", False):
+            if td is None or td.get(STATE, None) is None:
+                raise ValueError("reset(set_state=True) needs a tensordict with a 'state' entry")
+            x = td.get(STATE).to(**kw).clone()
+            if tuple(x.shape) != (B, p.nx):
+                raise ValueError(f"state has shape {tuple(x.shape)}, expected {(B, p.nx)}")
+            if not bool(self._in_bounds(x).all()):
+                bad = (~self._in_bounds(x)).nonzero().flatten().tolist()
+                raise ValueError(f"reset state of envs {bad[:10]} is non-finite or beyond "
+                                 f"the state bounds {self.state_bounds}")
+            sample_goals = td.get(DESIRED, None) is None
+        else:
+            x = prior(STATE, self.x_home.expand(B, p.nx))
+            x[idx] = self.x_home
+            sample_goals = True
+        goal = prior(DESIRED, torch.zeros(B, 3, **kw))
+        goal_q = prior(GOAL_Q, self.q_home.expand(B, p.nq))
+        if sample_goals and idx.numel() > 0:
+            g, gq = self.goal_sampler.sample(int(idx.numel()), self.rng, **kw)
+            goal[idx], goal_q[idx] = g.to(**kw), gq.to(**kw)
+        zeros_i = torch.zeros(B, 1, dtype=torch.int64, device=self.device)
+        k = prior(EPISODE_STEP, zeros_i)
+        k[idx] = 0
+        obs, p_ee, _ = self._observe(x, goal)
+        f = torch.zeros(B, 1, dtype=torch.bool, device=self.device)
+        return TensorDict({
+            OBS: obs, ACHIEVED: p_ee, DESIRED: goal, GOAL_Q: goal_q, STATE: x,
+            U: torch.zeros(B, p.nq, **kw), DIST: (p_ee - goal).norm(dim=-1, keepdim=True),
+            EPISODE_STEP: k,
+            IN_TOL: torch.zeros_like(zeros_i), **{name: f.clone() for name in INFO_FLAGS},
+        }, batch_size=self.batch_size, device=self.device)
