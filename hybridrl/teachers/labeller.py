@@ -1,0 +1,249 @@
+"""The labeller pool: label batches of (state, goal) with the teacher's action, in parallel.
+
+A *teacher factory* is a picklable zero-argument callable returning an object with
+
+    label(x: np.ndarray [M, 6N], q_goal: np.ndarray [M, 2N]) -> (action [M, 2N], ok [M] bool)
+
+(the student's normalized action and a flag per failed solve).  Each worker builds its teacher
+once (so its QPs are built once and reused); the pool groups requests by goal so that a worker
+sees runs of the same reference.  Labels come back in input order.  Backends:
+
+* ``"serial"``: in this process (the reference for the others);
+* ``"local"``: a ``concurrent.futures.ProcessPoolExecutor`` sized to the machine;
+* ``"ray"``: Ray actors, started locally with ``ray.init()`` by default or on an existing
+  cluster with ``ray_address=...``, so that labelling scales past one machine.
+
+A worker that dies mid-batch is replaced and only its unfinished chunks are relabelled:
+nothing is lost and nothing is labelled twice (completed chunks are kept by chunk id).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+
+import numpy as np
+
+_TEACHER = None  # the per-process teacher of a local worker
+
+
+def _init_worker(factory):
+    global _TEACHER
+    import torch
+
+    torch.set_num_threads(1)
+    _TEACHER = factory()
+
+
+def _maybe_die(cid, kill):
+    """Test hook: ``kill = (chunk_id, marker_path)`` makes the worker handling that chunk die
+    once (the marker file records that it already happened)."""
+    if kill is not None and cid == kill[0] and not os.path.exists(kill[1]):
+        with open(kill[1], "w") as f:
+            f.write(str(os.getpid()))
+        os._exit(17)
+
+
+def _label_chunk(cid, x, qg, kill=None):
+    _maybe_die(cid, kill)
+    a, ok = _TEACHER.label(x, qg)
+    return cid, np.asarray(a), np.asarray(ok, dtype=bool)
+
+
+@dataclass
+class LabelResult:
+    """Labels in input order."""
+
+    action: np.ndarray  # [M, 2N]
+    ok: np.ndarray  # [M] bool, False where the teacher's solve failed
+    seconds: float
+    restarts: int  # workers replaced during this call
+
+    @property
+    def n_failed(self) -> int:
+        return int((~self.ok).sum())
+
+    @property
+    def labels_per_s(self) -> float:
+        return len(self.ok) / max(self.seconds, 1e-12)
+
+
+class Labeller:
+    """Parallel teacher labelling.  See the module docstring.
+
+    factory: picklable zero-argument callable returning a teacher with ``label``.
+    backend: "serial" | "local" | "ray"; workers: number of worker processes/actors (default:
+    the machine's CPU count); chunk_size: states per task.
+    """
+
+    BACKENDS = ("serial", "local", "ray")
+
+    def __init__(self, factory, backend: str = "local", workers: int | None = None,
+                 chunk_size: int = 256, ray_address: str | None = None,
+                 ray_init_kwargs: dict | None = None, max_restarts: int = 8):
+        if backend not in self.BACKENDS:
+            raise ValueError(f"backend={backend!r} is not one of {self.BACKENDS}")
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size={chunk_size!r} must be >= 1")
+        self.factory = factory
+        self.backend = backend
+        self.workers = int(workers or os.cpu_count() or 1)
+        if self.workers < 1:
+            raise ValueError(f"workers={workers!r} must be >= 1")
+        self.chunk_size = int(chunk_size)
+        self.ray_address = ray_address
+        self.ray_init_kwargs = dict(ray_init_kwargs or {})
+        self.max_restarts = int(max_restarts)
+        self._pool = None
+        self._actors = None
+        self._serial = None
+        self._kill = None  # test hook, see _maybe_die
+
+    # ------------------------------------------------------------------------------------------
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        if self._actors is not None:
+            import ray
+
+            for a in self._actors:
+                ray.kill(a)
+            self._actors = None
+
+    # ------------------------------------------------------------------------------------------
+    def _chunks(self, x, qg):
+        """Group by goal (stable), then cut into chunks.  Returns (order, list of index arrays)."""
+        _, inv = np.unique(qg, axis=0, return_inverse=True)
+        order = np.argsort(inv.reshape(-1), kind="stable")
+        idx = [order[i:i + self.chunk_size] for i in range(0, len(order), self.chunk_size)]
+        return idx
+
+    def label(self, x, q_goal) -> LabelResult:
+        """Label states x [M, 6N] toward joint-space goals q_goal [M, 2N] (numpy or torch)."""
+        x = np.asarray(x.detach().cpu() if hasattr(x, "detach") else x, dtype=np.float64)
+        qg = np.asarray(q_goal.detach().cpu() if hasattr(q_goal, "detach") else q_goal,
+                        dtype=np.float64)
+        if x.ndim != 2 or qg.ndim != 2 or len(x) != len(qg):
+            raise ValueError(f"x {x.shape} and q_goal {qg.shape} must be [M, 6N] and [M, 2N]")
+        t0 = time.perf_counter()
+        M = len(x)
+        if M == 0:
+            return LabelResult(np.zeros((0, qg.shape[1])), np.zeros(0, bool), 0.0, 0)
+        chunks = self._chunks(x, qg)
+        run = {"serial": self._run_serial, "local": self._run_local, "ray": self._run_ray}
+        done, restarts = run[self.backend](x, qg, chunks)
+        a0 = next(iter(done.values()))[0]
+        action = np.zeros((M, a0.shape[1]), dtype=a0.dtype)
+        ok = np.zeros(M, dtype=bool)
+        for cid, ids in enumerate(chunks):
+            a, o = done[cid]
+            action[ids] = a
+            ok[ids] = o
+        return LabelResult(action, ok, time.perf_counter() - t0, restarts)
+
+    # ------------------------------------------------------------------------------------------
+    def _run_serial(self, x, qg, chunks):
+        if self._serial is None:
+            self._serial = self.factory()
+        done = {}
+        for cid, ids in enumerate(chunks):
+            a, o = self._serial.label(x[ids], qg[ids])
+            done[cid] = (np.asarray(a), np.asarray(o, dtype=bool))
+        return done, 0
+
+    def _new_pool(self):
+        return ProcessPoolExecutor(max_workers=self.workers, initializer=_init_worker,
+                                   initargs=(self.factory,))
+
+    def _run_local(self, x, qg, chunks):
+        done, restarts = {}, 0
+        pending_ids = list(range(len(chunks)))
+        while pending_ids:
+            if self._pool is None:
+                self._pool = self._new_pool()
+            futs = {self._pool.submit(_label_chunk, cid, x[chunks[cid]], qg[chunks[cid]],
+                                      self._kill): cid for cid in pending_ids}
+            broken = False
+            remaining = set(futs)
+            while remaining:
+                finished, remaining = wait(remaining, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    try:
+                        cid, a, o = f.result()
+                        done[cid] = (a, o)
+                    except BrokenProcessPool:
+                        broken = True
+            if broken:
+                # a worker died: the executor is unusable, replace it and relabel what is missing
+                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool = None
+                restarts += 1
+                if restarts > self.max_restarts:
+                    raise RuntimeError(f"labelling workers died {restarts} times in one call "
+                                       f"(max_restarts={self.max_restarts})")
+            pending_ids = [cid for cid in range(len(chunks)) if cid not in done]
+        return done, restarts
+
+    def _run_ray(self, x, qg, chunks):
+        import ray
+
+        if not ray.is_initialized():
+            kw = dict(include_dashboard=False, log_to_driver=False)
+            if not self.ray_address:
+                kw["num_cpus"] = self.workers
+            kw.update(self.ray_init_kwargs)
+            ray.init(address=self.ray_address, **kw)
+        Actor = ray.remote(num_cpus=1)(_RayTeacher)
+        if self._actors is None:
+            self._actors = [Actor.remote(self.factory) for _ in range(self.workers)]
+        done, restarts = {}, 0
+        queue = list(range(len(chunks)))
+        inflight = {}
+        free = list(range(len(self._actors)))
+        while queue or inflight:
+            while queue and free:
+                w = free.pop()
+                cid = queue.pop(0)
+                ref = self._actors[w].label.remote(cid, x[chunks[cid]], qg[chunks[cid]], self._kill)
+                inflight[ref] = (w, cid)
+            ready, _ = ray.wait(list(inflight), num_returns=1)
+            for ref in ready:
+                w, cid = inflight.pop(ref)
+                try:
+                    _, a, o = ray.get(ref)
+                    done[cid] = (a, o)
+                except ray.exceptions.RayActorError as err:
+                    restarts += 1
+                    if restarts > self.max_restarts:
+                        raise RuntimeError(
+                            f"Ray labelling workers died {restarts} times in one call "
+                            f"(max_restarts={self.max_restarts}); last error: {err}") from err
+                    self._actors[w] = Actor.remote(self.factory)  # replace the dead worker
+                    queue.insert(0, cid)
+                free.append(w)
+        return done, restarts
+
+
+class _RayTeacher:
+    """A Ray actor holding one teacher (its QPs built once)."""
+
+    def __init__(self, factory):
+        import torch
+
+        torch.set_num_threads(1)
+        self.teacher = factory()
+
+    def label(self, cid, x, qg, kill=None):
+        _maybe_die(cid, kill)
+        a, ok = self.teacher.label(x, qg)
+        return cid, np.asarray(a), np.asarray(ok, dtype=bool)
