@@ -270,6 +270,21 @@ def test_rollout_random_policy_batch16():
     assert (after[done] == 0).all() and (after[~done] > 0).all()
     assert torch.equal(r["next", "collision"],
                        r["next", "collision_adjacent"] | r["next", "collision_non_adjacent"])
+    coll = r["next", "collision"]
+    assert coll.any() and (r["next", "reward"][coll] <= -100).all()
+    assert torch.equal(r["next", "terminated"], coll | r["next", "settled"] | r["next", "diverged"])
+    # HER helpers: the stored reward is recomputed from the transition
+    want, settled = r["next", "reward"], r["next", "settled"]
+    got = env.relabel_reward(r, settled=settled)
+    assert torch.allclose(got, want, atol=1e-5)
+    h = r.clone()
+    h["desired_goal"] = h["next", "achieved_goal"]  # relabelled to the achieved position
+    delta = env.relabel_reward(h, settled=settled) - got
+    assert torch.allclose(delta, r["next", "dist"] / env.reach, atol=1e-5)
+    obs = env.relabel_observation(r["observation"], h["desired_goal"])
+    g = env.obs_layout["p_goal"]
+    assert torch.equal(obs[..., g], h["desired_goal"])
+    assert torch.equal(obs[..., :g.start], r["observation"][..., :g.start])
 
 
 @pytest.mark.parametrize("n", [1, 2, 3])
@@ -284,7 +299,7 @@ def test_goal_sampler(n):
     assert (L >= p.L_rest).all() and (L <= p.L_max).all()
     adj, non = collision_report(p, q)
     assert not (adj | non).any()
-    assert torch.allclose(pg, forward_kinematics(p, q))
+    assert torch.allclose(pg, forward_kinematics(p, q), atol=1e-6)
     assert (pg.norm(dim=-1) <= max_reach(p) + 1e-6).all()
     pg2, _ = s.sample(300, torch.Generator().manual_seed(0))
     assert torch.equal(pg, pg2)
@@ -297,3 +312,17 @@ def test_registry_and_named_sampler():
     env = make_env("goal", params=1, batch_size=2, goal_sampler="uniform", seed=0)
     assert isinstance(env.goal_sampler, UniformGoalSampler)
     assert env.reset()["desired_goal"].shape == (2, 3)
+
+
+def test_float64_matches_float32():
+    e32 = HybridArmEnv(2, batch_size=2, seed=4)
+    e64 = HybridArmEnv(2, batch_size=2, seed=4, dtype=torch.float64)
+    check_env_specs(HybridArmEnv(2, batch_size=2, seed=4, dtype=torch.float64))
+    t32, t64 = e32.reset(), e64.reset()
+    assert t64["state"].dtype == torch.float64
+    assert torch.allclose(t32["desired_goal"].double(), t64["desired_goal"], atol=1e-6)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        a = torch.rand(2, 4, generator=g, dtype=torch.float64) * 2 - 1
+        t32, t64 = _step(e32, t32, a.float()), _step(e64, t64, a)
+    assert torch.allclose(t32["achieved_goal"].double(), t64["achieved_goal"], atol=1e-4)

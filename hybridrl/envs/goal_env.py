@@ -328,6 +328,39 @@ class HybridArmEnv(EnvBase):
         adj, non = collision_report(self.params, q)
         return obs, p_ee, q, dist, in_tol, adj.unsqueeze(-1), non.unsqueeze(-1)
 
+    def _reward(self, dist, a, q, settled, failed):
+        """The paper's per-step reward.  dist: [B, 1] (m), a: [B, 2N] clamped action (raw mode:
+        normalized by the limits here), q: [B, 2N], settled/failed: [B, 1] bool -> [B, 1]."""
+        a_n = a / self._a_scale
+        Phi = collision_potential(self.params, q, margin=self.collision_margin).unsqueeze(-1)
+        return (-dist / self.reach - 0.01 * (a_n * a_n).sum(-1, keepdim=True)
+                - (10.0 * Phi).clamp_max(20.0) + 10.0 * settled.to(dist.dtype)
+                - 100.0 * failed.to(dist.dtype))
+
+    def relabel_reward(self, td: TensorDictBase, settled: torch.Tensor | None = None) -> torch.Tensor:
+        """Reward of stored transitions under the goal in ``td["desired_goal"]`` (for HER).
+
+        Reads ``desired_goal`` [..., 3] and ``action`` [..., 2N] at the root and
+        ``achieved_goal``, ``state``, ``collision``, ``diverged`` under ``next``; returns
+        [..., 1].  Every term is recomputed exactly except the +10 settle bonus, which depends
+        on the in-tolerance streak under the new goal that one transition does not determine:
+        it is added where ``settled`` ([..., 1] bool, default none) says so.
+        """
+        nxt = td.get("next")
+        goal = td.get(DESIRED)
+        dist = (nxt.get(ACHIEVED) - goal).norm(dim=-1, keepdim=True)
+        a = torch.minimum(torch.maximum(td.get("action").to(dist.dtype), self._a_lo), self._a_hi)
+        if settled is None:
+            settled = torch.zeros_like(dist, dtype=torch.bool)
+        failed = nxt.get("collision") | nxt.get("diverged")
+        return self._reward(dist, a, self._q(nxt.get(STATE)), settled, failed)
+
+    def relabel_observation(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """A copy of ``obs`` [..., D] with its p_goal block replaced by ``goal`` [..., 3]."""
+        out = obs.clone()
+        out[..., self.obs_layout["p_goal"]] = goal.to(out.dtype)
+        return out
+
     # ------------------------------------------------------------------------------------------
     # EnvBase
     # ------------------------------------------------------------------------------------------
@@ -347,11 +380,7 @@ class HybridArmEnv(EnvBase):
         obs, p_ee, q, dist, in_tol, adj, non = self._outcome(x_new, goal, td.get(IN_TOL))
         settled = in_tol >= self.settle_steps
         collision = adj | non
-        a_n = a / self._a_scale
-        Phi = collision_potential(p, q, margin=self.collision_margin).unsqueeze(-1)
-        reward = (-dist / self.reach - 0.01 * (a_n * a_n).sum(-1, keepdim=True)
-                  - (10.0 * Phi).clamp_max(20.0) + 10.0 * settled.to(self.dtype)
-                  - 100.0 * (collision | diverged).to(self.dtype))
+        reward = self._reward(dist, a, q, settled, collision | diverged)
         terminated = settled | collision | diverged
         k = td.get(EPISODE_STEP) + 1
         truncated = (k >= self.max_steps) & ~terminated

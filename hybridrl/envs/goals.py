@@ -51,19 +51,24 @@ class UniformGoalSampler:
 
     def sample(self, n: int, generator: torch.Generator | None = None,
                dtype: torch.dtype = torch.float32, device=None):
-        """Draw ``n`` goals.  -> (p_goal [n, 3] in m, q_goal [n, 2N] in q order)."""
+        """Draw ``n`` goals.  -> (p_goal [n, 3] in m, q_goal [n, 2N] in q order).
+
+        Draws and the collision check run in float64 whatever ``dtype`` is, so that envs of
+        either precision with the same seed get the same goals (to rounding).
+        """
         if not isinstance(n, int) or n < 0:
             raise ValueError(f"n={n!r} must be a non-negative integer")
         if device is None:
             device = generator.device if generator is not None else torch.device("cpu")
-        lo = torch.tensor(self.q_lo, dtype=dtype, device=device)
-        hi = torch.tensor(self.q_hi, dtype=dtype, device=device)
+        f64 = torch.float64
+        lo = torch.tensor(self.q_lo, dtype=f64, device=device)
+        hi = torch.tensor(self.q_hi, dtype=f64, device=device)
         accepted, count, drawn = [], 0, 0
         for _ in range(self.max_rounds):
             if count >= n:
                 break
             m = max(2 * (n - count), 8)
-            u = torch.rand(m, self.p.nq, generator=generator, dtype=dtype, device=device)
+            u = torch.rand(m, self.p.nq, generator=generator, dtype=f64, device=device)
             q = lo + (hi - lo) * u
             adj, non = collision_report(self.p, q)
             q = q[~(adj | non)]
@@ -73,9 +78,9 @@ class UniformGoalSampler:
         if count < n:
             raise RuntimeError(f"goal rejection sampling accepted {count} of {drawn} draws, "
                                f"fewer than the n={n} requested after {self.max_rounds} rounds")
-        q = torch.cat(accepted, 0)[:n] if accepted else torch.zeros(0, self.p.nq, dtype=dtype,
+        q = torch.cat(accepted, 0)[:n] if accepted else torch.zeros(0, self.p.nq, dtype=f64,
                                                                      device=device)
-        return forward_kinematics(self.p, q), q
+        return forward_kinematics(self.p, q).to(dtype), q.to(dtype)
 
 
 GOAL_SAMPLERS = {"uniform": UniformGoalSampler}
