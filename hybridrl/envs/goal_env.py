@@ -88,6 +88,16 @@ class HybridArmEnv(EnvBase):
     state is replaced by its last finite state (the step's input; home if that was not finite),
     so that NaN never enters the batch; the other envs are unaffected.
 
+    **Resets.** ``reset()`` resets every env; a ``"_reset"`` mask [B, 1] resets only those envs
+    (home state, fresh goal, counters at 0) and leaves the others as they are.
+    ``reset(td, set_state=True)`` starts from ``td["state"]`` (validated: finite and within the
+    bounds) and keeps ``td["desired_goal"]``/``td["goal_q"]`` where given (e.g. a hold test at a
+    goal's static equilibrium).  Yaw angles are not wrapped in the state.
+
+    **HER.** ``relabel_reward(td)`` recomputes the reward of stored transitions under a new
+    ``desired_goal``; ``relabel_observation(obs, goal)`` rewrites the p_goal block of the
+    observation.
+
     =========================  ============  ===================================================
     key (``[B, ...]``)         unit          meaning
     =========================  ============  ===================================================
