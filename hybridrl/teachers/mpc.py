@@ -1,0 +1,281 @@
+"""The two-timescale MPC (paper, "Two-timescale MPC"), solved with PIQP on the hot path.
+
+Outer loop, every Ts = 20 ms (every 4th call at dt = 5 ms; tau and P_cmd are held in between):
+a QP over H = 25 steps on the slow state x_slow = [theta, theta', L, L'] (4N) with the commanded
+pressure as input u = [tau, P_cmd] (2N), linearized about the reference equilibrium
+(``plant.linearize.linearize_slow`` + ``discretize``, zero-order hold at Ts), in deviation
+coordinates about (x_slow* = [q_ref, 0], u_ff = [tau_0, P_0] - estimator) with the feedforward of
+``teachers.feedforward`` (gravity + elastic holding inputs, eq. 5 at rest; optional Bouc-Wen
+compensation):
+
+    min  sum_k dx_k' Q dx_k + du_k' R du_k + dx_H' Q_f dx_H
+    s.t. dx_{k+1} = Ad dx_k + Bd du_k,
+         |tau| <= tau_max,  0 <= P_cmd <= P_max,  L_min <= L <= L_max,
+         |theta_pitch| <= touching_angle - collision_margin     (every predicted state)
+
+Q = diag([5e4, 500, 1e5, 100]) per segment, R = diag([500, 1e-4]) per segment (SI: rad, m, N m,
+Pa), Q_f = the DARE solution of (Ad, Bd, Q, R) by default (``terminal="Q"`` uses Q).  The QP is
+the sparse, stage-ordered form of ``teachers.qp`` (states as variables, dynamics as equalities,
+every constraint a variable box), solved by PIQP's ``sparse_multistage`` KKT backend; it is set
+up once per linearization and then only ``update(b, x_l, x_u)`` + ``solve()`` run.
+
+Inner loop, every dt = 5 ms: the pressure loop (default the feedback-linearizing inversion of
+eq. 4, lambda_P = 50 1/s) turns the held P_cmd into valve flow mdot.
+
+Reference policy.  Each env keeps its own solver.  The matrices (Ad, Bd, Q_f) are re-linearized,
+and that env's solver rebuilt, when its reference moved more than ``relin_tol`` = (rad, m) in any
+joint angle or length from the point of the last linearization; in between, the deviation
+coordinates follow the *current* reference sample exactly (x_slow*, the feedforward and all boxes
+are recomputed every solve), only the Jacobians are reused.  A constant goal is therefore
+linearized once; a tracking reference is re-linearized whenever it has moved 0.05 rad or 2 mm.
+
+Reference lengths outside [L_min, L_max] are projected onto the box before linearizing (eq. 1
+is undefined or arbitrarily stiff beyond it); joint angles beyond the collision limit are kept,
+and the collision box then binds.  The estimator integrates against the unprojected target.
+
+Failures.  A solve whose status is not "solved" or whose solution is non-finite holds the
+previous (tau, P_cmd) and is counted per env (``failures``, ``n_failures``; ``solves``,
+``n_solves``); the log ``failure_log`` keeps (step, env, status).  Before the first successful
+solve the "previous command" is the feedforward clipped to the boxes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import torch
+
+from ..actions import commands_to_action
+from ..plant.kinematics import touching_angle
+from ..plant.linearize import discretize, linearize_slow
+from ..plant.params import ArmParams
+from .feedforward import feedforward
+from .pressure import FeedbackLinearizingLoop
+from .qp import BACKENDS, StageQP, terminal_weight
+
+
+class TwoTimescaleMPC:
+    """Two-timescale MPC controller (``hybridrl.teachers.base.Controller``).
+
+    p_model: the controller's (nominal) model.  x: [B, 6N] plant state, target: [B, 2N] joint
+    target q_d (q order).  ``act`` -> u [B, 2N] = [tau_i, mdot_i].
+    """
+
+    def __init__(self, p_model: ArmParams, horizon: int = 25, Ts: float = 0.020, dt: float = 0.005,
+                 pressure_loop=None, estimator=None, hysteresis_comp: bool = False,
+                 collision_margin: float = 0.10, backend: str = "piqp", qp_solver: str = "piqp",
+                 state_weights=(5e4, 500.0, 1e5, 100.0), input_weights=(500.0, 1e-4),
+                 terminal: str = "dare", relin_tol=(0.05, 0.002), num_threads: int = 1,
+                 solver_settings: dict | None = None):
+        if backend not in BACKENDS:
+            raise ValueError(f"backend={backend!r}; allowed: {BACKENDS}")
+        if not (isinstance(horizon, int) and horizon >= 1):
+            raise ValueError(f"horizon={horizon!r} must be a positive integer")
+        if not (dt > 0 and Ts > 0):
+            raise ValueError(f"need Ts > 0 and dt > 0, got Ts={Ts!r}, dt={dt!r}")
+        every = int(round(Ts / dt))
+        if every < 1 or abs(every * dt - Ts) > 1e-9:
+            raise ValueError(f"Ts={Ts!r} must be a positive integer multiple of dt={dt!r}")
+        if not (collision_margin >= 0):
+            raise ValueError(f"collision_margin={collision_margin!r} must be >= 0 rad")
+        if terminal not in ("dare", "Q"):
+            raise ValueError(f"terminal={terminal!r}; allowed: 'dare', 'Q'")
+        if len(state_weights) != 4 or len(input_weights) != 2:
+            raise ValueError("state_weights needs 4 entries [theta, theta', L, L'] and "
+                             "input_weights 2 entries [tau, P_cmd]")
+        self.p = p_model
+        self.horizon, self.Ts, self.dt, self.every = horizon, float(Ts), float(dt), every
+        self.pressure_loop = FeedbackLinearizingLoop(50.0) if pressure_loop is None else pressure_loop
+        self.estimator = estimator
+        self.hysteresis_comp = bool(hysteresis_comp)
+        self.collision_margin = float(collision_margin)
+        self.backend, self.qp_solver, self.terminal = backend, qp_solver, terminal
+        self.relin_tol = (float(relin_tol[0]), float(relin_tol[1]))
+        self.num_threads = int(num_threads)
+        self.solver_settings = dict(solver_settings or {})
+        n = p_model.n
+        self.Q = np.diag(np.tile(np.asarray(state_weights, dtype=float), n))
+        self.R = np.diag(np.tile(np.asarray(input_weights, dtype=float), n))
+        self._p_scale = np.tile([1.0, 1e3], n)  # pressure inputs in kPa inside the QP
+        # stage-invariant parts of the boxes (absolute coordinates)
+        th_lim = np.full(n, np.inf)
+        for i in range(n):
+            t = touching_angle(p_model, i)
+            if not math.isinf(t):
+                th_lim[i] = t - self.collision_margin
+        self.theta_limit = th_lim  # [N] rad, |theta_i| bound (inf on yaw joints)
+        self.record = None  # set to a list to record every solve (benchmarks)
+        self.qp_hook = None  # test hook: f(env, StageQP) called before every solve
+        self.relinearizations = 0  # lifetime count of linearizations (solver rebuilds)
+        self.reset(1)
+
+    # ------------------------------------------------------------------------------------------
+    def reset(self, batch: int) -> None:
+        """Clear the held commands, counters and estimator for ``batch`` envs (solvers are kept
+        per env index and reused while the reference stays within ``relin_tol``)."""
+        if not (isinstance(batch, int) and batch >= 1):
+            raise ValueError(f"batch={batch!r} must be a positive integer")
+        self.batch = batch
+        self._k = 0
+        old = getattr(self, "_qps", [])
+        self._qps = (list(old) + [None] * batch)[:batch]
+        old_lin = getattr(self, "_q_lin", [])
+        self._q_lin = (list(old_lin) + [None] * batch)[:batch]
+        self._ff_cache = [None] * batch
+        self.last_tau = None
+        self.last_P_cmd = None
+        self._have_cmd = np.zeros(batch, dtype=bool)
+        self.failures = np.zeros(batch, dtype=np.int64)
+        self.solves = np.zeros(batch, dtype=np.int64)
+        self.failure_log = []
+        self.last_solutions = [None] * batch
+        self.solve_times = []  # wall time of each StageQP.solve (s)
+        self.solve_cpu_times = []  # thread CPU time of each StageQP.solve (s)
+        self.outer_times = []  # wall time of each env's whole outer step (s)
+        self.pressure_loop.reset(batch)
+        if self.estimator is not None:
+            self.estimator.reset(batch)
+
+    @property
+    def n_failures(self) -> int:
+        return int(self.failures.sum())
+
+    @property
+    def n_solves(self) -> int:
+        return int(self.solves.sum())
+
+    # ------------------------------------------------------------------------------------------
+    def _linearize(self, i: int, q_ref: np.ndarray) -> StageQP:
+        """Slow model at q_ref [2N] -> a new StageQP for env i."""
+        A, B, _, _ = linearize_slow(self.p, torch.as_tensor(q_ref, dtype=torch.float64))
+        Ad, Bd = discretize(A, B, self.Ts)
+        Ad, Bd = Ad.numpy(), Bd.numpy()
+        S = np.diag(self._p_scale)
+        Qf, used = terminal_weight(Ad, Bd @ S, self.Q, S @ self.R @ S, self.terminal)
+        qp = StageQP(Ad, Bd, self.Q, self.R, Qf, self.horizon, self._p_scale, backend=self.backend,
+                     qp_solver=self.qp_solver, num_threads=self.num_threads,
+                     solver_settings=self.solver_settings)
+        qp.terminal_used = used
+        self._qps[i], self._q_lin[i] = qp, q_ref.copy()
+        self.relinearizations += 1
+        return qp
+
+    def _needs_relin(self, i: int, q_ref: np.ndarray) -> bool:
+        if self._qps[i] is None:
+            return True
+        d = np.abs(q_ref - self._q_lin[i])
+        return bool(d[0::2].max() > self.relin_tol[0] or d[1::2].max() > self.relin_tol[1])
+
+    def _feedforward(self, target: torch.Tensor, x: torch.Tensor):
+        """(tau_0, P_0) [B, N] at the targets (cached per env while its target is unchanged)."""
+        p = self.p
+        if self.hysteresis_comp:
+            s = x.unflatten(-1, (p.n, 6))
+            return feedforward(p, target, z=s[..., 5], hysteresis_comp=True, L=s[..., 2])
+        tgt = target.numpy()
+        miss = [i for i in range(self.batch) if self._ff_cache[i] is None
+                or not np.array_equal(self._ff_cache[i][0], tgt[i])]
+        if miss:
+            tau0, P0 = feedforward(p, target[miss])
+            for j, i in enumerate(miss):
+                self._ff_cache[i] = (tgt[i].copy(), tau0[j].numpy().copy(), P0[j].numpy().copy())
+        tau0 = np.stack([self._ff_cache[i][1] for i in range(self.batch)])
+        P0 = np.stack([self._ff_cache[i][2] for i in range(self.batch)])
+        return torch.from_numpy(tau0), torch.from_numpy(P0)
+
+    def _outer(self, x: torch.Tensor, target: torch.Tensor, d_hat):
+        p, n = self.p, self.p.n
+        tau0, P0 = self._feedforward(target, x)
+        tau_ff, P_ff = tau0.numpy().astype(float), P0.numpy().astype(float)
+        if d_hat is not None:
+            d = d_hat.numpy()
+            tau_ff = tau_ff - d[:, 0::2]
+            P_ff = P_ff - d[:, 1::2] / p.area
+        xs = x.numpy().reshape(self.batch, n, 6)
+        tg = target.numpy()
+        if self.last_tau is None:
+            self._tau = np.clip(tau_ff, -p.tau_max, p.tau_max)
+            self._P = np.clip(P_ff, 0.0, p.P_max)
+        for i in range(self.batch):
+            t0 = time.perf_counter()
+            q_ref = tg[i]
+            qp = self._linearize(i, q_ref) if self._needs_relin(i, q_ref) else self._qps[i]
+            th_ref, L_ref = q_ref[0::2], q_ref[1::2]
+            x_star = np.zeros((n, 4))
+            x_star[:, 0], x_star[:, 2] = th_ref, L_ref
+            dx0 = (xs[i, :, :4] - x_star).reshape(-1)
+            u_lo = np.stack([-p.tau_max - tau_ff[i], -P_ff[i]], -1).reshape(-1)
+            u_hi = np.stack([p.tau_max - tau_ff[i], p.P_max - P_ff[i]], -1).reshape(-1)
+            x_lo = np.full((n, 4), -np.inf)
+            x_hi = np.full((n, 4), np.inf)
+            x_lo[:, 0], x_hi[:, 0] = -self.theta_limit - th_ref, self.theta_limit - th_ref
+            x_lo[:, 2], x_hi[:, 2] = p.L_min - L_ref, p.L_max - L_ref
+            if self.qp_hook is not None:
+                self.qp_hook(i, qp)
+            sol = qp.solve(dx0, u_lo, u_hi, x_lo.reshape(-1), x_hi.reshape(-1))
+            self.solves[i] += 1
+            self.solve_times.append(sol.t_total)
+            self.solve_cpu_times.append(sol.t_cpu)
+            u_ff = np.stack([tau_ff[i], P_ff[i]], -1).reshape(-1)
+            sol.extra.update(x_star=x_star.reshape(-1), u_ff=u_ff, step=self._k)
+            self.last_solutions[i] = sol
+            if sol.ok:
+                u0 = u_ff + sol.du[0]
+                self._tau[i] = np.clip(u0[0::2], -p.tau_max, p.tau_max)
+                self._P[i] = np.clip(u0[1::2], 0.0, p.P_max)
+            else:
+                self.failures[i] += 1
+                self.failure_log.append((self._k, i, sol.status))
+            if self.record is not None:
+                self.record.append(dict(env=i, qp=qp, dx0=dx0, u_lo=u_lo, u_hi=u_hi,
+                                        x_lo=x_lo.reshape(-1), x_hi=x_hi.reshape(-1), sol=sol))
+            self.outer_times.append(time.perf_counter() - t0)
+
+    def predicted(self, i: int = 0):
+        """The last QP solution of env i in absolute coordinates.
+
+        -> (x_pred [H, 4N] predicted slow states x_1 .. x_H, u_pred [H, 2N] = [tau, P_cmd]).
+        """
+        sol = self.last_solutions[i]
+        if sol is None:
+            raise RuntimeError("no outer solve has run yet for this env")
+        return sol.extra["x_star"] + sol.dx, sol.extra["u_ff"] + sol.du
+
+    # ------------------------------------------------------------------------------------------
+    def act(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """x: [B, 6N], target: [B, 2N] -> u [B, 2N] = [tau_i, mdot_i] for this dt step."""
+        p = self.p
+        if x.dim() != 2 or x.shape[-1] != p.nx or target.shape != (x.shape[0], p.nq):
+            raise ValueError(f"need x [B, {p.nx}] and target [B, {p.nq}], got {tuple(x.shape)} "
+                             f"and {tuple(target.shape)}")
+        if x.shape[0] != self.batch:
+            raise ValueError(f"batch {x.shape[0]} != reset batch {self.batch}; call reset first")
+        xd = x.detach().to(torch.float64, copy=False).cpu()
+        td = target.detach().to(torch.float64, copy=False).cpu()
+        d_hat = None
+        if self.estimator is not None:
+            s = xd.unflatten(-1, (p.n, 6))
+            q = torch.stack([s[..., 0], s[..., 2]], -1).flatten(-2)
+            d_hat = self.estimator.update(q, td)
+        if self._k % self.every == 0:
+            # reference lengths outside the extension box are projected onto it: beyond it the
+            # Kresling geometry (eq. 1) stiffens without bound and the holding pressure is
+            # meaningless; the joint angles are kept (the QP's collision box then binds)
+            tq = td.clone()
+            tq[:, 1::2] = tq[:, 1::2].clamp(p.L_min, p.L_max)
+            self._outer(xd, tq, d_hat)
+            self.last_tau = torch.from_numpy(self._tau.copy())
+            self.last_P_cmd = torch.from_numpy(self._P.copy())
+        self._k += 1
+        mdot = self.pressure_loop.flow(p, xd, self.last_P_cmd)
+        u = torch.stack([self.last_tau, mdot], -1).flatten(-2)
+        return u.to(dtype=x.dtype, device=x.device)
+
+    def act_normalized(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """One controller step (as ``act``), returned as the student's action a [B, 2N] in
+        [-1, 1] through the exact inverse action map of the held (tau, P_cmd)."""
+        self.act(x, target)
+        a = commands_to_action(self.p, self.last_tau, self.last_P_cmd)
+        return a.to(dtype=x.dtype, device=x.device)
