@@ -24,6 +24,7 @@ def test_diagnostic_finds_the_failing_region():
     assert set(d["failing_region"]) == {"reach_below"}
     assert abs(d["failing_region"]["reach_below"] - np.quantile(feats["reach"], 0.25)) < 1e-12
     assert d["buckets"]["reach"][0]["success"] < 0.6 < d["buckets"]["reach"][3]["success"]
-    assert d["action_gap"]["failures"] == 0.6 and d["action_gap"]["successes"] == 0.3
+    assert abs(d["action_gap"]["failures"] - 0.6) < 1e-12
+    assert abs(d["action_gap"]["successes"] - 0.3) < 1e-12
     m = in_region(feats, d["failing_region"])
     assert m.sum() == near.sum() or abs(m.sum() - near.sum()) <= 1
