@@ -14,10 +14,13 @@ State x: [..., 6N], per segment [theta, theta', L, L', P, z]; input u: [..., 2N]
 
 from __future__ import annotations
 
+from functools import lru_cache
+
+import numpy as np
 import torch
 
 from . import chamber, kresling
-from .kinematics import (_body_tensors, body_poses, joint_axes, joint_origins, mm3, mv3,
+from .kinematics import (_body_tensors, bodies, body_poses, joint_axes, joint_origins, mm3, mv3,
                          point_jacobian)
 from .params import ArmParams
 
@@ -189,60 +192,255 @@ def energy(p: ArmParams, x: torch.Tensor) -> torch.Tensor:
 # ---------------------------------------------------------------------------------------------
 # fast path for the integrator: M(q) and the bias C(q, q') q' + G(q) in one pass
 # ---------------------------------------------------------------------------------------------
-def rigid_terms(p: ArmParams, q: torch.Tensor, qd: torch.Tensor):
-    """(M [..., 2N, 2N], b = C q' + G [..., 2N]) with the bias from a Newton-Euler recursion.
+# Layout: "structure of arrays" with the batch LAST, e.g. a world vector is [3, B] and the joint
+# angles are [N, B].  On the CPU every torch op costs a few microseconds of dispatch, and
+# reductions over a small last dimension or products of tiny matrices are slow; with the batch
+# last every op is a contiguous elementwise op or a reduction over a short leading axis.
 
-    An independent formulation of the same terms as ``mass_matrix``/``coriolis``/``gravity``:
-    body bias accelerations are propagated down the chain (q'' = 0, gravity as an upward base
-    acceleration, the recursive Newton-Euler trick) and projected with the body Jacobians,
-    b = sum_b Jv_b^T m_b (a_b + g e_z) + Jw_b^T (I_b alpha_b + w_b x I_b w_b).  Used on the hot
-    path because it builds no Jacobian time derivative; the tests check it against the others.
+@lru_cache(maxsize=64)
+def _chain_constants(p: ArmParams):
+    """Per-segment rigid-body constants for ``rigid_terms_soa`` (python floats).
+
+    Each body's rotational inertia about its COM is written as I = lam E + sum_r mu_r v_r v_r^T
+    (eigen-decomposition of the body-frame inertia around its most repeated eigenvalue), so that
+    in world axes I_w = lam E + sum_r mu_r g_r g_r^T with g_r = R v_r: no 3x3 products.
     """
-    c, Rb, R, o_rev, o_plate = body_poses(p, q)
-    mass, _, I_loc, anc, rev, _ = _body_tensors(p, q.dtype, str(q.device))
-    axes = joint_axes(p, R)
-    orig = joint_origins(p, R, o_rev)
-    Jv = point_jacobian(rev, anc, axes, orig, c)  # [..., nb, nj, 3]
-    Jw = axes.unsqueeze(-3) * (anc * rev).unsqueeze(-1)
-    Iw = mm3(mm3(Rb, I_loc), Rb.transpose(-1, -2))
-    nb, nj = Jv.shape[-3], Jv.shape[-2]
-    batch = q.shape[:-1]
-    Jv_f = Jv.transpose(-1, -2)  # [..., nb, 3, nj]
-    Jw_f = Jw.transpose(-1, -2)
-    sm = mass.sqrt().view(-1, 1, 1)
-    A = (Jv_f * sm).reshape(*batch, nb * 3, nj)
-    IJw = mm3(Iw, Jw_f).reshape(*batch, nb * 3, nj)
-    Jw_r = Jw_f.reshape(*batch, nb * 3, nj)
-    M = A.transpose(-1, -2) @ A + Jw_r.transpose(-1, -2) @ IJw  # bmm: 18x6 blocks
-    # forward recursion of bias accelerations (world frame)
-    cross = torch.linalg.cross
-    w = torch.zeros(*batch, 3, dtype=q.dtype, device=q.device)
-    al = torch.zeros_like(w)
-    a_o = torch.zeros_like(w)
-    a_o[..., 2] = p.g  # gravity as base acceleration
-    thd, Ld = qd[..., 0::2], qd[..., 1::2]
-    acc, ws, als = [], [], []
+    bs = bodies(p)
+    segs = []
     for i in range(p.n):
-        ai = axes[..., 2 * i, :]
-        ei = R[..., i, :, 2]
-        wj = ai * thd[..., i:i + 1]
-        al = al + cross(w, wj, dim=-1)
-        w = w + wj
-        r = c[..., 2 * i, :] - o_rev[..., i, :]
-        acc.append(a_o + cross(al, r, dim=-1) + cross(w, cross(w, r, dim=-1), dim=-1))
-        rp = o_plate[..., i, :] - o_rev[..., i, :]
-        a_o = (a_o + cross(al, rp, dim=-1) + cross(w, cross(w, rp, dim=-1), dim=-1)
-               + 2 * cross(w, ei * Ld[..., i:i + 1], dim=-1))
-        r2 = c[..., 2 * i + 1, :] - o_plate[..., i, :]
-        acc.append(a_o + cross(al, r2, dim=-1) + cross(w, cross(w, r2, dim=-1), dim=-1))
-        ws += [w, w]
-        als += [al, al]
-    acc = torch.stack(acc, -2)  # [..., nb, 3]
-    wb = torch.stack(ws, -2)
-    alb = torch.stack(als, -2)
-    f = acc * mass.view(-1, 1)
-    Iwb = mv3(Iw, wb)
-    n_ = mv3(Iw, alb) + cross(wb, Iwb, dim=-1)
-    b = (mv3(Jv_f.reshape(*batch, nb * 3, nj).transpose(-1, -2), f.reshape(*batch, nb * 3))
-         + mv3(Jw_r.transpose(-1, -2), n_.reshape(*batch, nb * 3)))
+        seg = {"l": p.link_lengths[i], "pitch": p.is_pitch(i)}
+        for key, b in (("h", bs[2 * i]), ("p", bs[2 * i + 1])):
+            inertia = np.array(b.inertia, dtype=np.float64).reshape(3, 3)
+            ev, vec = np.linalg.eigh(inertia)
+            scale = max(abs(ev).max(), 1e-300)
+            # the most repeated eigenvalue (a body symmetric about its axis has two equal ones)
+            groups = [[k for k in range(3) if abs(ev[k] - ev[j]) <= 1e-12 * scale] for j in range(3)]
+            base = max(groups, key=len)
+            lam = float(ev[base].mean())
+            terms = []
+            for k in range(3):
+                if k in base:
+                    continue
+                v = vec[:, k]
+                v = v / np.linalg.norm(v)
+                v = [0.0 if abs(c) < 1e-14 else float(c) for c in v]
+                terms.append((float(ev[k] - lam), tuple(v)))
+            com = tuple(float(c) for c in b.com)
+            seg[key] = {"m": float(b.mass), "com": com, "lam": lam, "terms": terms,
+                        "axial": com[0] == 0.0 and com[1] == 0.0}
+        segs.append(seg)
+    return segs
+
+
+def _ext(v: torch.Tensor) -> torch.Tensor:
+    """[3, B] -> [5, B] (x, y, z, x, y): cyclic shifts become views (see ``_cross``)."""
+    return torch.cat([v, v[:2]])
+
+
+def _cross(a5: torch.Tensor, b5: torch.Tensor) -> torch.Tensor:
+    """a x b for world vectors in ``_ext`` form ([5, B]) -> [3, B]."""
+    return a5[1:4] * b5[2:5] - a5[2:5] * b5[1:4]
+
+
+def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Row-wise dot product of [3, B] vectors (the first three rows) -> [B]."""
+    return (a[:3] * b[:3]).sum(0)
+
+
+def _local(X, Y, Z, v):
+    """World vector R v of a body-frame constant v (3 floats) with R = [X Y Z]."""
+    out = None
+    for col, c in zip((X, Y, Z), v):
+        if c != 0.0:
+            out = col * c if out is None else out + col * c
+    return out
+
+
+def rigid_terms_soa(p: ArmParams, theta: torch.Tensor, L: torch.Tensor, theta_d: torch.Tensor,
+                    L_d: torch.Tensor, order: str = "q"):
+    """M(q) and the bias b = C(q, q') q' + G(q) of eq. (5), batch-last ("structure of arrays").
+
+    theta, L, theta_d, L_d: [N, B] -> (M [2N, 2N, B], b [2N, B]).  ``order="q"`` gives the rows
+    in q order [theta_1, L_1, ...]; ``order="split"`` in the order [theta_1..theta_N, L_1..L_N].
+
+    Same quantities as ``mass_matrix`` + ``coriolis`` + ``gravity`` (to round-off), computed by
+    recursions over the chain on [3, B] world vectors instead of [B, nb, nj, 3] Jacobians:
+
+    * M by the composite-rigid-body algorithm: column k is the spatial force I_k^c S_k of the
+      subtree of joint k (composite mass, first moment h and inertia about the world origin)
+      dotted with the motion axes S_j = (a_j, o_j x a_j) (revolute) or (0, e_j) (prismatic);
+    * b by the recursive Newton-Euler algorithm with q'' = 0 and gravity as an upward base
+      acceleration: body bias accelerations forward, forces and moments backward.
+    """
+    n = p.n
+    segs = _chain_constants(p)
+    dt, dev = theta.dtype, theta.device
+    if theta.shape[0] != n:
+        raise ValueError(f"theta has leading dimension {theta.shape[0]}, expected N = {n}")
+    Bshape = theta.shape[1:]
+    eye = torch.eye(3, dtype=dt, device=dev).view(3, 3, *([1] * len(Bshape)))
+    Xp, Yp, Zp = eye[:, 0], eye[:, 1], eye[:, 2]
+    cth, sth = torch.cos(theta), torch.sin(theta)
+    g = p.g
+    # ---- forward pass: frames, velocities, bias accelerations ---------------------------------
+    o = None  # joint origin o_rev_i (None: world origin)
+    w = al = None  # angular velocity / acceleration of the current segment (None: zero)
+    a_o = None  # bias acceleration of o_rev_i, gravity as +g e_z at the base
+    fr = []
+    for i in range(n):
+        sg = segs[i]
+        c, s = cth[i], sth[i]
+        if sg["pitch"]:
+            X, Y, Z = Xp * c - Zp * s, Yp, Xp * s + Zp * c
+            axis = Y
+        else:
+            X, Y, Z = Xp * c + Yp * s, Yp * c - Xp * s, Zp
+            axis = Z
+        if i == 0:  # the base frame's constant columns broadcast: give them the batch shape
+            X, Y, Z = (t.expand(3, *Bshape) for t in (X, Y, Z))
+            axis = Y if sg["pitch"] else Z
+        D = L[i] + sg["l"]
+        o_plate = Z * D if o is None else o + Z * D
+        Z5 = _ext(Z)
+        # velocities (revolute joint: w += a theta'; alpha += w_parent x a theta')
+        wj = axis * theta_d[i]
+        if w is None:
+            w, al = wj, torch.zeros_like(wj)
+        else:
+            al = al + _cross(_ext(w), _ext(wj))
+            w = w + wj
+        w5 = _ext(w)
+        u = _cross(w5, Z5)  # w x Z
+        ww = _cross(_ext(al), Z5) + _cross(w5, _ext(u))  # alpha x Z + w x (w x Z)
+        if a_o is None:
+            a_o = (Zp * g).expand(3, *Bshape)
+        a_p = a_o + ww * D + u * (2 * L_d[i])  # plate origin (Coriolis 2 w x Z L')
+        bodies_i = []
+        for key, base_acc, origin in (("h", a_o, o), ("p", a_p, o_plate)):
+            bd = sg[key]
+            if bd["axial"]:
+                r = Z * bd["com"][2] if bd["com"][2] != 0.0 else None
+                acc = base_acc + ww * bd["com"][2] if bd["com"][2] != 0.0 else base_acc
+            else:
+                r = _local(X, Y, Z, bd["com"])
+                r5 = _ext(r)
+                acc = (base_acc + _cross(_ext(al), r5)
+                       + _cross(w5, _ext(_cross(w5, r5))))
+            if r is None:
+                cpos = origin if origin is not None else torch.zeros_like(Z)
+            else:
+                cpos = r if origin is None else origin + r
+            bodies_i.append((bd, acc, cpos, r))
+        # moments about the COMs (n = I alpha + w x I w), both bodies of the segment together
+        n_seg = al * (segs[i]["h"]["lam"] + segs[i]["p"]["lam"])
+        gterms = {}
+        for key in ("h", "p"):
+            for mu, v in sg[key]["terms"]:
+                gterms[v] = gterms.get(v, 0.0) + mu
+        gvec = {}
+        for v, mu in gterms.items():
+            if mu == 0.0:
+                continue
+            gv = Z if v == (0.0, 0.0, 1.0) else _local(X, Y, Z, v)
+            wxg = u if v == (0.0, 0.0, 1.0) else _cross(w5, _ext(gv))
+            gvec[v] = gv
+            n_seg = n_seg + (gv * _dot(gv, al) + wxg * _dot(gv, w)) * mu
+        fr.append(dict(X=X, Y=Y, Z=Z, axis=axis, o=o, o_plate=o_plate, D=D, Z5=Z5,
+                       bodies=bodies_i, n_seg=n_seg, gvec=gvec))
+        a_o = a_p
+        o = o_plate
+        Xp, Yp, Zp = X, Y, Z
+    # ---- backward pass: bias forces; composite inertias for M -------------------------------
+    zero3 = torch.zeros(3, *Bshape, dtype=dt, device=dev)
+    F = None  # force transmitted through joint (segment i+1 subtree), world
+    Nm = None  # moment about o_rev_{i+1}
+    b_th, b_L = [None] * n, [None] * n
+    # composites: mass (float), first moment h [3, B], scalar part s [B] and matrix part Q [3, 3, B]
+    mc, hc, sc, Qc = 0.0, None, None, None
+    comp = [None] * (2 * n)  # per joint in q order: (m, h, s, Q)
+    for i in reversed(range(n)):
+        f = fr[i]
+        Z, D, Z5 = f["Z"], f["D"], f["Z5"]
+        (bh, acc_h, c_h, r_h), (bp, acc_p, c_p, r_p) = f["bodies"]
+        f_h, f_p = acc_h * bh["m"], acc_p * bp["m"]
+        F_plate = f_p if F is None else F + f_p
+        b_L[i] = _dot(Z, F_plate)
+        # moment about o_rev_i: n_seg + r_h x f_h + (D Z + r_p) x f_p + D Z x F_next + N_next
+        zacc = f_p * D if F is None else (F + f_p) * D
+        extra = None
+        for bd, r, fb in ((bh, r_h, f_h), (bp, r_p, f_p)):
+            if r is None:
+                continue
+            if bd["axial"]:
+                zacc = zacc + fb * bd["com"][2]
+            else:
+                t = _cross(_ext(r), _ext(fb))
+                extra = t if extra is None else extra + t
+        Nrev = f["n_seg"] + _cross(Z5, _ext(zacc))
+        if extra is not None:
+            Nrev = Nrev + extra
+        if Nm is not None:
+            Nrev = Nrev + Nm
+        b_th[i] = _dot(f["axis"], Nrev)
+        F = F_plate + f_h
+        Nm = Nrev
+        # composite inertia: plate body then housing body
+        for j, (bd, cpos, key) in ((2 * i + 1, (bp, c_p, "p")), (2 * i, (bh, c_h, "h"))):
+            m = bd["m"]
+            mc += m
+            hc = cpos * m if hc is None else hc + cpos * m
+            sb = _dot(cpos, cpos) * m + bd["lam"]
+            sc = sb if sc is None else sc + sb
+            Qb = -m * (cpos.unsqueeze(1) * cpos.unsqueeze(0))
+            for mu, v in bd["terms"]:
+                gv = f["gvec"].get(v)
+                if gv is None:
+                    gv = Z if v == (0.0, 0.0, 1.0) else _local(f["X"], f["Y"], Z, v)
+                Qb = torch.addcmul(Qb, gv.unsqueeze(1), gv.unsqueeze(0), value=mu)
+            Qc = Qb if Qc is None else Qc + Qb
+            comp[j] = (mc, hc, sc, Qc)
+    # ---- M: spatial force of each subtree dotted with the motion axes -------------------------
+    S, Fk = [], []
+    for i in range(n):
+        f = fr[i]
+        a = f["axis"]
+        o_i = f["o"]
+        v = _cross(_ext(o_i), _ext(a)) if o_i is not None else zero3
+        S.append(torch.cat([a, v]))
+        S.append(torch.cat([zero3, f["Z"]]))
+        m, h, s, Q = comp[2 * i]
+        h5 = _ext(h)
+        Ia = a * s + (Q * a.unsqueeze(0)).sum(1)
+        Nk = Ia + _cross(h5, _ext(v)) if o_i is not None else Ia
+        pk = _cross(_ext(a), h5) + v * m
+        Fk.append(torch.cat([Nk, pk]))
+        m, h, s, Q = comp[2 * i + 1]
+        Fk.append(torch.cat([_cross(_ext(h), f["Z5"]), f["Z"] * m]))
+    nq = 2 * n
+    Sst = torch.stack(S)  # [2N, 6, B]
+    cols = [(Sst[:k + 1] * Fk[k].unsqueeze(0)).sum(1) for k in range(nq)]  # M_jk, j <= k
+    order_q = list(range(nq)) if order == "q" else [2 * i for i in range(n)] + [2 * i + 1 for i in range(n)]
+    entries = [cols[max(j, k)][min(j, k)] for j in order_q for k in order_q]
+    M = torch.stack(entries).view(nq, nq, *Bshape)
+    b = torch.stack([(b_th if j % 2 == 0 else b_L)[j // 2] for j in order_q])
+    return M, b
+
+
+def rigid_terms(p: ArmParams, q: torch.Tensor, qd: torch.Tensor):
+    """(M [..., 2N, 2N], b = C q' + G [..., 2N]) of eq. (5) in one pass.  q, qd: [..., 2N].
+
+    Composite-rigid-body M and recursive Newton-Euler bias (``rigid_terms_soa``): an
+    independent formulation of the same terms as ``mass_matrix``/``coriolis``/``gravity``; the
+    tests check it against them and against Pinocchio.
+    """
+    if q.shape[-1] != p.nq or qd.shape[-1] != p.nq:
+        raise ValueError(f"q, qd have last dimensions {q.shape[-1]}, {qd.shape[-1]}, "
+                         f"expected 2N = {p.nq}")
+    batch = torch.broadcast_shapes(q.shape[:-1], qd.shape[:-1])
+    qf = q.expand(*batch, p.nq).reshape(-1, p.nq).t()
+    qdf = qd.expand(*batch, p.nq).reshape(-1, p.nq).t()
+    M, b = rigid_terms_soa(p, qf[0::2].contiguous(), qf[1::2].contiguous(),
+                           qdf[0::2].contiguous(), qdf[1::2].contiguous())
+    M = M.permute(2, 0, 1).reshape(*batch, p.nq, p.nq)
+    b = b.t().reshape(*batch, p.nq)
     return M, b

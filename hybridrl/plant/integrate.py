@@ -1,87 +1,180 @@
 """Time integration of the coupled model: ``step(p, x, u, dt)``.
 
-Scheme (chosen by the convergence study in ``docs/model.md``, ``scripts/convergence_study.py``):
-``p.substeps`` substeps of h = dt / substeps per call.  Each substep
+Scheme (chosen by the convergence study in ``docs/integrator_study.md``,
+``scripts/convergence_study.py``): ``p.substeps`` substeps of h = dt / substeps per call, the
+input held (zero-order hold).  Each substep
 
-1. q'' = M^-1 (tau_gen - b - F_elastic - B_damp q') with the rigid-body terms M and
+1. q'' = M^-1 (tau_gen - b - F_elastic - B_damp q') with the rigid-body terms M^-1 and
    b = C q' + G refreshed every ``p.rigid_every`` substeps (multirate: the rigid chain's terms
    change on the slow time scale, the bellows' spring, gas and hysteresis forces on the fast
-   one and are evaluated every substep); semi-implicit Euler: q' += h q'', q += h q';
+   one and are evaluated every substep); semi-implicit (symplectic) Euler: q' += h q'',
+   q += h q';
 2. the extension box: L is clipped to [L_min, L_max] and the velocity component into the wall
    is removed (a perfectly inelastic end stop, so the clip never adds energy);
 3. eq. (4): the volume term exactly ((P + P_atm) V^kappa conserved), the valve flow by Euler;
 4. eq. (3): the exact rate-independent Bouc-Wen update for the twist increment phi(L+) - phi(L).
+
+Implementation: the state is held batch-last ("structure of arrays", [N, B] per coordinate)
+inside the substep loop, so that every torch op is a contiguous elementwise op or a reduction
+over a short leading axis (on the CPU a tiny-matrix bmm or a reduction over a small last
+dimension costs hundreds of microseconds at B = 4096); M^-1 comes from a batch-last
+Gauss-Jordan elimination (M is symmetric positive definite, no pivoting needed) and is applied
+as a sum over its leading axis.
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
 
-from . import chamber, kresling
-from .dynamics import rigid_terms, split_input
+from .dynamics import rigid_terms_soa
 from .params import ArmParams
 
 
+STOP_SWEEPS = 2  # Gauss-Seidel sweeps of the end-stop impulses per substep (N >= 2)
+
+
 def clip_box(p: ArmParams, L: torch.Tensor, Ld: torch.Tensor):
-    """Clip L to [L_min, L_max] with the velocity into the stop removed.  -> (L, Ld)."""
-    lo, hi = L < p.L_min, L > p.L_max
-    L = L.clamp(p.L_min, p.L_max)
-    Ld = torch.where(lo, Ld.clamp_min(0.0), torch.where(hi, Ld.clamp_max(0.0), Ld))
-    return L, Ld
+    """Clip L to [L_min, L_max] with the velocity into the stop removed.  [...] -> (L, Ld).
+
+    A perfectly inelastic end stop: where L was outside the box, the component of L' that
+    points further out is set to zero; L' pointing back into the box is kept.
+    """
+    Lc = L.clamp(p.L_min, p.L_max)
+    s = torch.sign(L - Lc)  # +1 above L_max, -1 below L_min, 0 inside
+    return Lc, Ld - s * (Ld * s).clamp_min(0.0)
 
 
 def _geometry(p: ArmParams, L: torch.Tensor):
     """phi(L) and dphi/dL(L) of eq. (1) sharing one evaluation of cos(delta + phi)."""
-    c = 1 - (p.b_crease**2 - L * L) * (0.5 / p.R_plate**2)
-    phi = torch.arccos(c.clamp(-1.0, 1.0)) - p.delta
-    dphi = -L / (p.R_plate**2 * torch.sqrt((1 - c * c).clamp_min(1e-12)))
+    c = (L * L - p.b_crease**2) * (0.5 / p.R_plate**2) + 1.0
+    phi = torch.arccos(c.clamp(-1.0, 1.0))
+    if p.delta != 0.0:
+        phi = phi - p.delta
+    dphi = L / torch.sqrt((1.0 - c * c).clamp_min(1e-12)) * (-1.0 / p.R_plate**2)
     return phi, dphi
+
+
+def _bouc_wen(beta: float, z: torch.Tensor, dpsi: torch.Tensor) -> torch.Tensor:
+    """Exact rate-independent Bouc-Wen update of eq. (3) (n = 1, gamma = beta, A = 2 beta).
+
+    dz/dpsi = 2 beta - |z| beta (1 + sign(dpsi z)).  In the direction of motion s = sign(dpsi),
+    w = s z obeys dw/d|psi| = 2 beta (1 - w) when loading (w >= 0) and 2 beta when unloading
+    (w < 0).  With w_lin = w + 2 beta |dpsi| (the unloading line) the exact result is
+    w+ = w_lin where w_lin <= 0, and 1 - (1 - max(w, 0)) exp(max(w, 0) - w_lin) after the
+    crossing (or when loading from the start), which is written without branches as
+    w+ = 1 - (1 - w^+) exp(w^+ - w_lin^+) + min(w_lin, 0).  A zero increment leaves z unchanged.
+    """
+    s = torch.copysign(torch.ones_like(dpsi), dpsi)
+    w = s * z
+    w_lin = torch.addcmul(w, dpsi, s, value=2.0 * beta)
+    wp = w.clamp_min(0.0)
+    e = torch.exp(wp - w_lin.clamp_min(0.0))
+    w_new = (1.0 - (1.0 - wp) * e) + w_lin.clamp_max(0.0)
+    return (s * w_new).clamp(-1.0, 1.0)
+
+
+def _inverse_spd(M: torch.Tensor) -> torch.Tensor:
+    """Inverse of a batch-last symmetric positive definite matrix.  M: [n, n, B] -> [n, n, B].
+
+    Gauss-Jordan elimination on the rows [M | I] without pivoting (stable for SPD matrices).
+    """
+    n = M.shape[0]
+    eye = torch.eye(n, dtype=M.dtype, device=M.device).view(n, n, *([1] * (M.dim() - 2)))
+    rows = list(torch.cat([M, eye.expand_as(M)], 1).unbind(0))  # n x [2n, B]
+    for k in range(n):
+        piv = rows[k] / rows[k][k]
+        for i in range(n):
+            if i != k:
+                rows[i] = torch.addcmul(rows[i], piv, rows[i][k], value=-1.0)
+        rows[k] = piv
+    return torch.stack([r[n:] for r in rows])
+
+
+def _check_inputs(p: ArmParams, x: torch.Tensor, u: torch.Tensor):
+    if not isinstance(x, torch.Tensor) or not isinstance(u, torch.Tensor):
+        raise TypeError(f"x and u must be torch tensors, got {type(x).__name__}, {type(u).__name__}")
+    if x.dim() < 1 or x.shape[-1] != p.nx:
+        raise ValueError(f"x has shape {tuple(x.shape)}; expected [..., 6N] = [..., {p.nx}] for N = {p.n}")
+    if u.dim() < 1 or u.shape[-1] != p.nq:
+        raise ValueError(f"u has shape {tuple(u.shape)}; expected [..., 2N] = [..., {p.nq}] for N = {p.n}")
+    try:
+        return torch.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+    except RuntimeError:
+        raise ValueError(f"x batch shape {tuple(x.shape[:-1])} and u batch shape "
+                         f"{tuple(u.shape[:-1])} do not broadcast") from None
 
 
 def step(p: ArmParams, x: torch.Tensor, u: torch.Tensor, dt: float | None = None,
          substeps: int | None = None, rigid_every: int | None = None) -> torch.Tensor:
     """Advance the plant by ``dt`` (default p.dt = 5 ms) with the input held.
 
-    x: [..., 6N], u: [..., 2N] -> x': [..., 6N].  The input is saturated as the actuators
-    saturate (|tau| <= tau_max, |mdot| <= mdot_max, no venting below atmosphere).
-    ``substeps``/``rigid_every`` override the parameter set's validated values (studies only).
+    x: [..., 6N], u: [..., 2N] (leading shapes broadcast) -> x': [..., 6N], dtype/device of x.
+    The input is saturated as the actuators saturate (|tau| <= tau_max, |mdot| <= mdot_max, no
+    venting below atmosphere).  ``substeps``/``rigid_every`` override the parameter set's
+    validated values (studies only).
     """
+    batch = _check_inputs(p, x, u)
     dt = p.dt if dt is None else float(dt)
     k = p.substeps if substeps is None else int(substeps)
     every = p.rigid_every if rigid_every is None else int(rigid_every)
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt={dt!r} must be a finite positive number of seconds")
+    if k < 1 or every < 1:
+        raise ValueError(f"substeps={k} and rigid_every={every} must be positive integers")
     h = dt / k
     n = p.n
-    if x.shape[-1] != p.nx:
-        raise ValueError(f"x has last dimension {x.shape[-1]}, expected 6N = {p.nx}")
-    tau, mdot = split_input(p, u)
-    tau = tau.clamp(-p.tau_max, p.tau_max)
-    mdot = mdot.clamp(-p.mdot_max, p.mdot_max)
-    s = x.unflatten(-1, (n, 6))
-    th, thd, L, Ld, P, z = (s[..., i].contiguous() for i in range(6))
-    d_th = torch.tensor(p.damp_theta, dtype=x.dtype, device=x.device)
-    perm = [2 * i for i in range(n)] + [2 * i + 1 for i in range(n)]  # q order -> [theta, L]
+    xf = x.expand(*batch, p.nx).reshape(-1, p.nx)
+    uf = u.to(x.dtype).expand(*batch, p.nq).reshape(-1, p.nq)
+    s = xf.t().reshape(n, 6, -1)  # [N, 6, B] view
+    th, thd, L, Ld, P, z = (s[:, i].contiguous() for i in range(6))
+    ut = uf.t()
+    tau = ut[0::2].clamp(-p.tau_max, p.tau_max)
+    mdot = ut[1::2].clamp(-p.mdot_max, p.mdot_max)
+    m_in, m_out = mdot.clamp_min(0.0), mdot.clamp_max(0.0)  # venting only while P > 0 gauge
+    flow_gain = h * p.kappa * p.RgT
+    d_th = torch.tensor(p.damp_theta, dtype=x.dtype, device=x.device).unsqueeze(-1)
     a_phi, a_z = p.alpha * p.K_phi, (1 - p.alpha) * p.K_phi
-    from .kresling import phi_rest
-    phi0 = phi_rest(p)
+    phi0 = math.acos(1 - (p.b_crease**2 - p.L_rest**2) / (2 * p.R_plate**2)) - p.delta
     phi, dphi = _geometry(p, L)
-    Minv = b_th = b_L = None
+    V = L * p.area + p.V_dead
+    logV = torch.log(V)
+    Minv = c_th = c_L = inv_d = None
+    sweeps = 1 if n == 1 else STOP_SWEEPS
     for j in range(k):
         if j % every == 0:
-            q = torch.stack([th, L], -1).flatten(-2)
-            qd = torch.stack([thd, Ld], -1).flatten(-2)
-            M, b = rigid_terms(p, q, qd)
-            Minv = torch.linalg.inv(M)[..., perm, :][..., :, perm]
-            b = b[..., perm]
-            b_th, b_L = b[..., :n], b[..., n:]
-        F = (a_phi * (phi - phi0) + a_z * z) * dphi  # eq. (2) through dphi/dL
-        rhs = torch.cat([tau - b_th - d_th * thd, p.area * P - b_L - F - p.damp_L * Ld], -1)
-        acc = (Minv * rhs.unsqueeze(-2)).sum(-1)
-        thd = thd + h * acc[..., :n]
-        Ld = Ld + h * acc[..., n:]
-        th = th + h * thd
-        L_new, Ld = clip_box(p, L + h * Ld, Ld)
+            M, b = rigid_terms_soa(p, th, L, thd, Ld, order="split")
+            Minv = _inverse_spd(M)
+            inv_d = 1.0 / torch.diagonal(Minv[n:, n:]).t()  # [N, B]: 1 / (M^-1)_{L_i L_i}
+            c_th, c_L = tau - b[:n], -b[n:]
+        F = ((phi - phi0) * a_phi + z * a_z) * dphi  # eq. (2) through dphi/dL
+        rhs_th = torch.addcmul(c_th, d_th, thd, value=-1.0)
+        rhs_L = c_L + P * p.area - F - Ld * p.damp_L
+        rhs = torch.cat([rhs_th, rhs_L])
+        acc = Minv[0] * rhs[0]
+        for i in range(1, 2 * n):
+            acc = torch.addcmul(acc, Minv[i], rhs[i])
+        thd = torch.add(thd, acc[:n], alpha=h)
+        Ld = torch.add(Ld, acc[n:], alpha=h)
+        # end stops: inelastic impulses on the L coordinates (projected Gauss-Seidel)
+        v_hi = (p.L_max - L) * (1.0 / h)
+        v_lo = v_hi - (p.L_max - p.L_min) / h
+        for _ in range(sweeps):
+            for i in range(n):
+                viol = (Ld[i] - Ld[i].clamp(v_lo[i], v_hi[i])) * inv_d[i]
+                thd = torch.addcmul(thd, Minv[n + i, :n], viol, value=-1.0)
+                Ld = torch.addcmul(Ld, Minv[n + i, n:], viol, value=-1.0)
+        th = torch.add(th, thd, alpha=h)
+        L_new, Ld = clip_box(p, torch.add(L, Ld, alpha=h), Ld)
         phi_new, dphi = _geometry(p, L_new)
-        P = chamber.pressure_update(p, P, L, L_new, chamber.effective_flow(p, P, mdot), h)
-        z = kresling.bouc_wen_update(p, z, phi_new - phi)
-        L, phi = L_new, phi_new
-    return torch.stack([th, thd, L, Ld, P, z], -1).flatten(-2)
+        # eq. (4): adiabatic volume term exactly, valve flow by Euler (venting cut at P <= 0)
+        V_new = L_new * p.area + p.V_dead
+        logV_new = torch.log(V_new)
+        Pabs = (P + p.P_atm) * torch.exp((logV - logV_new) * p.kappa)
+        flow = m_in + m_out * torch.sign(P).clamp_min(0.0)
+        P = torch.addcdiv(Pabs, flow, V_new, value=flow_gain).clamp_min(0.0) - p.P_atm
+        z = _bouc_wen(p.beta_bw, z, phi_new - phi)  # eq. (3), exact
+        L, phi, V, logV = L_new, phi_new, V_new, logV_new
+    out = torch.stack([th, thd, L, Ld, P, z], 1)  # [N, 6, B]
+    return out.reshape(p.nx, -1).t().contiguous().reshape(*batch, p.nx)
