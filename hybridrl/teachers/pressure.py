@@ -113,3 +113,48 @@ def make_pressure_loop(name: str, **kwargs):
     if name not in PRESSURE_LOOPS:
         raise ValueError(f"unknown pressure loop {name!r}; allowed: {sorted(PRESSURE_LOOPS)}")
     return PRESSURE_LOOPS[name](**kwargs)
+
+
+def resolve_pressure_loop(loop):
+    """A loop object, or a name for ``make_pressure_loop`` (None -> "modeled")."""
+    if loop is None:
+        return FeedbackLinearizingLoop()
+    if isinstance(loop, str):
+        return make_pressure_loop(loop)
+    if not (hasattr(loop, "flow") and hasattr(loop, "reset") and hasattr(loop, "ideal")):
+        raise TypeError(f"pressure_loop {loop!r} lacks reset/flow/ideal")
+    return loop
+
+
+class PressureCommanding:
+    """Shared tail of controllers that output (tau, P_cmd): saturation, inner loop, action map.
+
+    Subclasses implement ``commands(x, target) -> (tau [B, N], P_cmd [B, N])``; ``act`` saturates
+    them (|tau| <= tau_max, 0 <= P_cmd <= P_max), stores ``last_tau``/``last_P_cmd`` and returns
+    u = [tau, mdot] with mdot from the inner loop; ``act_normalized`` maps the same commands
+    through ``hybridrl.actions.commands_to_action``.
+    """
+
+    p = None
+    pressure_loop = None
+    last_tau = None
+    last_P_cmd = None
+
+    def act(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """x: [B, 6N], target: [B, 2N] -> u [B, 2N] = [tau_i, mdot_i]."""
+        p = self.p
+        if x.shape[-1] != p.nx or target.shape[-1] != p.nq:
+            raise ValueError(f"need x [B, {p.nx}] and target [B, {p.nq}], got {tuple(x.shape)} "
+                             f"and {tuple(target.shape)}")
+        tau, P_cmd = self.commands(x, target.to(x.dtype))
+        tau = tau.clamp(-p.tau_max, p.tau_max)
+        P_cmd = P_cmd.clamp(0.0, p.P_max)
+        self.last_tau, self.last_P_cmd = tau, P_cmd
+        mdot = self.pressure_loop.flow(p, x, P_cmd)
+        return torch.stack([tau, mdot], -1).flatten(-2)
+
+    def act_normalized(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Normalized action [B, 2N] = commands_to_action(tau, P_cmd) of this step's commands."""
+        from ..actions import commands_to_action
+        self.act(x, target)
+        return commands_to_action(self.p, self.last_tau, self.last_P_cmd)

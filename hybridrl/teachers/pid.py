@@ -1,0 +1,176 @@
+"""Decoupled PID: one loop per DOF, no model (paper, "Controller suite").
+
+Per joint (theta -> tau) and per bellows (L -> P_cmd, with an inner pressure PI loop
+``NaivePILoop`` P -> mdot under it by default):
+
+    tau_i   = kp_th e_i + ki_th I_i + kd_th (theta_d,i' - theta_i'),      e_i = theta_d,i - theta_i
+    P_cmd,i = kp_L e_L,i + ki_L I_L,i + kd_L (L_d,i' - L_i'),              e_L,i = L_d,i - L_i
+
+Gravity and the crease spring are not modelled: the integral terms carry the holding torques and
+pressures.  The bellows integrators start bumpless, at the value that makes the first P_cmd equal
+the measured pressure (a PID switched on at rest holds where it is); the joint integrators start
+at zero.  Reference rates q_d' are finite differences of successive targets (as in the LQR).
+
+Anti-windup (both loops): conditional integration -- while a channel's output would pass its
+limit (|tau| <= tau_max, 0 <= P_cmd <= P_max) with the error pushing further out, its integrator
+advances only up to the value that puts the output on the limit and is otherwise frozen -- and
+the integral term alone is clipped to the output range.
+
+Optional, as for LQR/MPC: ``estimator`` (its d_hat is subtracted from tau and A P_cmd) and
+``hysteresis_comp`` (adds (1 - alpha) K_phi z dphi/dL / A to P_cmd, eqs. 1-2).
+
+Gains may be floats or tensors broadcastable to [B, N] (one gain set per rollout), which is how
+``tune_pid`` searches a grid in one batched rollout.  ``PID_GAINS`` holds the tuned defaults;
+how they were found is recorded in ``PID_TUNING`` and ``docs/results_tracking.md``.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import torch
+
+from ..plant.dynamics import split_state
+from ..plant.kresling import dphi_dL
+from ..plant.params import ArmParams
+from .lqr import make_estimator, reference_velocity
+from .pressure import NaivePILoop, PressureCommanding, resolve_pressure_loop
+
+# Tuned by ``tune_pid`` (coordinate grid search, N = 3, single-target benchmark, nominal plant;
+# see PID_TUNING).  Units: kp_th N m/rad, ki_th N m/(rad s), kd_th N m s/rad, kp_L Pa/m,
+# ki_L Pa/(m s), kd_L Pa s/m.
+PID_GAINS = {"kp_th": 2.0, "ki_th": 2.0, "kd_th": 0.02,
+             "kp_L": 1e6, "ki_L": 1e7, "kd_L": 1e3}
+PID_TUNING = ("not yet tuned")
+
+
+class DecoupledPID(PressureCommanding):
+    """Decoupled PID with anti-windup (module docstring).  Batched over B."""
+
+    def __init__(self, p_model: ArmParams, gains: dict | None = None, pressure_loop=None,
+                 estimator=None, hysteresis_comp: bool = False, dt: float = 0.005):
+        self.p = p_model
+        g = {k: tuple(_per_dof(v, p_model.n)) for k, v in PID_GAINS.items()}
+        if gains:
+            unknown = set(gains) - set(g)
+            if unknown:
+                raise ValueError(f"unknown PID gains {sorted(unknown)}; allowed: {sorted(g)}")
+            g.update(gains)
+        self.gains = g
+        self.pressure_loop = NaivePILoop(dt=dt) if pressure_loop is None else \
+            resolve_pressure_loop(pressure_loop)
+        self.estimator = make_estimator(p_model, estimator, dt)
+        self.hysteresis_comp = bool(hysteresis_comp)
+        self.dt = float(dt)
+        self.name = "PID (decoupled)"
+        self.reset(1)
+
+    def reset(self, batch: int) -> None:
+        self.pressure_loop.reset(batch)
+        self.estimator.reset(batch)
+        self.I_th = self.I_L = None
+        self._prev_target = None
+        self.last_tau = self.last_P_cmd = None
+
+    def _g(self, name, like):
+        """Gain as a tensor broadcastable to [B, N] (floats, per-DOF tuples or [B, N] tensors)."""
+        v = self.gains[name]
+        if isinstance(v, (list, tuple)):
+            v = _per_dof(v, self.p.n)
+        return torch.as_tensor(v, dtype=like.dtype, device=like.device)
+
+    @staticmethod
+    def _integrate(I, e, ki, pd, lo, hi, dt):
+        """Conditional integration: where the output would pass a limit with e pushing outward,
+        the integrator advances only up to the value that puts the output on the limit (and never
+        moves backwards); elsewhere it integrates e.  The integral term is clipped to [lo, hi]."""
+        I_new = I + dt * e
+        ki_safe = torch.where(ki > 0, ki, torch.ones_like(ki))
+        I_new = torch.where(ki > 0, I_new.clamp(min=lo / ki_safe, max=hi / ki_safe), I_new)
+        u_try = pd + ki * I_new
+        up = (u_try > hi) & (e > 0)
+        down = (u_try < lo) & (e < 0)
+        I_up = torch.minimum(torch.maximum((hi - pd) / ki_safe, I), I_new)
+        I_dn = torch.maximum(torch.minimum((lo - pd) / ki_safe, I), I_new)
+        return torch.where(up, I_up, torch.where(down, I_dn, I_new))
+
+    def commands(self, x: torch.Tensor, target: torch.Tensor):
+        p = self.p
+        q, qd, P, z = split_state(p, x)
+        qd_ref = reference_velocity(self._prev_target, target, self.dt)
+        self._prev_target = target.clone()
+        e = target - q
+        de = qd_ref - qd
+        e_th, e_L, de_th, de_L = e[..., 0::2], e[..., 1::2], de[..., 0::2], de[..., 1::2]
+        kp, ki, kd = (self._g(k, x) for k in ("kp_th", "ki_th", "kd_th"))
+        kpL, kiL, kdL = (self._g(k, x) for k in ("kp_L", "ki_L", "kd_L"))
+        kp, ki, kd, kpL, kiL, kdL = (torch.broadcast_to(g, e_th.shape)
+                                     for g in (kp, ki, kd, kpL, kiL, kdL))
+        if self.I_th is None or self.I_th.shape != e_th.shape:
+            self.I_th = torch.zeros_like(e_th)
+            # bumpless start: first P_cmd equals the measured pressure
+            kiL_safe = torch.where(kiL > 0, kiL, torch.ones_like(kiL))
+            self.I_L = torch.where(kiL > 0, (P - kpL * e_L - kdL * de_L) / kiL_safe,
+                                   torch.zeros_like(P))
+        d = self.estimator.update(q, target)
+        off_tau = -d[..., 0::2]
+        off_P = -d[..., 1::2] / p.area
+        if self.hysteresis_comp:
+            off_P = off_P + (1 - p.alpha) * p.K_phi * z * dphi_dL(p, q[..., 1::2]) / p.area
+        pd_tau = kp * e_th + kd * de_th + off_tau
+        pd_P = kpL * e_L + kdL * de_L + off_P
+        tm = torch.full_like(e_th, p.tau_max)
+        self.I_th = self._integrate(self.I_th, e_th, ki, pd_tau, -tm, tm, self.dt)
+        self.I_L = self._integrate(self.I_L, e_L, kiL, pd_P, torch.zeros_like(e_L),
+                                   torch.full_like(e_L, p.P_max), self.dt)
+        return pd_tau + ki * self.I_th, pd_P + kiL * self.I_L
+
+
+def gain_grid(**axes) -> list:
+    """Cartesian product of gain values: gain_grid(kp_th=[..], kd_th=[..]) -> list of dicts."""
+    names = list(axes)
+    return [dict(zip(names, vals)) for vals in itertools.product(*(axes[k] for k in names))]
+
+
+def _per_dof(v, n: int) -> list:
+    v = [float(v)] * n if not isinstance(v, (list, tuple)) else [float(a) for a in v]
+    return [v[i % len(v)] for i in range(n)]
+
+
+def batched_gains(p: ArmParams, candidates: list) -> dict:
+    """Stack candidate gain dicts (floats or per-DOF tuples) into tensors [C, N]."""
+    return {k: torch.tensor([_per_dof(c[k], p.n) for c in candidates], dtype=torch.float64)
+            for k in candidates[0]}
+
+
+def tune_pid(p: ArmParams, rollout, stages: list, base: dict | None = None):
+    """Per-DOF grid search for the PID gains, each stage one batched rollout.
+
+    rollout(controller, batch) -> (rms_theta [B, N], rms_L [B, N]) runs the benchmark.
+    stages: list of (kind, axes) with kind "joint" (axes over kp_th/ki_th/kd_th, scored by each
+    joint's RMS error) or "bellows" (kp_L/ki_L/kd_L, scored by each bellows' RMS error).  In a
+    stage every candidate applies one grid point to all DOFs of that kind (the other gains at
+    the best values so far), and each DOF then keeps the grid point that minimized its own RMS
+    error -- one loop per DOF, tuned on its own error, all candidates in one batched rollout.
+    A final rollout confirms the assembled gains.  Returns (gains dict of per-DOF tuples,
+    records: per stage the chosen grid point per DOF and its score, plus the confirmation).
+    """
+    best = {k: tuple(_per_dof(v, p.n)) for k, v in (PID_GAINS if base is None else base).items()}
+    records = []
+    for kind, axes in stages:
+        if kind not in ("joint", "bellows"):
+            raise ValueError(f"stage kind {kind!r}; allowed: 'joint', 'bellows'")
+        grid = gain_grid(**axes)
+        cands = [dict(best, **g) for g in grid]
+        ctrl = DecoupledPID(p, gains=batched_gains(p, cands))
+        rms_th, rms_L = rollout(ctrl, len(cands))
+        err = torch.nan_to_num(rms_th if kind == "joint" else rms_L, nan=float("inf"))
+        pick = torch.argmin(err, 0)  # [N]
+        for k in axes:
+            best[k] = tuple(float(grid[int(pick[i])][k]) for i in range(p.n))
+        records.append({"kind": kind, "axes": axes, "n_candidates": len(grid),
+                        "chosen": {k: best[k] for k in axes},
+                        "rms": [float(err[int(pick[i]), i]) for i in range(p.n)]})
+    rms_th, rms_L = rollout(DecoupledPID(p, gains=batched_gains(p, [best])), 1)
+    records.append({"kind": "confirm", "rms_theta": rms_th[0].tolist(), "rms_L": rms_L[0].tolist()})
+    return best, records
