@@ -201,7 +201,9 @@ class TwoTimescaleMPC:
         for i in range(self.batch):
             t0 = time.perf_counter()
             q_ref = tg[i]
-            qp = self._linearize(i, q_ref) if self._needs_relin(i, q_ref) else self._qps[i]
+            relin = self._needs_relin(i, q_ref)
+            qp = self._linearize(i, q_ref) if relin else self._qps[i]
+            first = qp.backend == "piqp" and qp._solver is None  # includes the solver setup
             th_ref, L_ref = q_ref[0::2], q_ref[1::2]
             x_star = np.zeros((n, 4))
             x_star[:, 0], x_star[:, 2] = th_ref, L_ref
@@ -219,7 +221,8 @@ class TwoTimescaleMPC:
             self.solve_times.append(sol.t_total)
             self.solve_cpu_times.append(sol.t_cpu)
             u_ff = np.stack([tau_ff[i], P_ff[i]], -1).reshape(-1)
-            sol.extra.update(x_star=x_star.reshape(-1), u_ff=u_ff, step=self._k)
+            sol.extra.update(x_star=x_star.reshape(-1), u_ff=u_ff, step=self._k,
+                             relinearized=relin, setup=first)
             self.last_solutions[i] = sol
             if sol.ok:
                 u0 = u_ff + sol.du[0]
@@ -228,10 +231,12 @@ class TwoTimescaleMPC:
             else:
                 self.failures[i] += 1
                 self.failure_log.append((self._k, i, sol.status))
+            t_outer = time.perf_counter() - t0
+            self.outer_times.append(t_outer)
             if self.record is not None:
                 self.record.append(dict(env=i, qp=qp, dx0=dx0, u_lo=u_lo, u_hi=u_hi,
-                                        x_lo=x_lo.reshape(-1), x_hi=x_hi.reshape(-1), sol=sol))
-            self.outer_times.append(time.perf_counter() - t0)
+                                        x_lo=x_lo.reshape(-1), x_hi=x_hi.reshape(-1), sol=sol,
+                                        outer=t_outer))
 
     def predicted(self, i: int = 0):
         """The last QP solution of env i in absolute coordinates.

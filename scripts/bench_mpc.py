@@ -1,0 +1,194 @@
+"""Outer-solve time of the two-timescale MPC: cached (PIQP update) vs rebuilt (qpsolvers) QP.
+
+Closed-loop runs of the N-segment plant (``hybridrl.plant.step``, 5 ms) from home toward random
+feasible targets under ``TwoTimescaleMPC`` (PIQP, ``sparse_multistage`` KKT, update() + solve),
+one thread.  Every outer QP met in those runs is recorded and then solved again, from the same
+data, through the rebuilt path (sparse matrices assembled and ``qpsolvers.solve_qp`` set up from
+scratch every call, same solver and KKT backend), so both columns time the same problems.
+
+Reported per path: median and 95th percentile wall time of the QP solve (``StageQP.solve``:
+writing b and the bounds, the solver's update/setup, its solve, unpacking), the same as thread
+CPU time (robust to preemption on a shared machine), PIQP's own update/solve timers, the Python
+overhead (wall minus PIQP's timers), interior-point iterations, and for the cached path the
+controller's whole outer step (feedforward, deviation coordinates, bounds, QP).  Solves that
+linearize or set up a new solver (the first of each reference) are reported separately, not in
+the hot-path columns.
+
+    python scripts/bench_mpc.py --n 3 --solves 600
+
+Prints one JSON object last and writes ``bench_mpc_n{N}.md`` and ``.json`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from hybridrl.plant import collision_report, step
+from hybridrl.plant.kinematics import touching_angle
+from hybridrl.plant.linearize import equilibrium_state, holding_inputs
+from hybridrl.plant.params import presets
+from hybridrl.teachers.mpc import TwoTimescaleMPC
+from hybridrl.teachers.qp import StageQP
+
+
+def sample_targets(p, n_targets: int, gen: torch.Generator, margin: float = 0.25):
+    """Random feasible joint targets [n_targets, 2N]: yaw in [-1, 1] rad, pitch within the
+    collision limit less ``margin``, lengths 3 mm inside the box, holding pressure in
+    [1 kPa, 0.8 P_max] and holding torque within 0.8 tau_max (rejection sampling)."""
+    out = []
+    while len(out) < n_targets:
+        th = (torch.rand(64, p.n, generator=gen, dtype=torch.float64) * 2 - 1)
+        for i in range(p.n):
+            t = touching_angle(p, i)
+            if not math.isinf(t):
+                th[:, i] *= t - margin
+        L = p.L_min + 0.003 + torch.rand(64, p.n, generator=gen, dtype=torch.float64) * (
+            p.L_max - p.L_min - 0.006)
+        q = torch.stack([th, L], -1).flatten(-2)
+        tau0, P0 = holding_inputs(p, q)
+        ok = ((P0 > 1e3) & (P0 < 0.8 * p.P_max)).all(-1) & (tau0.abs() < 0.8 * p.tau_max).all(-1)
+        out += list(q[ok])
+    return torch.stack(out[:n_targets])
+
+
+def _stats(v):
+    v = np.asarray(v, dtype=float) * 1e3
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return dict(n=0)
+    return dict(n=int(v.size), median_ms=float(np.median(v)), p95_ms=float(np.percentile(v, 95)),
+                mean_ms=float(v.mean()), max_ms=float(v.max()))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=3, help="number of segments N (1..5)")
+    ap.add_argument("--solves", type=int, default=600, help="minimum number of outer solves")
+    ap.add_argument("--episode-steps", type=int, default=200, help="5 ms steps per closed-loop run")
+    ap.add_argument("--horizon", type=int, default=25)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=str, default="outputs/bench_mpc", help="folder for the table")
+    a = ap.parse_args()
+    torch.set_num_threads(1)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    p = presets(a.n)
+    gen = torch.Generator().manual_seed(a.seed)
+    per_ep = math.ceil(a.episode_steps / 4)
+    n_ep = max(1, math.ceil(a.solves / per_ep))
+    targets = sample_targets(p, n_ep, gen)
+    q_home = torch.tensor([[0.0, p.L_rest] * p.n], dtype=torch.float64)
+    x_home, _ = equilibrium_state(p, q_home)
+    mpc = TwoTimescaleMPC(p, horizon=a.horizon, num_threads=1)
+    record = []
+    colliding = failures = 0
+    final_err = []
+    with tqdm(total=n_ep * a.episode_steps, desc=f"closed loop N={a.n}", unit="step") as bar:
+        for e in range(n_ep):
+            mpc.reset(1)
+            mpc.record = record
+            tgt = targets[e:e + 1]
+            x = x_home.clone()
+            for _ in range(a.episode_steps):
+                x = step(p, x, mpc.act(x, tgt))
+                q = x.unflatten(-1, (p.n, 6))[..., [0, 2]].flatten(-2)
+                adj, non = collision_report(p, q)
+                colliding += int((adj | non).sum())
+                bar.update(1)
+            failures += mpc.n_failures
+            final_err.append(float((q - tgt).abs()[0, 0::2].max()))
+    # hot path: solves that reuse a set-up solver
+    hot = [r for r in record if not r["sol"].extra["setup"]]
+    cold = [r for r in record if r["sol"].extra["setup"]]
+    sols = [r["sol"] for r in hot]
+    cached = _stats([s.t_total for s in sols])
+    cached["cpu"] = _stats([s.t_cpu for s in sols])
+    cached["piqp_update"] = _stats([s.t_update for s in sols])
+    cached["piqp_solve"] = _stats([s.t_solve for s in sols])
+    cached["python_overhead"] = _stats([s.t_total - s.t_update - s.t_solve for s in sols])
+    cached["iterations_median"] = float(np.median([s.iterations for s in sols])) if sols else None
+    cached["first_solve_with_setup"] = _stats([r["sol"].t_total for r in cold])
+    outer = [t for r, t in zip(record, mpc_outer_times(record)) if not r["sol"].extra["setup"]]
+    cached["outer_step"] = _stats(outer)
+    # rebuilt path on the very same problems
+    reb_t, reb_cpu, agree = [], [], 0.0
+    rebuilt_qps = {}
+    for r in tqdm(hot, desc="rebuilt (qpsolvers)", unit="solve"):
+        qp = r["qp"]
+        if id(qp) not in rebuilt_qps:
+            S = np.diag(1 / qp.s)
+            rebuilt_qps[id(qp)] = StageQP(qp.Ad, qp.Bd_s @ S, qp.Q, S @ qp.R_s @ S, qp.Qf, qp.H,
+                                          qp.s, backend="qpsolvers", qp_solver="piqp",
+                                          kkt_solver=qp.kkt_solver, num_threads=1)
+        s = rebuilt_qps[id(qp)].solve(r["dx0"], r["u_lo"], r["u_hi"], r["x_lo"], r["x_hi"])
+        reb_t.append(s.t_total)
+        reb_cpu.append(s.t_cpu)
+        if s.ok and r["sol"].ok:
+            scale = np.abs(r["sol"].du[0]) + 1e-3 * np.abs(r["sol"].du).max(0) + 1e-9
+            agree = max(agree, float((np.abs(s.du[0] - r["sol"].du[0]) / scale).max()))
+    rebuilt = _stats(reb_t)
+    rebuilt["cpu"] = _stats(reb_cpu)
+    res = dict(
+        n=a.n, horizon=a.horizon, episodes=n_ep, episode_steps=a.episode_steps,
+        solves_total=len(record), colliding_steps=colliding, failures=failures,
+        final_max_joint_err_rad_median=float(np.median(final_err)),
+        cached=cached, rebuilt=rebuilt,
+        speedup_median=(rebuilt.get("median_ms", math.nan) / cached["median_ms"]) if cached.get("n") else None,
+        cached_rebuilt_max_rel_diff_du0=agree,
+        target=dict(median_ms=1.0, p95_ms=2.0),
+        met_wall=bool(cached.get("n") and cached["median_ms"] < 1.0 and cached["p95_ms"] < 2.0),
+        met_cpu=bool(cached.get("n") and cached["cpu"]["median_ms"] < 1.0 and cached["cpu"]["p95_ms"] < 2.0),
+        load_avg_1min=os.getloadavg()[0], cpus=os.cpu_count(), machine=platform.processor() or platform.machine(),
+        kkt_solver="sparse_multistage", threads=1,
+    )
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"bench_mpc_n{a.n}.json").write_text(json.dumps(res, indent=1))
+    (out / f"bench_mpc_n{a.n}.md").write_text(markdown(res))
+    print(json.dumps(res))
+
+
+def mpc_outer_times(record):
+    """Outer-step wall time per record entry (stored by the controller in the same order)."""
+    return [r.get("outer", math.nan) for r in record]
+
+
+def markdown(r):
+    c, b = r["cached"], r["rebuilt"]
+    f = lambda d, k="median_ms": f"{d.get(k, float('nan')):.3f}"
+    lines = [
+        f"Outer-solve time, N = {r['n']}, H = {r['horizon']}, one thread, {c['n']} hot-path solves "
+        f"from {r['episodes']} closed-loop runs (load average {r['load_avg_1min']:.1f} on "
+        f"{r['cpus']} cores).",
+        "",
+        "| path | median wall (ms) | p95 wall (ms) | median CPU (ms) | p95 CPU (ms) |",
+        "|---|---|---|---|---|",
+        f"| cached (PIQP update + multistage KKT) | {f(c)} | {f(c, 'p95_ms')} | {f(c['cpu'])} | {f(c['cpu'], 'p95_ms')} |",
+        f"| rebuilt (qpsolvers, setup every call) | {f(b)} | {f(b, 'p95_ms')} | {f(b['cpu'])} | {f(b['cpu'], 'p95_ms')} |",
+        "",
+        "| cached-path part | median (ms) | p95 (ms) |",
+        "|---|---|---|",
+        f"| PIQP update() | {f(c['piqp_update'])} | {f(c['piqp_update'], 'p95_ms')} |",
+        f"| PIQP solve() | {f(c['piqp_solve'])} | {f(c['piqp_solve'], 'p95_ms')} |",
+        f"| Python around the solver | {f(c['python_overhead'])} | {f(c['python_overhead'], 'p95_ms')} |",
+        f"| whole outer step (feedforward, bounds, QP) | {f(c['outer_step'])} | {f(c['outer_step'], 'p95_ms')} |",
+        f"| first solve of a reference (linearize excluded, setup included) | {f(c['first_solve_with_setup'])} | {f(c['first_solve_with_setup'], 'p95_ms')} |",
+        "",
+        f"Median interior-point iterations {c['iterations_median']}; colliding steps "
+        f"{r['colliding_steps']}; failed solves {r['failures']}; cached vs rebuilt max relative "
+        f"difference of the first input {r['cached_rebuilt_max_rel_diff_du0']:.1e}.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    main()

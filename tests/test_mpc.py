@@ -1,0 +1,291 @@
+"""Two-timescale MPC on PIQP: LQ equivalence, constraints, closed loop, failures, backends."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+import torch
+
+from hybridrl.actions import action_to_commands
+from hybridrl.plant import collision_report, step
+from hybridrl.plant.kinematics import touching_angle
+from hybridrl.plant.linearize import discretize, equilibrium_state, holding_inputs, linearize_slow
+from hybridrl.plant.params import presets
+from hybridrl.teachers.base import Controller
+from hybridrl.teachers.mpc import TwoTimescaleMPC
+from hybridrl.teachers.qp import StageQP
+
+ROOT = Path(__file__).resolve().parents[1]
+torch.set_num_threads(1)
+
+P3 = presets(3)
+TARGET = torch.tensor([[0.4, 0.064, 0.5, 0.062, -0.3, 0.066]], dtype=torch.float64)
+
+
+def _state_at(p, q, dq=None, dqd=None):
+    """Equilibrium state at q [1, 2N] (holding pressure), optionally displaced by dq, dqd."""
+    x, _ = equilibrium_state(p, q)
+    s = x.clone().unflatten(-1, (p.n, 6))
+    if dq is not None:
+        s[..., 0] += dq[..., 0::2]
+        s[..., 2] += dq[..., 1::2]
+    if dqd is not None:
+        s[..., 1] += dqd[..., 0::2]
+        s[..., 3] += dqd[..., 1::2]
+    return s.flatten(-2)
+
+
+def _slow(p, x):
+    return x.unflatten(-1, (p.n, 6))[..., :4].flatten(-2)
+
+
+def _riccati_first_gain(Ad, Bd, Q, R, Qf, H):
+    """Finite-horizon LQ by the backward Riccati recursion: K_0 with u_0 = -K_0 x_0."""
+    P = Qf
+    K = None
+    for _ in range(H):
+        K = np.linalg.solve(R + Bd.T @ P @ Bd, Bd.T @ P @ Ad)
+        P = Q + Ad.T @ P @ (Ad - Bd @ K)
+    return K
+
+
+def test_protocol():
+    assert isinstance(TwoTimescaleMPC(P3), Controller)
+
+
+@pytest.mark.parametrize("terminal", ["Q", "dare"])
+def test_inactive_constraints_equal_unconstrained_lq(terminal):
+    p, H = P3, 25
+    mpc = TwoTimescaleMPC(p, horizon=H, terminal=terminal)
+    mpc.reset(1)
+    dq = torch.tensor([[2e-3, 1e-5, -1e-3, -2e-5, 1.5e-3, 1e-5]], dtype=torch.float64)
+    dqd = torch.tensor([[1e-3, 1e-5, 0.0, 0.0, -2e-3, -1e-5]], dtype=torch.float64)
+    x = _state_at(p, TARGET, dq, dqd)
+    mpc.act(x, TARGET)
+    # independent reference: linearize, discretize, Riccati (SI units, pressure in Pa)
+    A, B, xs, us = linearize_slow(p, TARGET[0])
+    Ad, Bd = (m.numpy() for m in discretize(A, B, 0.020))
+    Q = np.diag([5e4, 500.0, 1e5, 100.0] * p.n)
+    R = np.diag([500.0, 1e-4] * p.n)
+    Qf = Q if terminal == "Q" else sla.solve_discrete_are(Ad, Bd, Q, R)
+    K0 = _riccati_first_gain(Ad, Bd, Q, R, Qf, H)
+    dx0 = (_slow(p, x)[0] - xs).numpy()
+    u_lq = us.numpy() - K0 @ dx0
+    u_mpc = torch.stack([mpc.last_tau[0], mpc.last_P_cmd[0]], -1).flatten().numpy()
+    du_lq, du_mpc = u_lq - us.numpy(), u_mpc - us.numpy()
+    assert np.abs(du_lq).max() > 1e-3  # the deviation is not trivially zero
+    scale = np.abs(du_lq).reshape(p.n, 2).max(0)  # per input kind (torque, pressure)
+    err = np.abs(du_mpc - du_lq).reshape(p.n, 2) / scale
+    assert err.max() < 1e-4, (du_mpc, du_lq)
+    # constraints really were inactive
+    x_pred, u_pred = mpc.predicted(0)
+    assert np.all(u_pred[:, 1::2] > 0) and np.all(u_pred[:, 1::2] < p.P_max)
+    assert mpc.n_failures == 0 and mpc.n_solves == 1
+
+
+def _check_solution(mpc, p, tol=1e-6):
+    x_pred, u_pred = mpc.predicted(0)
+    th, L = x_pred[:, 0::4], x_pred[:, 2::4]
+    tau, P = u_pred[:, 0::2], u_pred[:, 1::2]
+    assert np.all(np.abs(tau) <= p.tau_max + tol)
+    assert np.all(P >= -tol * p.P_max) and np.all(P <= p.P_max * (1 + tol))
+    assert np.all(L >= p.L_min - tol) and np.all(L <= p.L_max + tol)
+    for i in range(p.n):
+        t = touching_angle(p, i)
+        if not math.isinf(t):
+            assert np.all(np.abs(th[:, i]) <= t - 0.10 + tol)
+    lt, lp = mpc.last_tau.numpy(), mpc.last_P_cmd.numpy()
+    assert np.all(np.abs(lt) <= p.tau_max) and np.all((lp >= 0) & (lp <= p.P_max))
+    return x_pred
+
+
+def test_honours_boxes_and_collision_on_random_references():
+    """Random references near the collision limit and the length box, starting near them with
+    velocities toward the bounds (and some references beyond them), so the boxes bind.
+
+    The extension box is narrowed to [58, 70] mm: on the nominal [54, 79] mm box the crease
+    spring and the pressure box keep the bellows inside it on their own (holding L_max needs
+    about 120 kPa > P_max), so the length bound would never bind."""
+    p = presets(3, L_min=0.058, L_max=0.070)
+    g = torch.Generator().manual_seed(3)
+    lim = touching_angle(p, 1) - 0.10
+    mpc = TwoTimescaleMPC(p)
+    active_pitch = active_L = 0
+    for trial in range(6):
+        sgn = 1.0 if trial % 2 == 0 else -1.0
+        j = trial % p.n  # the bellows pushed toward its bound
+        up = trial < 3
+        th = (torch.rand(p.n, generator=g, dtype=torch.float64) - 0.5) * 1.0
+        th[1] = sgn * (lim - 0.03)
+        L = p.L_min + 0.003 + torch.rand(p.n, generator=g, dtype=torch.float64) * (p.L_max - p.L_min - 0.006)
+        L[j] = p.L_max - 0.0003 if up else p.L_min + 0.0003
+        q_start = torch.stack([th, L], -1).reshape(1, -1)
+        tgt = q_start.clone()
+        if trial >= 4:  # references beyond the collision limit and the box
+            tgt[0, 2] = sgn * (lim + 0.1)
+            tgt[0, 2 * j + 1] = p.L_min - 0.003
+        dqd = torch.zeros(1, p.nq, dtype=torch.float64)
+        dqd[0, 2] = sgn * 1.0
+        dqd[0, 2 * j + 1] = 0.1 if up else -0.1
+        x = _state_at(p, q_start, dqd=dqd)
+        mpc.reset(1)
+        for k in range(9):  # three outer solves, plant stepped in between
+            u = mpc.act(x, tgt)
+            if k % 4 == 0:
+                assert mpc.last_solutions[0].ok, (trial, k, mpc.last_solutions[0].status)
+                xp = _check_solution(mpc, p)
+                active_pitch += int(np.abs(xp[:, 4]).max() > lim - 1e-4)
+                Lp = xp[:, 2::4]
+                active_L += int(((Lp > p.L_max - 1e-6) | (Lp < p.L_min + 1e-6)).any())
+            x = step(p, x, u)
+    assert active_pitch >= 3 and active_L >= 3  # the bounds really bound
+    assert mpc.n_failures == 0 and mpc.relinearizations >= 6
+
+
+def test_closed_loop_regulates_without_collision():
+    p = P3
+    mpc = TwoTimescaleMPC(p)
+    mpc.reset(1)
+    x = _state_at(p, torch.tensor([[0.0, p.L_rest] * p.n], dtype=torch.float64))
+    colliding = 0
+    for _ in range(240):
+        u = mpc.act(x, TARGET)
+        x = step(p, x, u)
+        q = x.unflatten(-1, (p.n, 6))[..., [0, 2]].flatten(-2)
+        adj, non = collision_report(p, q)
+        colliding += int((adj | non).sum())
+    q = x.unflatten(-1, (p.n, 6))[..., [0, 2]].flatten(-2)
+    err = (q - TARGET).abs()[0]
+    assert colliding == 0
+    assert mpc.n_failures == 0 and mpc.n_solves == 60
+    assert err[0::2].max() < 0.01 and err[1::2].max() < 5e-4, err
+
+
+def test_infeasible_qp_is_reported_and_previous_command_held():
+    p = P3
+    mpc = TwoTimescaleMPC(p)
+    mpc.reset(1)
+    x = _state_at(p, torch.tensor([[0.0, p.L_rest] * p.n], dtype=torch.float64))
+    for _ in range(4):
+        x = step(p, x, mpc.act(x, TARGET))
+    tau_prev, P_prev = mpc.last_tau.clone(), mpc.last_P_cmd.clone()
+
+    def contradictory(env, qp):
+        def hook(x_l, x_u):
+            # predicted theta_1 one outer step ahead >= 100 rad beyond the reference: unreachable
+            x_l[qp.nu] = 100.0
+        qp.bounds_hook = hook
+
+    mpc.qp_hook = contradictory
+    for _ in range(4):
+        u = mpc.act(x, TARGET)
+        x = step(p, x, u)
+    assert mpc.n_failures == 1 and mpc.n_solves == 2
+    assert not mpc.last_solutions[0].ok and "INFEASIBLE" in mpc.last_solutions[0].status.upper()
+    assert torch.equal(mpc.last_tau, tau_prev) and torch.equal(mpc.last_P_cmd, P_prev)
+    assert torch.equal(u[:, 0::2], tau_prev)
+    assert mpc.failure_log == [(4, 0, mpc.last_solutions[0].status)]
+    # inverted bounds are also reported, not raised
+    mpc.qp_hook = lambda env, qp: setattr(qp, "bounds_hook", lambda xl, xu: xu.__setitem__(0, xl[0] - 1))
+    for _ in range(4):
+        x = step(p, x, mpc.act(x, TARGET))
+    assert mpc.n_failures == 2
+    # removing the hook recovers
+    mpc.qp_hook = lambda env, qp: setattr(qp, "bounds_hook", None)
+    for _ in range(4):
+        x = step(p, x, mpc.act(x, TARGET))
+    assert mpc.n_failures == 2 and mpc.last_solutions[0].ok
+
+
+def test_cached_and_rebuilt_backends_agree():
+    p = P3
+    rec = []
+    mpc = TwoTimescaleMPC(p)
+    mpc.record = rec
+    mpc.reset(1)
+    tgt = TARGET.clone()
+    tgt[0, 2] = touching_angle(p, 1)  # binding collision constraint
+    x = _state_at(p, torch.tensor([[0.0, p.L_rest] * p.n], dtype=torch.float64))
+    for _ in range(9):
+        x = step(p, x, mpc.act(x, tgt))
+    assert len(rec) == 3
+    for e in rec:
+        qp = e["qp"]
+        S = np.diag(1 / qp.s)
+        reb = StageQP(qp.Ad, qp.Bd_s @ S, qp.Q, S @ qp.R_s @ S, qp.Qf, qp.H, qp.s,
+                      backend="qpsolvers", qp_solver="piqp", kkt_solver="sparse_ldlt")
+        sr = reb.solve(e["dx0"], e["u_lo"], e["u_hi"], e["x_lo"], e["x_hi"])
+        sc = e["sol"]
+        assert sr.ok and sc.ok
+        du_scale = np.abs(sc.du).max(0) + 1e-9
+        assert np.all(np.abs(sr.du - sc.du) <= 1e-5 * du_scale + 1e-9)
+        assert np.abs(sr.dx - sc.dx).max() < 1e-7
+    # the rebuilt backend drives the controller to the same first command
+    m2 = TwoTimescaleMPC(p, backend="qpsolvers")
+    m2.reset(1)
+    x0 = _state_at(p, torch.tensor([[0.0, p.L_rest] * p.n], dtype=torch.float64))
+    m2.act(x0, tgt)
+    du_c = rec[0]["sol"].du[0]
+    du_r = m2.last_solutions[0].du[0]
+    assert np.allclose(du_r, du_c, rtol=1e-5, atol=1e-6)
+
+
+def test_batched_envs_match_single_env_and_action_inverse():
+    p = P3
+    tg = torch.cat([TARGET, torch.tensor([[-0.3, 0.07, -0.4, 0.058, 0.2, 0.063]],
+                                          dtype=torch.float64)])
+    x0 = _state_at(p, torch.tensor([[0.0, p.L_rest] * p.n] * 2, dtype=torch.float64))
+    mb = TwoTimescaleMPC(p)
+    mb.reset(2)
+    ub = mb.act(x0, tg)
+    ab = mb.act_normalized(x0, tg)
+    singles = []
+    for i in range(2):
+        m = TwoTimescaleMPC(p)
+        m.reset(1)
+        singles.append(m.act(x0[i:i + 1], tg[i:i + 1]))
+    assert torch.allclose(ub, torch.cat(singles), rtol=1e-7, atol=1e-10)
+    assert mb.solves.tolist() == [1, 1] and mb.failures.tolist() == [0, 0]
+    tau, P = action_to_commands(p, ab)
+    assert torch.allclose(tau, mb.last_tau, atol=1e-12) and torch.allclose(P, mb.last_P_cmd, atol=1e-9)
+    # a changed target rebuilds only that env's solver
+    n_lin = mb.relinearizations
+    tg2 = tg.clone()
+    tg2[1, 0] += 0.2
+    mb.reset(2)
+    mb.act(x0, tg2)
+    assert mb.relinearizations == n_lin + 1
+
+
+def test_argument_errors():
+    with pytest.raises(ValueError, match="backend"):
+        TwoTimescaleMPC(P3, backend="cvxpy")
+    with pytest.raises(ValueError, match="multiple"):
+        TwoTimescaleMPC(P3, Ts=0.012)
+    m = TwoTimescaleMPC(P3)
+    m.reset(1)
+    with pytest.raises(ValueError, match="target"):
+        m.act(torch.zeros(1, P3.nx, dtype=torch.float64), torch.zeros(1, 4, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("script,args", [
+    ("scripts/bench_mpc.py", ["--n", "2", "--solves", "12", "--episode-steps", "24"]),
+    ("scripts/experiments/rq5_mpc_cost.py", ["--quick"]),
+])
+def test_scripts_run_end_to_end(script, args, tmp_path):
+    out = subprocess.run([sys.executable, str(ROOT / script), *args, "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    if "rows" in res:
+        assert [r["n"] for r in res["rows"]] == [1, 2] and all(r["solves"] > 0 for r in res["rows"])
+    else:
+        assert res["cached"]["n"] > 0 and res["rebuilt"]["n"] == res["cached"]["n"]
+        assert res["failures"] == 0 and res["cached_rebuilt_max_rel_diff_du0"] < 1e-4
