@@ -41,31 +41,31 @@ class ArmParams:
     L_max: float = 0.079  # m, upper end of the extension box (paper)
     L_rest: float = 0.060  # m, crease-spring rest length (assumed)
     R_plate: float = 0.030  # m, Kresling plate circumradius, also the collision radius (assumed)
-    b_crease: float = 0.07925  # m, diagonal crease length b of eq. (1) (calibrated)
+    b_crease: float = 0.0792432  # m, diagonal crease length b of eq. (1) (calibrated: 158.6 kPa)
     delta: float = 0.0  # rad, fabrication offset of eq. (1) (assumed: phi measured from h = b)
     # --- pneumatics (eq. 4) -----------------------------------------------------------------
     area: float = 2.338e-3  # m^2, piston area A_i = hexagonal plate area 3*sqrt(3)/2 R^2 (assumed)
-    V_dead: float = 9.44e-5  # m^3, dead volume (calibrated to dPdot/dLdot = -1.4e6 Pa/m)
+    V_dead: float = 1.017e-4  # m^3, dead volume (calibrated to dPdot/dLdot = -1.4e6 Pa/m)
     kappa: float = 1.4  # -, polytropic exponent (assumed adiabatic air)
     RgT: float = 287.05 * 293.15  # J/kg, specific gas constant of air times 20 C
     P_atm: float = 101325.0  # Pa, atmospheric pressure
     # --- crease (eqs. 2-3) ------------------------------------------------------------------
-    K_phi: float = 0.35  # N m/rad, crease torsional stiffness (calibrated to 14.35 Hz)
+    K_phi: float = 0.457  # N m/rad, crease torsional stiffness (calibrated: 14.35 Hz, 430 rad/s)
     alpha: float = 0.985  # -, elastic fraction (paper)
     beta_bw: float = 50.0  # -, Bouc-Wen beta (paper); gamma = beta, A = 2 beta
     n_bw: float = 1.0  # -, Bouc-Wen exponent (paper)
     # --- masses (lumped rigid bodies) --------------------------------------------------------
-    m_motor: tuple = (0.30, 0.30, 0.25, 0.25, 0.20)  # kg, motor + bracket per housing (assumed)
+    m_motor: tuple = (0.200, 0.759, 0.0906, 0.759, 0.0906)  # kg, motor + bracket (calibrated)
     r_motor: float = 0.022  # m, radius of the motor/housing cylinder (assumed)
-    m_plate: float = 0.030  # kg, each Kresling end plate (assumed, PLA/aluminium plate)
-    m_wall: float = 0.020  # kg, folded bellows wall, half lumped into each plate (assumed)
-    m_ee: float = 0.15  # kg, end effector / gripper (assumed)
+    m_plate: float = 0.020  # kg, each Kresling end plate (assumed, 3 mm PLA plate + fittings)
+    m_wall: float = 0.010  # kg, folded bellows wall, half lumped into each plate (assumed)
+    m_ee: float = 0.126  # kg, end effector / gripper (calibrated)
     r_ee: float = 0.015  # m, radius of the end effector modelled as a solid sphere (assumed)
     payload: float = 0.0  # kg, extra point mass at the end-effector point (perturbation)
     mass_scale: float = 1.0  # -, scales every mass and inertia of the plant (perturbation)
     # --- dissipation ------------------------------------------------------------------------
     damp_theta: tuple = (0.02, 0.02, 0.02, 0.02, 0.02)  # N m s/rad, joint viscous damping (assumed)
-    damp_L: float = 4.0  # N s/m, bellows viscous damping (calibrated: lightly damped mode)
+    damp_L: float = 4.0  # N s/m, bellows viscous damping (assumed: lightly damped mode, zeta ~ 2 %)
     # --- limits -----------------------------------------------------------------------------
     tau_max: float = 5.0  # N m (paper)
     P_max: float = 50e3  # Pa gauge (paper)
@@ -155,20 +155,26 @@ PROVENANCE = {
     "L_min": "paper", "L_max": "paper",
     "L_rest": "assumed: crease rest length inside the box, above L_min so gravity sag stays in it",
     "R_plate": "assumed: 30 mm plate, the smallest round value whose Kresling geometry spans the box",
-    "b_crease": "calibrated: worst-case holding pressure 158.6 kPa (stroke-end hardening)",
+    "b_crease": "calibrated: worst-case holding pressure 158.6 kPa (stroke-end hardening at L_max)",
     "delta": "assumed: 0, phi measured from the fully extended state h = b",
     "area": "assumed: hexagonal plate area 3*sqrt(3)/2*R^2",
-    "V_dead": "calibrated: dPdot/dLdot = -1.4e6 Pa/m at home",
+    "V_dead": "calibrated: dPdot/dLdot = -1.4e6 Pa/m at home (mean over the bellows, closed form)",
     "kappa": "assumed: adiabatic air", "RgT": "physics: 287.05 J/(kg K) x 293.15 K",
-    "P_atm": "physics", "K_phi": "calibrated: 14.35 Hz bellows mode at home",
+    "P_atm": "physics",
+    "K_phi": "calibrated (with m_motor, m_ee): 14.35 Hz bellows mode and 430 rad/s fastest mode "
+             "at home, coupling medians 0.708/0.535 (hybridrl.plant.calibration.calibrate)",
     "alpha": "paper", "beta_bw": "paper", "n_bw": "paper",
-    "m_motor": "assumed: 5 N m servo with bracket (about 0.25-0.3 kg)",
-    "r_motor": "assumed", "m_plate": "assumed", "m_wall": "assumed", "m_ee": "assumed",
+    "m_motor": "calibrated (with K_phi, m_ee; weak prior 0.2 kg for a 5 N m servo + bracket)",
+    "r_motor": "assumed: servo-sized housing cylinder",
+    "m_plate": "assumed: 3 mm PLA hexagon (about 9 g) with fittings",
+    "m_wall": "assumed: folded polymer-film wall",
+    "m_ee": "calibrated (with K_phi, m_motor; weak prior 0.15 kg for a small gripper)",
     "r_ee": "assumed", "payload": "perturbation (0 nominal)", "mass_scale": "perturbation (1 nominal)",
-    "damp_theta": "assumed: bearing and gear friction", "damp_L": "calibrated: lightly damped mode",
+    "damp_theta": "assumed: bearing and gear friction",
+    "damp_L": "assumed: wall and valve losses; gives the lightly damped bellows mode zeta ~ 2 %",
     "tau_max": "paper", "P_max": "paper", "mdot_max": "paper", "g": "physics", "dt": "paper",
-    "substeps": "convergence study (docs/model.md)",
-    "rigid_every": "convergence study (docs/model.md)",
+    "substeps": "convergence study (docs/integrator_study.md)",
+    "rigid_every": "convergence study (docs/integrator_study.md)",
 }
 
 _LINKS = {1: (0.05,), 2: (0.06, 0.05), 3: (0.05, 0.04, 0.03),
