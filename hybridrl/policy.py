@@ -1,0 +1,244 @@
+"""The student network, its export (TorchScript and ONNX) and loading.
+
+The student is the stock SAC-style actor (paper, "Distillation with DAgger"): an MLP trunk of
+configurable widths (``[256, 256]`` at N = 2, ``[1024] * 3`` at N = 3) with a Gaussian head
+(mu, log sigma) [2N] each; the deterministic action is tanh(mu).  Two input stages live inside
+the module, so that an exported file takes the env's *raw* observation:
+
+* optional (sin theta, cos theta) encoding of the joint angles of the x_slow block
+  (``encode="sincos"``), for an env whose observation carries raw angles (4N + 6 wide);
+* observation normalization (o - mean) / std with statistics stored as buffers
+  (``set_normalization``), computed on the training data after encoding.
+
+    actor = StudentActor(obs_dim=14, n=2, widths=[256, 256])
+    a = actor(obs)                  # [B, 2N] in (-1, 1), tanh(mu)
+    mu, log_std = actor.dist_params(obs)
+
+``export(actor, "out/student", metadata)`` writes ``student.pt`` (TorchScript, metadata in
+``_extra_files["metadata.json"]``), ``student.onnx`` (metadata in ``metadata_props``) and
+``student.json``; ``load_policy(path)`` returns a callable obs [B, D] -> action [B, 2N] for
+either file (ONNX Runtime for .onnx), which ``hybridrl.eval.protocol.PolicyAdapter`` wraps.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import uuid
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+ENCODINGS = ("none", "sincos")
+LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
+
+
+def config_hash(cfg) -> str:
+    """Stable short hash of a (JSON-able) config: 12 hex digits of sha256."""
+    return hashlib.sha256(json.dumps(cfg, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+class StudentActor(nn.Module):
+    """SAC-style Gaussian actor over the raw observation.  See the module docstring.
+
+    obs_dim: D of the env's observation.  n: segments N (action [2N]).  widths: hidden widths.
+    encode: ``"none"`` or ``"sincos"`` (encode the N joint angles at obs[..., 0:4N:4], the
+    x_slow layout [theta, theta_dot, L, L_dot] per segment).  activation: ``"relu"`` | ``"tanh"``
+    | ``"elu"``.
+    """
+
+    def __init__(self, obs_dim: int, n: int, widths=(256, 256), encode: str = "none",
+                 activation: str = "relu"):
+        super().__init__()
+        widths = [int(w) for w in widths]
+        if not widths or any(w < 1 for w in widths):
+            raise ValueError(f"widths={widths!r} must be a non-empty list of positive integers")
+        if encode not in ENCODINGS:
+            raise ValueError(f"encode={encode!r}; allowed: {ENCODINGS}")
+        acts = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
+        if activation not in acts:
+            raise ValueError(f"activation={activation!r}; allowed: {sorted(acts)}")
+        if encode == "sincos" and obs_dim < 4 * n:
+            raise ValueError(f"obs_dim={obs_dim} is too small for a 4N = {4 * n} x_slow block")
+        self.obs_dim, self.n, self.act_dim = int(obs_dim), int(n), 2 * int(n)
+        self.widths, self.encode, self.activation = widths, encode, activation
+        self.enc_dim = obs_dim + (n if encode == "sincos" else 0)
+        layers, d = [], self.enc_dim
+        for w in widths:
+            layers += [nn.Linear(d, w), acts[activation]()]
+            d = w
+        self.trunk = nn.Sequential(*layers)
+        self.head = nn.Linear(d, 2 * self.act_dim)
+        self.register_buffer("obs_mean", torch.zeros(self.enc_dim))
+        self.register_buffer("obs_std", torch.ones(self.enc_dim))
+        th = torch.arange(n) * 4
+        self.register_buffer("theta_idx", th)
+        rest = torch.tensor([i for i in range(obs_dim) if not (encode == "sincos" and i in
+                                                               set(th.tolist()))])
+        self.register_buffer("rest_idx", rest)
+
+    # ------------------------------------------------------------------------------------------
+    def encode_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        """obs [..., D] -> encoded [..., D'] (sin, cos of the angles first when encoding)."""
+        if self.encode == "sincos":
+            th = obs.index_select(-1, self.theta_idx)
+            return torch.cat([th.sin(), th.cos(), obs.index_select(-1, self.rest_idx)], -1)
+        return obs
+
+    def set_normalization(self, obs: torch.Tensor, min_std: float = 1e-3) -> None:
+        """Store mean/std of ``obs`` [M, D] (after encoding) as the input normalization."""
+        e = self.encode_obs(obs.to(self.obs_mean.dtype))
+        self.obs_mean.copy_(e.mean(0))
+        self.obs_std.copy_(e.std(0).clamp_min(min_std))
+
+    def dist_params(self, obs: torch.Tensor):
+        """obs [..., D] -> (mu [..., 2N], log_std [..., 2N]) of the pre-tanh Gaussian."""
+        h = self.trunk((self.encode_obs(obs) - self.obs_mean) / self.obs_std)
+        mu, log_std = self.head(h).chunk(2, -1)
+        return mu, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """obs [..., D] -> deterministic action tanh(mu) [..., 2N]."""
+        mu, _ = self.dist_params(obs)
+        return torch.tanh(mu)
+
+    def config(self) -> dict:
+        return {"obs_dim": self.obs_dim, "n": self.n, "widths": self.widths,
+                "encode": self.encode, "activation": self.activation}
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> "StudentActor":
+        return cls(cfg["obs_dim"], cfg["n"], cfg["widths"], cfg.get("encode", "none"),
+                   cfg.get("activation", "relu"))
+
+
+class _Deterministic(nn.Module):
+    """tanh(mu) only (what gets exported)."""
+
+    def __init__(self, actor: StudentActor):
+        super().__init__()
+        self.actor = actor
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor(obs)
+
+
+def save_checkpoint(actor: StudentActor, path, extra: dict | None = None) -> Path:
+    """Atomically write ``{"config", "state_dict", **extra}`` to ``path`` (torch.save)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
+    torch.save({"config": actor.config(), "state_dict": actor.state_dict(), **(extra or {})}, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path) -> tuple[StudentActor, dict]:
+    """-> (actor, the whole checkpoint dict)."""
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    actor = StudentActor.from_config(ck["config"])
+    actor.load_state_dict(ck["state_dict"])
+    return actor.eval(), ck
+
+
+def _atomic_file(path: Path, write):
+    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}{path.suffix}"
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def export(actor: StudentActor, path_stem, metadata: dict | None = None) -> dict:
+    """Write ``<stem>.pt`` (TorchScript), ``<stem>.onnx`` and ``<stem>.json`` (the metadata).
+
+    metadata: anything JSON-able the user of the file needs (N, observation layout, action map,
+    limits, training config hash, ...); the network's own config (obs_dim, widths, encode) is
+    added under ``"network"``.  Returns {"pt", "onnx", "json"} paths.
+    """
+    import onnx
+
+    stem = Path(path_stem)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    meta = {**(metadata or {}), "network": actor.config(), "input": "observation",
+            "output": "action", "action_mode": "normalized"}
+    meta_s = json.dumps(meta, sort_keys=True, default=str)
+    was_training = actor.training
+    det = _Deterministic(actor).eval()
+    ex = torch.zeros(1, actor.obs_dim)
+    pt, ox, js = (stem.with_suffix(s) for s in (".pt", ".onnx", ".json"))
+    with torch.no_grad():
+        scripted = torch.jit.trace(det, ex)
+    scripted = torch.jit.freeze(scripted.eval())
+    _atomic_file(pt, lambda p: torch.jit.save(scripted, str(p),
+                                              _extra_files={"metadata.json": meta_s}))
+
+    def write_onnx(p):
+        torch.onnx.export(det, (ex,), str(p), dynamo=False, input_names=["observation"],
+                          output_names=["action"], opset_version=17,
+                          dynamic_axes={"observation": {0: "B"}, "action": {0: "B"}})
+        model = onnx.load(str(p))
+        entry = model.metadata_props.add()
+        entry.key, entry.value = "metadata.json", meta_s
+        onnx.save(model, str(p))
+
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _atomic_file(ox, write_onnx)
+    _atomic_file(js, lambda p: p.write_text(json.dumps(meta, indent=2, sort_keys=True, default=str)))
+    actor.train(was_training)
+    return {"pt": str(pt), "onnx": str(ox), "json": str(js)}
+
+
+class LoadedPolicy:
+    """Callable obs [B, D] (torch or numpy) -> action [B, 2N] (torch float32) of an exported
+    file; ``metadata`` holds the embedded metadata, ``kind`` is ``"torchscript"`` | ``"onnx"``."""
+
+    def __init__(self, path, threads: int | None = None):
+        path = Path(path)
+        self.path = path
+        if path.suffix == ".pt":
+            extra = {"metadata.json": ""}
+            self.module = torch.jit.load(str(path), _extra_files=extra, map_location="cpu")
+            self.metadata = json.loads(extra["metadata.json"] or "{}")
+            self.kind = "torchscript"
+        elif path.suffix == ".onnx":
+            import onnxruntime as ort
+
+            so = ort.SessionOptions()
+            if threads is not None:
+                so.intra_op_num_threads = int(threads)
+                so.inter_op_num_threads = 1
+            self.session = ort.InferenceSession(str(path), sess_options=so,
+                                                providers=["CPUExecutionProvider"])
+            meta = self.session.get_modelmeta().custom_metadata_map
+            self.metadata = json.loads(meta.get("metadata.json", "{}"))
+            self.kind = "onnx"
+        else:
+            raise ValueError(f"policy file {path} must end in .pt or .onnx")
+        self.action_mode = self.metadata.get("action_mode", "normalized")
+
+    def __call__(self, obs) -> torch.Tensor:
+        if self.kind == "torchscript":
+            with torch.no_grad():
+                return self.module(torch.as_tensor(obs, dtype=torch.float32))
+        x = obs.detach().cpu().numpy() if hasattr(obs, "detach") else np.asarray(obs)
+        out = self.session.run(None, {"observation": x.astype(np.float32, copy=False)})[0]
+        return torch.from_numpy(out)
+
+
+def load_policy(path, threads: int | None = None) -> LoadedPolicy:
+    """Load an exported ``.pt`` or ``.onnx`` (or a ``.json`` sidecar: its ``.pt``)."""
+    path = Path(path)
+    if path.suffix == ".json":
+        path = path.with_suffix(".pt")
+    if not path.exists():
+        raise FileNotFoundError(f"no exported policy at {path}")
+    return LoadedPolicy(path, threads)
+
+
+__all__ = ["ENCODINGS", "LoadedPolicy", "StudentActor", "config_hash", "export", "load_checkpoint",
+           "load_policy", "save_checkpoint"]
