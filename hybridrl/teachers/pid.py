@@ -39,9 +39,22 @@ from .pressure import NaivePILoop, PressureCommanding, resolve_pressure_loop
 # Tuned by ``tune_pid`` (coordinate grid search, N = 3, single-target benchmark, nominal plant;
 # see PID_TUNING).  Units: kp_th N m/rad, ki_th N m/(rad s), kd_th N m s/rad, kp_L Pa/m,
 # ki_L Pa/(m s), kd_L Pa s/m.
-PID_GAINS = {"kp_th": 2.0, "ki_th": 2.0, "kd_th": 0.02,
-             "kp_L": 1e6, "ki_L": 1e7, "kd_L": 1e3}
-PID_TUNING = ("not yet tuned")
+PID_GAINS = {"kp_th": (3.0, 10.0, 3.0), "ki_th": (1.0, 5.0, 5.0), "kd_th": (0.03, 0.01, 0.03),
+             "kp_L": (1e6, 1e6, 1e6), "ki_L": (1e8, 1e8, 1e8), "kd_L": (1e4, 1e4, 1e4)}
+TUNE_BASE = {"kp_th": 2.0, "ki_th": 2.0, "kd_th": 0.02, "kp_L": 1e6, "ki_L": 1e7, "kd_L": 1e3}
+PID_TUNING = """\
+Procedure (re-run: python scripts/experiments/rq3_tracking.py --tune-pid): tune_pid on the
+single-target benchmark at N = 3, nominal plant, deterministic (no noise, no seed needed), the
+full 500 steps, starting from kp_th = 2, ki_th = 2, kd_th = 0.02, kp_L = 1e6, ki_L = 1e7,
+kd_L = 1e3.  Stage 1 (joints): kp_th in {1, 3, 10, 30} x kd_th in {0.003, 0.01, 0.03, 0.1} x
+ki_th in {1, 5, 20, 60}, 64 candidates, each joint keeps the candidate minimizing its own RMS
+error.  Stage 2 (bellows): kp_L in {3e5, 1e6, 3e6} x ki_L in {1e7, 3e7, 1e8} x kd_L in
+{1e3, 3e3, 1e4}, each bellows by its own RMS error.  Stage 3 repeats stage 1 (it chose the same
+gains).  Confirmation: RMS theta = (0.0028, 0.0216, 0.0011) rad, RMS L = (0.080, 0.028, 0.016)
+mm.  ki_L and kd_L ended on the grid's upper edge (the bellows error is already below 0.1 mm).
+The yaw-3 joint's tiny inertia (M_33 ~ 2.5e-4 kg m^2) bounds kd_th: kd dt / M > 2 is unstable
+at the 5 ms step, which is why one shared gain set could not be used.  Gains for N != 3 cycle
+the N = 3 per-segment values (untuned)."""
 
 
 class DecoupledPID(PressureCommanding):
@@ -155,7 +168,7 @@ def tune_pid(p: ArmParams, rollout, stages: list, base: dict | None = None):
     A final rollout confirms the assembled gains.  Returns (gains dict of per-DOF tuples,
     records: per stage the chosen grid point per DOF and its score, plus the confirmation).
     """
-    best = {k: tuple(_per_dof(v, p.n)) for k, v in (PID_GAINS if base is None else base).items()}
+    best = {k: tuple(_per_dof(v, p.n)) for k, v in (TUNE_BASE if base is None else base).items()}
     records = []
     for kind, axes in stages:
         if kind not in ("joint", "bellows"):
