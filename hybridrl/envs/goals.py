@@ -83,4 +83,102 @@ class UniformGoalSampler:
         return forward_kinematics(self.p, q).to(dtype), q.to(dtype)
 
 
-GOAL_SAMPLERS = {"uniform": UniformGoalSampler}
+class CanonicalGoalSampler:
+    """Goals of the N = 3 tasks of "The Teacher's Ceiling at Three Segments".
+
+    Draws raw goals with ``UniformGoalSampler`` and admits each by its canonical posture
+    (``hybridrl.teachers.ik``), returning that posture as ``q_goal`` (so ``q_goal`` equals
+    ``Canon(p_goal)``, the teacher's target):
+
+    * ``rule="first"`` (the *narrow* task): the N = 2 canonicalization (first converged IK
+      candidate); admitted only if that posture holds within ``hold_frac`` (80 %) of the
+      actuator limits;
+    * ``rule="pressure_aware"`` (the *widened* task): the pressure-aware canonicalization;
+      admitted if its chosen (best) posture holds within 80 % of the limits.
+
+    ``stats`` accumulates the admission counts over all draws: drawn, ik_rejected (no start
+    converged), not_holdable, admitted.
+    """
+
+    RULES = ("first", "pressure_aware")
+
+    def __init__(self, p: ArmParams, rule: str = "first", margin: float = 0.15,
+                 hold_frac: float = 0.8, ik_config=None, max_rounds: int = 50):
+        if rule not in self.RULES:
+            raise ValueError(f"rule={rule!r}; allowed: {self.RULES}")
+        from ..teachers.ik import IKConfig
+
+        self.p = p
+        self.rule = rule
+        self.hold_frac = float(hold_frac)
+        self.cfg = ik_config or IKConfig(hold_frac=hold_frac)
+        self.raw = UniformGoalSampler(p, margin=margin)
+        self.max_rounds = int(max_rounds)
+        self.stats = {"drawn": 0, "ik_rejected": 0, "not_holdable": 0, "admitted": 0}
+
+    def canonicalize(self, p_goal: torch.Tensor):
+        """Canonical postures of goals: (q [G, 2N] float64, ok [G], holdable [G])."""
+        from ..teachers.ik import (canonicalize_first, canonicalize_pressure_aware,
+                                   holding_feasible)
+
+        fn = canonicalize_first if self.rule == "first" else canonicalize_pressure_aware
+        c = fn(self.p, p_goal.to(torch.float64), self.cfg)
+        hold = c.ok & holding_feasible(self.p, c.q, self.hold_frac)
+        return c.q, c.ok, hold
+
+    def sample(self, n: int, generator: torch.Generator | None = None,
+               dtype: torch.dtype = torch.float32, device=None):
+        """Draw ``n`` admitted goals.  -> (p_goal [n, 3] m, q_goal [n, 2N] canonical postures)."""
+        if not isinstance(n, int) or n < 0:
+            raise ValueError(f"n={n!r} must be a non-negative integer")
+        got_p, got_q, count = [], [], 0
+        for _ in range(self.max_rounds):
+            if count >= n:
+                break
+            m = max(int(1.5 * (n - count)) + 4, 8)
+            g, _ = self.raw.sample(m, generator, dtype=torch.float64, device=device)
+            q, ok, hold = self.canonicalize(g)
+            self.stats["drawn"] += m
+            self.stats["ik_rejected"] += int((~ok).sum())
+            self.stats["not_holdable"] += int((ok & ~hold).sum())
+            self.stats["admitted"] += int(hold.sum())
+            got_p.append(g[hold])
+            got_q.append(q[hold])
+            count += int(hold.sum())
+        if count < n:
+            raise RuntimeError(f"{self.rule} canonicalization admitted {count} goals, fewer than "
+                               f"n={n}, after {self.max_rounds} rounds ({self.stats})")
+        return torch.cat(got_p)[:n].to(dtype), torch.cat(got_q)[:n].to(dtype)
+
+
+class NarrowGoalSampler(CanonicalGoalSampler):
+    """The narrow task: N = 2 canonicalization, admitted if holdable within 80 % of limits."""
+
+    def __init__(self, p: ArmParams, **kw):
+        super().__init__(p, rule="first", **kw)
+
+
+class WidenedGoalSampler(CanonicalGoalSampler):
+    """The widened task: pressure-aware canonicalization, admitted by best posture."""
+
+    def __init__(self, p: ArmParams, **kw):
+        super().__init__(p, rule="pressure_aware", **kw)
+
+
+def admission_rates(p: ArmParams, n: int = 400, seed: int = 0) -> dict:
+    """Admission statistics of the narrow and widened rules on the same ``n`` raw draws."""
+    g = torch.Generator().manual_seed(seed)
+    p_goal, _ = UniformGoalSampler(p).sample(n, g, dtype=torch.float64)
+    out = {}
+    for name, cls in (("narrow", NarrowGoalSampler), ("widened", WidenedGoalSampler)):
+        s = cls(p)
+        q, ok, hold = s.canonicalize(p_goal)
+        out[name] = {"drawn": n, "ik_rejected": int((~ok).sum()),
+                     "not_holdable": int((ok & ~hold).sum()), "admitted": int(hold.sum()),
+                     "admission_rate": float(hold.double().mean())}
+    return out
+
+
+# "raw" is the paper's name for the uniform distribution (tasks raw | narrow | widened)
+GOAL_SAMPLERS = {"uniform": UniformGoalSampler, "raw": UniformGoalSampler,
+                 "narrow": NarrowGoalSampler, "widened": WidenedGoalSampler}

@@ -1,0 +1,192 @@
+"""The MPC teacher for goal reaching (paper, Algorithm 1 and "Canonicalization makes labels a
+function"):  pi*(o) = u_MPC(x, q_goal = Canon(p_goal)).
+
+* ``make_teacher_policy(params, teacher_cfg, task)``: a protocol policy (``reset(td)``,
+  ``act(td)``) for the goal env that canonicalizes every episode's goal on reset and runs the
+  controller on the plant state, returning the student's normalized action (exact inverse of
+  the env's action map).  Optional integral action (the disturbance estimator) with a gate:
+  the estimator integrates only while the end effector is within ``gate_radius`` of the goal.
+* ``TeacherFactory(params_dict, teacher_cfg)``: picklable, for the labeller pool; ``factory()``
+  returns a ``GoalLabeller`` with ``label(x, q_goal) -> (action, ok)`` (a fresh outer solve at
+  each state: what the teacher would command there, ok False on a failed QP solve) and
+  ``canonicalize(p_goal) -> (q_goal, ok)``.
+
+``teacher_cfg`` keys (all optional): ``name`` ("mpc" | "lqr"), ``canon`` ("first" |
+``"pressure_aware"``; default by task: pressure_aware on the widened task, first otherwise),
+``estimator`` (bool), ``gate_radius`` (m, default 0.03), ``hysteresis_comp`` (bool),
+``horizon`` (MPC stages).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..actions import commands_to_action
+from ..plant.kinematics import forward_kinematics
+from ..plant.params import ArmParams
+from .estimator import DisturbanceEstimator
+from .ik import IKConfig, canonicalize_first, canonicalize_pressure_aware, home
+
+TEACHERS = ("mpc", "lqr")
+
+
+def default_canon(task: str) -> str:
+    return "pressure_aware" if task == "widened" else "first"
+
+
+def _check_cfg(cfg: dict) -> dict:
+    cfg = dict(cfg or {})
+    name = cfg.get("name", "mpc")
+    if name not in TEACHERS:
+        raise ValueError(f"teacher.name={name!r}; allowed: {TEACHERS}")
+    canon = cfg.get("canon")
+    if canon is not None and canon not in ("first", "pressure_aware"):
+        raise ValueError(f"teacher.canon={canon!r}; allowed: 'first', 'pressure_aware'")
+    return cfg
+
+
+def make_controller(p: ArmParams, cfg: dict, estimator=None):
+    """The teacher's controller on the nominal model ``p`` (a ``Controller``)."""
+    cfg = _check_cfg(cfg)
+    if cfg.get("name", "mpc") == "mpc":
+        from .mpc import TwoTimescaleMPC
+
+        kw = {}
+        if "horizon" in cfg:
+            kw["horizon"] = int(cfg["horizon"])
+        return TwoTimescaleMPC(p, estimator=estimator,
+                               hysteresis_comp=bool(cfg.get("hysteresis_comp", False)), **kw)
+    from .lqr import LQR
+
+    return LQR(p, estimator=estimator, hysteresis_comp=bool(cfg.get("hysteresis_comp", False)))
+
+
+def canonicalize(p: ArmParams, p_goal: torch.Tensor, rule: str, cfg: IKConfig = IKConfig()):
+    """Canon(p_goal): (q_goal [G, 2N] float64, ok [G] bool) under ``rule``."""
+    fn = canonicalize_pressure_aware if rule == "pressure_aware" else canonicalize_first
+    c = fn(p, p_goal.to(torch.float64), cfg)
+    return c.q, c.ok
+
+
+class GatedEstimator:
+    """The shared disturbance estimator, integrating only for envs inside the gate.
+
+    ``mask`` [B] bool is set by the caller before each ``update``; outside the gate the error
+    fed to the estimator is zero, so d_hat is held (paper: gating "to within 3 cm of the goal").
+    """
+
+    def __init__(self, inner: DisturbanceEstimator):
+        self.inner = inner
+        self.mask = None
+
+    def reset(self, batch: int) -> None:
+        self.inner.reset(batch)
+        self.mask = None
+
+    @property
+    def value(self):
+        return self.inner.value
+
+    def update(self, q: torch.Tensor, q_d: torch.Tensor) -> torch.Tensor:
+        if self.mask is not None:
+            q_d = torch.where(self.mask.unsqueeze(-1), q_d, q)
+        return self.inner.update(q, q_d)
+
+
+class TeacherPolicy:
+    """Protocol policy of the goal-reaching teacher (see the module docstring)."""
+
+    action_mode = "normalized"
+
+    def __init__(self, params: ArmParams, teacher_cfg: dict | None = None, task: str = "raw"):
+        self.p = params
+        self.cfg = _check_cfg(teacher_cfg)
+        self.rule = self.cfg.get("canon") or default_canon(task)
+        est = None
+        if self.cfg.get("estimator", False):
+            est = GatedEstimator(DisturbanceEstimator(params))
+        self.estimator = est
+        self.gate_radius = float(self.cfg.get("gate_radius", 0.03))
+        self.controller = make_controller(params, self.cfg, estimator=est)
+        self.q_goal = None
+        self.goal_ok = None
+
+    def reset(self, td) -> None:
+        goal = td.get("desired_goal")
+        q, ok = canonicalize(self.p, goal, self.rule)
+        # rejected goals (no IK candidate converged) are regulated to home: they count as
+        # teacher failures in the protocol, never silently dropped
+        q = torch.where(ok.unsqueeze(-1), q, home(self.p).expand_as(q))
+        self.q_goal, self.goal_ok = q, ok
+        self.controller.reset(goal.shape[0])
+
+    @torch.no_grad()
+    def act(self, td) -> torch.Tensor:
+        x = td.get("state")
+        if self.estimator is not None:
+            d = (td.get("achieved_goal") - td.get("desired_goal")).norm(dim=-1)
+            self.estimator.mask = d < self.gate_radius
+        a = self.controller.act_normalized(x.double(), self.q_goal)
+        return a.to(x.dtype)
+
+
+def make_teacher_policy(params: ArmParams, teacher_cfg: dict | None = None,
+                        task: str = "raw") -> TeacherPolicy:
+    """The teacher as a protocol policy for ``hybridrl.eval.protocol.evaluate``."""
+    return TeacherPolicy(params, teacher_cfg, task)
+
+
+class GoalLabeller:
+    """Stateless labels of the teacher: the action it would command at each state."""
+
+    def __init__(self, params: ArmParams, teacher_cfg: dict):
+        self.p = params
+        self.cfg = _check_cfg(teacher_cfg)
+        self.controller = make_controller(params, self.cfg)
+
+    def canonicalize(self, p_goal, rule: str | None = None):
+        q, ok = canonicalize(self.p, torch.as_tensor(p_goal), rule or self.cfg.get("canon")
+                             or "first")
+        return q.numpy(), ok.numpy()
+
+    @torch.no_grad()
+    def label(self, x, q_goal):
+        """x: [M, 6N], q_goal: [M, 2N] (numpy) -> (action [M, 2N] normalized, ok [M] bool).
+
+        Each state gets a fresh outer solve (held commands and integrators cleared); the QP of a
+        goal is built once and reused while consecutive rows share that goal.
+        """
+        xt = torch.as_tensor(np.asarray(x), dtype=torch.float64)
+        qt = torch.as_tensor(np.asarray(q_goal), dtype=torch.float64)
+        M = xt.shape[0]
+        out = np.zeros((M, self.p.nq))
+        ok = np.ones(M, dtype=bool)
+        c = self.controller
+        name = self.cfg.get("name", "mpc")
+        if name == "lqr":
+            c.reset(M)
+            a = c.act_normalized(xt, qt)
+            return a.numpy(), np.isfinite(a.numpy()).all(-1)
+        for i in range(M):
+            c.reset(1)
+            a = c.act_normalized(xt[i:i + 1], qt[i:i + 1])
+            out[i] = a[0].numpy()
+            ok[i] = c.n_failures == 0 and bool(np.isfinite(out[i]).all())
+        return out, ok
+
+
+class TeacherFactory:
+    """Picklable factory of ``GoalLabeller`` for the labeller pool's workers."""
+
+    def __init__(self, params_dict: dict, teacher_cfg: dict | None = None):
+        self.params_dict = dict(params_dict)
+        self.teacher_cfg = _check_cfg(teacher_cfg)
+
+    def __call__(self) -> GoalLabeller:
+        return GoalLabeller(ArmParams.from_dict(self.params_dict), self.teacher_cfg)
+
+
+def settled_distance(p: ArmParams, q_goal: torch.Tensor, p_goal: torch.Tensor) -> torch.Tensor:
+    """|FK(Canon(p_goal)) - p_goal| (m): the canonical posture's residual, [G]."""
+    return (forward_kinematics(p, q_goal) - p_goal.to(q_goal.dtype)).norm(dim=-1)
