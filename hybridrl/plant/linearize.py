@@ -6,6 +6,7 @@
 * ``linearize_full(p, x, u)``: A = df/dx [6N x 6N], B = df/du [6N x 2N] of ``derivative``.
 * ``linearize_slow(p, q, z)``: the two-timescale MPC's slow model, state [theta, theta', L, L']
   (per segment, 4N) with input [tau, P_cmd] (2N), pressure taken equal to its command.
+* ``slow_derivative(p, x_slow, u_slow, z)``: that slow model itself (batched).
 * ``discretize(A, B, dt)``: zero-order-hold discretization via the matrix exponential.
 
 All functions take a single configuration or a batch (leading dimensions) and are meant to run
@@ -46,10 +47,13 @@ def linearize_full(p: ArmParams, x: torch.Tensor, u: torch.Tensor):
     """Continuous A = df/dx [..., 6N, 6N] and B = df/du [..., 6N, 2N] of ``derivative`` at (x, u).
 
     At z = 0 or L' = 0 the Bouc-Wen sign term is differentiated with sign'(0) = 0, |z|' = 0.
+    Reverse mode under vmap: forward mode (jacfwd) of torch.linalg.solve under vmap returns
+    wrong Jacobians for every batch element but the first in torch 2.13 (tests compare the
+    batched result with single calls and finite differences).
     """
     xf, uf = x.reshape(-1, p.nx), u.reshape(-1, p.nq)
-    A = torch.func.vmap(lambda xx, uu: torch.func.jacfwd(lambda a: derivative(p, a, uu))(xx))(xf, uf)
-    B = torch.func.vmap(lambda xx, uu: torch.func.jacfwd(lambda b: derivative(p, xx, b))(uu))(xf, uf)
+    A = torch.func.vmap(lambda xx, uu: torch.func.jacrev(lambda a: derivative(p, a, uu))(xx))(xf, uf)
+    B = torch.func.vmap(lambda xx, uu: torch.func.jacrev(lambda b: derivative(p, xx, b))(uu))(xf, uf)
     return A.reshape(*x.shape[:-1], p.nx, p.nx), B.reshape(*x.shape[:-1], p.nx, p.nq)
 
 
@@ -58,14 +62,26 @@ def slow_state_indices(p: ArmParams) -> list:
     return [6 * i + k for i in range(p.n) for k in range(4)]
 
 
+def slow_derivative(p: ArmParams, x_slow: torch.Tensor, u_slow: torch.Tensor,
+                    z: torch.Tensor) -> torch.Tensor:
+    """The slow model x_slow' = f_s(x_slow, u_slow): eq. (5) with P = P_cmd and z held.
+
+    x_slow: [..., 4N] (per segment [theta, theta', L, L']), u_slow: [..., 2N] (per segment
+    [tau, P_cmd]), z: [..., N] -> [..., 4N].  The two-timescale reduction of the MPC: no
+    P' appears in eq. (5), so with the inner loop holding P at its command the pressure is an
+    input; z is frozen on the slow time scale.
+    """
+    s = x_slow.unflatten(-1, (p.n, 4))
+    uu = u_slow.unflatten(-1, (p.n, 2))
+    x = torch.stack([s[..., 0], s[..., 1], s[..., 2], s[..., 3], uu[..., 1], z], -1).flatten(-2)
+    u = torch.stack([uu[..., 0], torch.zeros_like(uu[..., 0])], -1).flatten(-2)
+    f = derivative(p, x, u).unflatten(-1, (p.n, 6))
+    return f[..., :4].flatten(-2)
+
+
 def _slow_derivative(p: ArmParams, xs, us, z):
     """x_slow' with P = P_cmd.  xs: [4N], us: [2N] = [tau_i, P_cmd_i], z: [N]."""
-    s = xs.reshape(p.n, 4)
-    uu = us.reshape(p.n, 2)
-    x = torch.stack([s[:, 0], s[:, 1], s[:, 2], s[:, 3], uu[:, 1], z], -1).reshape(-1)
-    u = torch.stack([uu[:, 0], torch.zeros_like(uu[:, 0])], -1).reshape(-1)
-    f = derivative(p, x, u).reshape(p.n, 6)
-    return f[:, :4].reshape(-1)
+    return slow_derivative(p, xs, us, z)
 
 
 def linearize_slow(p: ArmParams, q: torch.Tensor, z: torch.Tensor | None = None):

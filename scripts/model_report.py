@@ -1,0 +1,90 @@
+"""Print the model's calibration figures for the current parameters as one JSON object.
+
+Every figure is computed by the model (``hybridrl.plant.calibration``), never typed in:
+hysteresis loss on the cycling window, the chamber slopes dP'/dL' and dP'/dP at home, the
+bellows' lightly damped mode and the fastest mode of the full linearization at home, the
+normalized inertial coupling over collision-free configurations, the worst-case and median
+holding pressures and the longest extension holdable within 0.8 P_max.  The paper's figure
+for each key is printed under ``paper``.
+
+    python scripts/model_report.py --n 3               # the figures (about a minute)
+    python scripts/model_report.py --n 3 --calibrate   # also re-solve the free parameters
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import torch
+from tqdm import tqdm
+
+from hybridrl.plant import presets
+from hybridrl.plant import calibration as C
+
+
+def _clean(v):
+    """JSON-safe: NaN/inf -> None, tensors/numpy scalars -> float, recursive."""
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_clean(x) for x in v]
+    if isinstance(v, bool) or v is None or isinstance(v, str):
+        return v
+    if isinstance(v, int):
+        return v
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--n", type=int, default=3, help="number of segments (preset, 1..5)")
+    ap.add_argument("--configs", type=int, default=4000,
+                    help="collision-free configurations for the coupling/holding statistics")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the configuration draw")
+    ap.add_argument("--chunk", type=int, default=250, help="configurations per progress step")
+    ap.add_argument("--calibrate", action="store_true",
+                    help="re-solve K_phi, masses, b_crease, V_dead (N=3) and report the values "
+                         "next to the figures they give (does not edit params.py)")
+    a = ap.parse_args()
+    if a.configs < 1:
+        raise SystemExit(f"--configs={a.configs} must be >= 1")
+    torch.set_num_threads(1)
+    t0 = time.time()
+    p = presets(a.n)
+    out = {"n": a.n, "configs": a.configs, "seed": a.seed}
+
+    if a.calibrate:
+        if a.n != 3:
+            raise SystemExit(f"--calibrate solves the paper's N = 3 arm, got --n {a.n}")
+        pc, res = C.calibrate(p)
+        pr = C.round_calibrated(pc)
+        out["calibrated"] = {k: pr.to_dict()[k] for k in
+                             ("K_phi", "m_motor", "m_ee", "b_crease", "V_dead")}
+        out["calibration_residuals"] = res.fun.tolist()
+        out["hysteresis_window_solved_mm"] = [1e3 * pr.L_rest,
+                                              1e3 * C.solve_hysteresis_window(pr)]
+        p = pr
+
+    out.update(C.modal_figures(p))
+    out["hysteresis_window_mm"] = [1e3 * v for v in C.HYSTERESIS_WINDOW]
+    out["hysteresis_loss"] = C.hysteresis_loss(p)
+
+    g = torch.Generator().manual_seed(a.seed)
+    q = C.sample_configurations(p, a.configs, g)
+    chunks = []
+    for s in tqdm(range(0, a.configs, a.chunk), desc="mass matrices", unit="chunk"):
+        chunks.append(C.normalized_mass_matrix(p, q[s:s + a.chunk]))
+    r = torch.cat(chunks)
+    out.update(C.coupling_stats(p, r))
+    out.update(C.holding_figures(p, q))
+    out["paper"] = C.PAPER
+    out["wall_s"] = time.time() - t0
+    print(json.dumps(_clean(out)))
+
+
+if __name__ == "__main__":
+    main()
