@@ -1,0 +1,4 @@
+# Behavior cloning on settled teacher rollouts (hybridrl.algos.bc).
+name: bc
+dataset_in: null        # a schema dataset to fit instead of fresh demos (e.g. another run's data/round_0)
+demo_keep: settled      # settled | all: which teacher episodes to keep

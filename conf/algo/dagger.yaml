@@ -1,0 +1,9 @@
+# DAgger, Algorithm 1 (hybridrl.algos.dagger).  Round 0 is BC.
+name: dagger
+rounds: ${budget.dagger_rounds}   # K
+beta: 0.0               # teacher mixing probability per step in rounds >= 1 (number or per-round list)
+stop_on_plateau: true   # stop when held-out settled success did not improve
+hard_region: null       # e.g. {reach_max: 0.317, bend_min: 0.6, combine: any} (reach m, bend/yaw rad)
+hard_region_rounds: null  # rounds that use hard_region (null: every round)
+dataset_in: null        # seed round 0 with a schema dataset (e.g. a BC run's data/round_0)
+demo_keep: settled

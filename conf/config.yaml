@@ -1,0 +1,51 @@
+# One training run: `python scripts/train.py algo=dagger` (groups below, any field overridable).
+# Shapes (observation and action widths) come from the env, never from here.
+defaults:
+  - _self_
+  - algo: dagger       # bc | dagger | sac_her | sac_finetune | td3bc
+  - arm: n2            # n1 | n2 | n3 (presets(N); sets the student's default widths)
+  - task: raw          # raw | narrow | widened (goal distribution)
+  - teacher: mpc       # mpc | lqr (lqr: a cheap teacher for smoke tests)
+  - profile: default   # default (whole N=2 pipeline in < 15 min on 2 cores) | paper (paper budgets)
+
+seed: 0                # training seed: goal draws, initialization, shuffling (eval seeds: budget.eval_seeds)
+run_dir: null          # run directory; null: Hydra's output directory
+resume: false          # continue the run in run_dir from its last completed round or epoch
+progress: true         # tqdm progress bars (stderr)
+threads: null          # torch intra-op threads in the main process (null: torch's default)
+
+student:               # the SAC-style actor (hybridrl.policy.StudentActor)
+  widths: [256, 256]   # hidden widths, one per layer (paper: [256, 256] at N=2, [1024]*3 at N=3)
+  encode: none         # none | sincos: (sin theta, cos theta) of the joint angles inside the network
+  activation: relu     # relu | tanh | elu
+
+fit:                   # supervised fitting (BC, every DAgger round)
+  lr: 1.0e-3           # Adam learning rate (paper 1e-3)
+  batch_size: 2048     # paper 2048
+  epochs: ${budget.epochs}   # paper: up to 100
+  target_clip: 0.999   # targets clipped to +-0.999 (pressure labels at the vent rail)
+  w_h: 0.0             # hold-phase weight: samples within 10 mm weigh 1 + w_h (paper N=3: 6)
+  val_frac: 0.1        # fraction of episodes held out for validation MSE
+  select: val_mse      # checkpoint selection: val_mse | success (held-out rollouts) | last
+  select_every: 5      # epochs between held-out rollouts when select=success
+  select_episodes: 100 # held-out rollouts per selection (paper: 100)
+
+env:                   # observation options of the goal env (HybridArmEnv)
+  obs_pressure: false  # append P / P_max (the paper's model-free variant)
+  obs_sincos: false    # the env encodes (sin, cos) itself (else use student.encode)
+
+labeller:              # hybridrl.teachers.labeller.Labeller
+  backend: local       # serial | local | ray
+  workers: null        # null: the machine's CPU count
+  chunk_size: 256      # states per task
+
+eval:
+  teacher: true        # evaluate the teacher on the same goals as the student (final evaluation)
+  final: true          # run the final evaluation at budget.eval_seeds
+  export: true         # export TorchScript + ONNX to run_dir/export
+
+hydra:
+  run:
+    dir: outputs/${algo.name}/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

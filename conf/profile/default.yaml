@@ -1,0 +1,14 @@
+# @package budget
+# Whole N = 2 pipeline (demos, BC, two DAgger rounds, evaluation, export) in < 15 min on 2 cores.
+name: default
+demo_episodes: 400        # teacher episodes (settled ones kept)
+dagger_rounds: 2          # DAgger rounds after BC
+dagger_episodes: 300      # student episodes per round (paper 1000)
+epochs: 30                # fit epochs (paper: up to 100)
+round_eval_episodes: 100  # held-out rollouts per round (stopping rule)
+eval_episodes: 200        # final evaluation episodes per seed (paper 500)
+eval_seeds: [1000]        # evaluation seeds (paper: 1000 and 2000)
+eval_batch: null          # envs stepped at once in evaluation (null: all)
+rollout_batch: 256        # envs stepped at once in training rollouts
+sac_frames: 20000         # env steps of SAC + HER / fine-tuning
+td3bc_updates: 2000       # gradient steps of TD3+BC

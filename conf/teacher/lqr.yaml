@@ -1,0 +1,7 @@
+# The slow-model LQR (hybridrl.teachers.lqr): a cheap teacher for smoke tests.
+name: lqr
+supported_n: [1, 2, 3]
+canon: null
+estimator: false
+gate_radius: 0.03
+hysteresis_comp: false

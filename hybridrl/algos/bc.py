@@ -1,0 +1,66 @@
+"""Behavior cloning on settled teacher rollouts (paper, "Distillation with DAgger", and
+Algorithm 1, lines 1-3).
+
+Collects ``budget.demo_episodes`` teacher episodes on teacher-admitted goals (or reads a schema
+dataset from ``algo.dataset_in``), keeps the settled ones, fits a fresh student
+(``common.fit_student``: MSE on tanh(mu), hold-phase weight) and reports the action error on the
+held-out teacher states (the validation episodes) beside the held-out settled success.
+
+Run directory: ``data/round_0`` (the demonstrations, schema dataset), ``fits/bc.state``
+(per-epoch fit state), ``checkpoints/bc.pt``, ``bc_state.json`` (completed stages).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..data import schema as S
+from ..policy import load_checkpoint, save_checkpoint
+from . import common as C
+
+
+def demonstrations(cfg: dict, ctx: C.Context) -> tuple:
+    """The round-0 dataset: ``algo.dataset_in`` if given, the run's saved demos on resume,
+    else fresh teacher rollouts (saved atomically to ``data/round_0``).  -> (data, stats)."""
+    path = Path(ctx.run_dir) / "data" / "round_0"
+    stats_path = Path(ctx.run_dir) / "data" / "round_0.json"
+    src = cfg["algo"].get("dataset_in")
+    if src:
+        obs_dim = ctx.make_env(1, 0).obs_dim
+        data = S.conform(S.load_dataset(src, required=S.SUPERVISED_KEYS), obs_dim, ctx.params.n)
+        stats = {"source": str(src), "transitions": int(data.batch_size[0])}
+    elif ctx.resume and path.exists() and stats_path.exists():
+        data, stats = S.load_dataset(path), C.read_json(stats_path)
+        return data, stats
+    else:
+        b = cfg["budget"]
+        data, stats = C.teacher_demos(ctx, int(b["demo_episodes"]), int(cfg["seed"]),
+                                      int(b.get("rollout_batch", 256)),
+                                      keep=cfg["algo"].get("demo_keep", "settled"))
+    S.save_dataset(data, path)
+    C.write_json(stats_path, stats)
+    for k in ("settled", "collision", "transitions"):
+        if k in stats:
+            ctx.log(f"demos/{k}", stats[k], 0)
+    return data, stats
+
+
+def run(cfg: dict, ctx: C.Context) -> dict:
+    """BC: demonstrations, one fit, held-out figures.  Returns the summary (with ``actor``)."""
+    run_dir = Path(ctx.run_dir)
+    data, stats = demonstrations(cfg, ctx)
+    ck = run_dir / "checkpoints" / "bc.pt"
+    state = C.read_json(run_dir / "bc_state.json", {}) if ctx.resume else {}
+    if state.get("fit_done") and ck.exists():
+        actor, saved = load_checkpoint(ck)
+        info = saved["info"]
+    else:
+        sel = C.selection_fn(ctx, cfg, 90_000 + int(cfg["seed"])) \
+            if cfg["fit"]["select"] == "success" else None
+        actor, info = C.fit_student(ctx, cfg, data, "bc", int(cfg["seed"]), sel)
+        save_checkpoint(actor, ck, {"info": info})
+        C.write_json(run_dir / "bc_state.json", {"fit_done": True})
+    ctx.log("bc/heldout_action_rms", info.get("action_rms"), 0)
+    return {"actor": actor, "demos": stats, "fit": info,
+            "heldout_action_rms": info.get("action_rms"),
+            "dataset": str(run_dir / "data" / "round_0"), "checkpoint": str(ck)}

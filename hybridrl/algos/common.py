@@ -1,0 +1,597 @@
+"""Shared parts of the learning algorithms: the run context, rollouts into the replay schema,
+goal-sampler wrappers (teacher-admitted goals, hard regions), the supervised fit of the student
+(paper, "Distillation with DAgger": MSE on tanh(mu), targets clipped to +-0.999, Adam 1e-3,
+batches of 2048, hold-phase weight 1 + w_h), evaluation and atomic run-state files.
+
+Every algorithm is ``run(cfg, ctx) -> dict`` with ``cfg`` the resolved config (a plain dict) and
+``ctx`` a ``Context``.  Config sections the algorithms read (documented in ``conf/``):
+``algo`` (the algorithm's own options), ``student`` (network), ``fit`` (supervised fitting),
+``budget`` (episodes, epochs, evaluation sizes), ``eval``, ``seed``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from ..data import schema as S
+from ..envs.goal_env import HybridArmEnv
+from ..eval.protocol import PolicyAdapter, evaluate
+from ..plant.params import ArmParams
+from ..policy import StudentActor, config_hash, export, load_checkpoint, save_checkpoint
+
+
+# ----------------------------------------------------------------------------------------------
+# context
+# ----------------------------------------------------------------------------------------------
+class _NullBar:
+    def __init__(self, *a, **k):
+        pass
+
+    def update(self, n=1):
+        pass
+
+    def set_postfix(self, *a, **k):
+        pass
+
+    def close(self):
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+class _NullWriter:
+    def add_scalar(self, *a, **k):
+        pass
+
+    def flush(self):
+        pass
+
+    def close(self):
+        pass
+
+
+@dataclass
+class Context:
+    """What an algorithm gets besides its config.
+
+    run_dir: the run directory (checkpoints, datasets, export).  writer: a TensorBoard
+    ``SummaryWriter`` (or anything with ``add_scalar``).  params: the arm's ``ArmParams``.
+    make_teacher: ``() -> protocol policy`` (the teacher acting on the env).  factory: picklable
+    teacher factory for the labeller pool (``factory()`` has ``label`` and ``canonicalize``).
+    labeller: a ``hybridrl.teachers.labeller.Labeller`` over ``factory``.  goal_sampler: the
+    task's goal sampler (nominal model).  env_kwargs: extra ``HybridArmEnv`` options (obs
+    options).  resume: continue from the run directory's last completed round or epoch.
+    progress: ``(desc, total) -> bar`` with ``update(n)``/``close()`` (tqdm in scripts).
+    """
+
+    run_dir: Path
+    params: ArmParams
+    make_teacher: Callable[[], Any] | None = None
+    factory: Any = None
+    labeller: Any = None
+    goal_sampler: Any = None
+    writer: Any = field(default_factory=_NullWriter)
+    env_kwargs: dict = field(default_factory=dict)
+    resume: bool = False
+    progress: Callable = _NullBar
+    seed: int = 0
+    _teacher_local: Any = None
+
+    def make_env(self, batch: int, seed: int, goal_sampler=None, **kw) -> HybridArmEnv:
+        """A normalized-action env of ``batch`` envs on the plant, goals from ``goal_sampler``
+        (default: the task's)."""
+        return HybridArmEnv(self.params, batch_size=batch, seed=int(seed),
+                            goal_sampler=goal_sampler or self.goal_sampler,
+                            **{**self.env_kwargs, **kw})
+
+    def teacher(self):
+        """A local teacher object (``factory()``): ``canonicalize`` and ``label``."""
+        if self._teacher_local is None:
+            self._teacher_local = self.factory()
+        return self._teacher_local
+
+    def log(self, tag: str, value: float, step: int) -> None:
+        if value is not None and math.isfinite(float(value)):
+            self.writer.add_scalar(tag, float(value), int(step))
+
+
+# ----------------------------------------------------------------------------------------------
+# atomic small files
+# ----------------------------------------------------------------------------------------------
+def write_json(path, obj) -> None:
+    """Write JSON atomically (temp file, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=_json_default))
+    os.replace(tmp, path)
+
+
+def read_json(path, default=None):
+    path = Path(path)
+    return json.loads(path.read_text()) if path.exists() else default
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    return str(o)
+
+
+def torch_save_atomic(obj, path) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------------------------
+# goal samplers
+# ----------------------------------------------------------------------------------------------
+class AdmittedGoalSampler:
+    """Goals of ``base`` that the teacher's canonicalization admits, with q_goal := Canon(p_goal).
+
+    ``canonicalize(p_goal [G, 3]) -> (q_goal [G, 2N], ok [G])``.  Rejection-samples the base
+    sampler in batches; ``n_drawn``/``n_rejected`` count draws.  Used for every *training*
+    rollout, so that the env's ``goal_q`` is the canonical posture the teacher tracks (the
+    labels of Algorithm 1, line 2).
+    """
+
+    def __init__(self, base, canonicalize, max_rounds: int = 50):
+        self.base, self.canonicalize, self.max_rounds = base, canonicalize, int(max_rounds)
+        self.n_drawn = self.n_rejected = 0
+
+    def sample(self, n: int, generator=None, dtype=torch.float32, device=None):
+        ps, qs, count = [], [], 0
+        for _ in range(self.max_rounds):
+            if count >= n:
+                break
+            m = max(n - count, 4) + (n - count) // 8
+            p, _ = self.base.sample(m, generator, dtype=torch.float64, device=device)
+            q, ok = self.canonicalize(p.double().cpu().numpy())
+            ok = torch.as_tensor(np.asarray(ok), dtype=torch.bool)
+            q = torch.as_tensor(np.asarray(q), dtype=torch.float64)
+            self.n_drawn += m
+            self.n_rejected += int((~ok).sum())
+            ps.append(p[ok])
+            qs.append(q[ok])
+            count += int(ok.sum())
+        if count < n:
+            raise RuntimeError(f"the teacher admitted {count} of {self.n_drawn} goals drawn, "
+                               f"fewer than the n={n} requested")
+        p = torch.cat(ps)[:n].to(dtype)
+        q = torch.cat(qs)[:n].to(dtype)
+        return p, q
+
+
+def goal_features(params: ArmParams, p_goal: torch.Tensor, q_goal: torch.Tensor) -> dict:
+    """Diagnostic coordinates of goals (paper, "Placed labels close half the gap").
+
+    reach: |p_goal| (m, from the base origin); bend: norm of the pitch-joint angles of q_goal
+    (rad); base_yaw: |theta_1| of q_goal (rad).  p_goal: [G, 3], q_goal: [G, 2N] -> {name: [G]}.
+    """
+    th = q_goal[..., 0::2]
+    pitch = [i for i in range(params.n) if params.is_pitch(i)]
+    bend = th[..., pitch].norm(dim=-1) if pitch else torch.zeros_like(th[..., 0])
+    return {"reach": p_goal.norm(dim=-1), "bend": bend, "base_yaw": th[..., 0].abs()}
+
+
+class RegionGoalSampler:
+    """Hard-region goals: rejection-samples ``base`` for goals inside a region given by
+    thresholds on ``goal_features`` (paper: "reach below 0.317 m or bend above 0.6 rad").
+
+    region: dict with any of ``reach_max``, ``reach_min`` (m), ``bend_min``, ``bend_max``,
+    ``yaw_min``, ``yaw_max`` (rad) and ``combine`` ("any": a goal inside any threshold counts,
+    "all": inside every one).  Wrap the ``AdmittedGoalSampler`` so that bend is measured on the
+    canonical posture.
+    """
+
+    KEYS = {"reach_max": ("reach", "lt"), "reach_min": ("reach", "gt"),
+            "bend_min": ("bend", "gt"), "bend_max": ("bend", "lt"),
+            "yaw_min": ("base_yaw", "gt"), "yaw_max": ("base_yaw", "lt")}
+
+    def __init__(self, base, params: ArmParams, region: dict, max_rounds: int = 200):
+        region = {k: v for k, v in dict(region).items() if v is not None}
+        combine = region.pop("combine", "any")
+        unknown = set(region) - set(self.KEYS)
+        if unknown:
+            raise ValueError(f"algo.hard_region has unknown keys {sorted(unknown)}; allowed: "
+                             f"{sorted(self.KEYS) + ['combine']}")
+        if not region:
+            raise ValueError("algo.hard_region needs at least one threshold "
+                             f"({sorted(self.KEYS)})")
+        if combine not in ("any", "all"):
+            raise ValueError(f"algo.hard_region.combine={combine!r}; allowed: 'any', 'all'")
+        self.base, self.params, self.region, self.combine = base, params, region, combine
+        self.max_rounds = int(max_rounds)
+
+    def inside(self, p_goal, q_goal) -> torch.Tensor:
+        f = goal_features(self.params, p_goal.double(), q_goal.double())
+        tests = []
+        for k, v in self.region.items():
+            name, op = self.KEYS[k]
+            tests.append(f[name] < v if op == "lt" else f[name] > v)
+        t = torch.stack(tests)
+        return t.any(0) if self.combine == "any" else t.all(0)
+
+    def sample(self, n: int, generator=None, dtype=torch.float32, device=None):
+        ps, qs, count, drawn = [], [], 0, 0
+        for _ in range(self.max_rounds):
+            if count >= n:
+                break
+            m = max(2 * (n - count), 8)
+            p, q = self.base.sample(m, generator, dtype=torch.float64, device=device)
+            keep = self.inside(p, q)
+            drawn += m
+            ps.append(p[keep])
+            qs.append(q[keep])
+            count += int(keep.sum())
+        if count < n:
+            raise RuntimeError(f"hard region {self.region} accepted {count} of {drawn} goals, "
+                               f"fewer than n={n}")
+        return torch.cat(ps)[:n].to(dtype), torch.cat(qs)[:n].to(dtype)
+
+
+# ----------------------------------------------------------------------------------------------
+# rollouts into the schema
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class Rollout:
+    """A batch of episodes flattened into the schema (episode-contiguous, env-major order)."""
+
+    data: TensorDict  # [M] transitions
+    outcome: dict  # per-episode numpy arrays: settled, collision, diverged, length, goal_ok
+    steps: int  # env steps taken (batch steps x B)
+
+
+@torch.no_grad()
+def rollout(env: HybridArmEnv, policy, episodes_offset: int = 0, round_index: int = 0,
+            teacher=None, beta: float = 0.0, rng: torch.Generator | None = None,
+            progress=None, max_steps: int | None = None) -> Rollout:
+    """Roll out the protocol policy ``policy`` (``reset(td)``, ``act(td) -> action [B, 2N]``)
+    from a fresh reset of ``env`` until every episode ended; record every transition of every
+    live episode.
+
+    teacher: a protocol policy run alongside (reset on the same goals); its action is stored as
+    ``teacher_action`` and, with probability ``beta`` per step, executed instead of the
+    policy's (DAgger's mixing).  Without a teacher, ``teacher_action`` is the executed action.
+    """
+    td = env.reset()
+    B = env.batch_size[0]
+    T = max_steps or env.max_steps
+    policy.reset(td)
+    act = policy.act
+    if teacher is not None:
+        teacher.reset(td)
+    alive = torch.ones(B, dtype=torch.bool)
+    steps, total = [], 0
+    outcome = {k: np.zeros(B, dtype=bool) for k in ("settled", "collision", "diverged")}
+    length = np.zeros(B, dtype=np.int64)
+    for t in range(T):
+        a = act(td).to(env.dtype)
+        a_t = teacher.act(td).to(env.dtype) if teacher is not None else a
+        if teacher is not None and beta > 0:
+            use_t = torch.rand(B, generator=rng) < beta
+            a = torch.where(use_t.unsqueeze(-1), a_t, a)
+        td.set("action", a)
+        out = env.step(td)
+        nxt = out.get("next")
+        rec = TensorDict({
+            S.OBS: td.get("observation"), S.ACTION: a, S.TEACHER_ACTION: a_t,
+            S.ACHIEVED: td.get("achieved_goal"), S.DESIRED: td.get("desired_goal"),
+            S.GOAL_Q: td.get("goal_q"), S.STATE: td.get("state"),
+            "alive": alive.clone(),
+            S.NEXT: TensorDict({
+                S.OBS: nxt.get("observation"), S.ACHIEVED: nxt.get("achieved_goal"),
+                S.DESIRED: nxt.get("desired_goal"), S.STATE: nxt.get("state"),
+                S.REWARD: nxt.get("reward"), S.DONE: nxt.get("done"),
+                S.TERMINATED: nxt.get("terminated"), S.TRUNCATED: nxt.get("truncated"),
+                "collision": nxt.get("collision"), "diverged": nxt.get("diverged"),
+                "settled": nxt.get("settled")}, batch_size=[B]),
+        }, batch_size=[B])
+        steps.append(rec)
+        total += int(alive.sum())
+        length += alive.numpy()
+        for k in outcome:
+            outcome[k] |= (alive & nxt.get(k).squeeze(-1)).numpy()
+        alive = alive & ~nxt.get("done").squeeze(-1)
+        if progress is not None:
+            progress(1)
+        if not alive.any():
+            break
+        td = nxt
+    traj = torch.stack(steps, 1)  # [B, T']
+    Tn = traj.shape[1]
+    traj.set(S.EPISODE, (episodes_offset + torch.arange(B)).view(B, 1, 1).expand(B, Tn, 1).clone())
+    traj.set(S.STEP, torch.arange(Tn).view(1, Tn, 1).expand(B, Tn, 1).clone())
+    traj.set(S.ROUND, torch.full((B, Tn, 1), int(round_index), dtype=torch.int64))
+    traj.set(S.WEIGHT, torch.ones(B, Tn, 1))
+    mask = traj.get("alive")
+    flat = traj[mask].exclude("alive")  # env-major, time-ordered within an episode
+    goal_ok = np.ones(B, dtype=bool)
+    for pol in (policy, teacher):
+        if pol is not None and getattr(pol, "goal_ok", None) is not None:
+            goal_ok &= np.asarray(pol.goal_ok.cpu().numpy(), dtype=bool)
+    outcome["length"] = length
+    outcome["goal_ok"] = goal_ok
+    # the env's float dtype may be float64: store the schema's float32
+    flat = flat.apply(lambda x: x.float() if x.is_floating_point() else x)
+    return Rollout(flat, outcome, total)
+
+
+def keep_episodes(data: TensorDict, episodes) -> TensorDict:
+    """Transitions of ``data`` whose ``episode`` is in ``episodes`` (iterable of ints)."""
+    ep = data.get(S.EPISODE).squeeze(-1)
+    keep = torch.isin(ep, torch.as_tensor(list(episodes), dtype=torch.int64))
+    return data[keep]
+
+
+def teacher_demos(ctx: Context, episodes: int, seed: int, batch: int, progress_desc="demos",
+                  keep: str = "settled", episode_offset: int = 0) -> tuple[TensorDict, dict]:
+    """Teacher rollouts on admitted goals (Algorithm 1, line 1).  keep: ``"settled"`` keeps
+    settled episodes only (the paper), ``"all"`` keeps everything.  -> (dataset, stats)."""
+    sampler = AdmittedGoalSampler(ctx.goal_sampler, ctx.teacher().canonicalize)
+    parts, stats = [], {"episodes": 0, "settled": 0, "collision": 0, "transitions": 0}
+    done, k = 0, 0
+    bar = ctx.progress(progress_desc, episodes)
+    t0 = time.perf_counter()
+    while done < episodes:
+        B = min(batch, episodes - done)
+        env = ctx.make_env(B, seed * 7919 + k, goal_sampler=sampler)
+        ro = rollout(env, ctx.make_teacher(), episodes_offset=episode_offset + done,
+                     round_index=0)
+        eps = np.arange(done, done + B) + episode_offset
+        o = ro.outcome
+        sel = eps[o["settled"] & o["goal_ok"]] if keep == "settled" else eps
+        parts.append(keep_episodes(ro.data, sel.tolist()))
+        stats["episodes"] += B
+        stats["settled"] += int(o["settled"].sum())
+        stats["collision"] += int(o["collision"].sum())
+        done += B
+        k += 1
+        bar.update(B)
+    bar.close()
+    data = S.cat(parts) if parts else S.empty(ctx.make_env(1, 0).obs_dim, ctx.params.n)
+    stats["transitions"] = int(data.batch_size[0])
+    stats["seconds"] = time.perf_counter() - t0
+    stats["goals_rejected"] = sampler.n_rejected
+    return data, stats
+
+
+# ----------------------------------------------------------------------------------------------
+# supervised fit
+# ----------------------------------------------------------------------------------------------
+def split_by_episode(data: TensorDict, val_frac: float, seed: int):
+    """-> (train_idx, val_idx) LongTensors; whole episodes go to one side (by a seeded draw on
+    the (round, episode) pair)."""
+    ep = data.get(S.EPISODE).squeeze(-1) + 1_000_003 * data.get(S.ROUND).squeeze(-1)
+    uniq, inv = torch.unique(ep, return_inverse=True)
+    g = torch.Generator().manual_seed(int(seed))
+    is_val = torch.rand(len(uniq), generator=g) < val_frac
+    if val_frac > 0 and not is_val.any() and len(uniq) > 1:
+        is_val[0] = True
+    v = is_val[inv]
+    return (~v).nonzero().flatten(), v.nonzero().flatten()
+
+
+def hold_weights(data: TensorDict, w_h: float, tol: float = 0.010) -> torch.Tensor:
+    """Per-sample weight [M]: sample_weight x (1 + w_h on samples already inside ``tol``)."""
+    d = (data.get(S.ACHIEVED) - data.get(S.DESIRED)).norm(dim=-1)
+    w = data.get(S.WEIGHT).squeeze(-1).float()
+    return w * (1.0 + float(w_h) * (d < tol).float())
+
+
+def new_student(cfg: dict, obs_dim: int, n: int) -> StudentActor:
+    s = cfg["student"]
+    return StudentActor(obs_dim, n, list(s["widths"]), s.get("encode", "none"),
+                        s.get("activation", "relu"))
+
+
+def fit_student(ctx: Context, cfg: dict, data: TensorDict, tag: str, seed: int,
+                select_fn: Callable | None = None) -> tuple[StudentActor, dict]:
+    """Fit a fresh student to ``data``'s teacher actions (paper, "Distillation with DAgger").
+
+    Loss: weighted MSE of tanh(mu) against targets clipped to +-``fit.target_clip`` (0.999),
+    weights ``hold_weights`` (1 + w_h inside 10 mm).  Adam at ``fit.lr``, batches of
+    ``fit.batch_size``, ``fit.epochs`` epochs, ``fit.val_frac`` of the episodes held out.
+    Checkpoint selection ``fit.select``: ``"val_mse"`` (best validation MSE) or ``"success"``
+    (settled success of ``select_fn(actor) -> rate`` every ``fit.select_every`` epochs, ties to
+    the lower validation MSE), or ``"last"``.  Resumable per epoch: the fit's state is written
+    atomically to ``run_dir/fits/<tag>.state`` after every epoch.
+    Returns (best actor, info with val_mse, action_rms, epochs, best_epoch).
+    """
+    f = cfg["fit"]
+    epochs, bs, lr = int(f["epochs"]), int(f["batch_size"]), float(f["lr"])
+    clip, w_h, select = float(f["target_clip"]), float(f["w_h"]), f["select"]
+    if select not in ("val_mse", "success", "last"):
+        raise ValueError(f"fit.select={select!r}; allowed: 'val_mse', 'success', 'last'")
+    if select == "success" and select_fn is None:
+        raise ValueError("fit.select='success' needs held-out rollouts (select_fn)")
+    obs = data.get(S.OBS).float()
+    target = data.get(S.TEACHER_ACTION).float().clamp(-clip, clip)
+    weight = hold_weights(data, w_h)
+    tr, va = split_by_episode(data, float(f["val_frac"]), seed)
+    if len(tr) == 0:
+        raise ValueError(f"fit {tag}: no training samples (dataset of {len(obs)} transitions)")
+    state_path = Path(ctx.run_dir) / "fits" / f"{tag}.state"
+    torch.manual_seed(int(seed))
+    actor = new_student(cfg, obs.shape[-1], ctx.params.n)
+    actor.set_normalization(obs[tr])
+    opt = torch.optim.Adam(actor.parameters(), lr=lr)
+    st = {"epoch": 0, "best": None, "best_score": None, "history": []}
+    if ctx.resume and state_path.exists():
+        saved = torch.load(state_path, map_location="cpu", weights_only=False)
+        actor.load_state_dict(saved["actor"])
+        opt.load_state_dict(saved["opt"])
+        st = saved["st"]
+
+    def val_metrics(model):
+        if len(va) == 0:
+            return float("nan"), float("nan")
+        with torch.no_grad():
+            pred = model(obs[va])
+            err = (pred - target[va]) ** 2
+            wv = weight[va]
+            mse_w = float((err.mean(-1) * wv).sum() / wv.sum())
+            rms = float(err.mean().sqrt())
+        return mse_w, rms
+
+    bar = ctx.progress(f"fit {tag}", epochs)
+    bar.update(st["epoch"])
+    for ep in range(st["epoch"], epochs):
+        g = torch.Generator().manual_seed(int(seed) * 100_003 + ep)
+        perm = tr[torch.randperm(len(tr), generator=g)]
+        actor.train()
+        tot, cnt = 0.0, 0
+        for i in range(0, len(perm), bs):
+            idx = perm[i:i + bs]
+            pred = actor(obs[idx])
+            w = weight[idx]
+            loss = (((pred - target[idx]) ** 2).mean(-1) * w).sum() / w.sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            tot += float(loss.detach()) * len(idx)
+            cnt += len(idx)
+        actor.eval()
+        mse, rms = val_metrics(actor)
+        rec = {"epoch": ep + 1, "train_loss": tot / max(cnt, 1), "val_mse": mse, "action_rms": rms}
+        score = None
+        if select == "val_mse":
+            score = -mse if math.isfinite(mse) else -rec["train_loss"]
+        elif select == "success":
+            every = int(f.get("select_every", 1))
+            if (ep + 1) % every == 0 or ep + 1 == epochs:
+                rate = float(select_fn(actor))
+                rec["select_success"] = rate
+                score = rate - 1e-6 * (mse if math.isfinite(mse) else 0.0)
+        else:
+            score = ep
+        if score is not None and (st["best_score"] is None or score > st["best_score"]):
+            st["best_score"] = score
+            st["best"] = {"epoch": ep + 1, "state_dict": {k: v.clone() for k, v in
+                                                          actor.state_dict().items()},
+                          **{k: v for k, v in rec.items() if k != "epoch"}}
+        st["history"].append(rec)
+        st["epoch"] = ep + 1
+        for k, v in rec.items():
+            if k != "epoch":
+                ctx.log(f"{tag}/{k}", v, ep + 1)
+        torch_save_atomic({"actor": actor.state_dict(), "opt": opt.state_dict(), "st": st},
+                          state_path)
+        bar.update(1)
+        bar.set_postfix(val_mse=f"{mse:.4f}")
+    bar.close()
+    best = new_student(cfg, obs.shape[-1], ctx.params.n)
+    best.load_state_dict(st["best"]["state_dict"] if st["best"] else actor.state_dict())
+    best.eval()
+    info = {"epochs": st["epoch"], "best_epoch": st["best"]["epoch"] if st["best"] else None,
+            "val_mse": st["best"].get("val_mse") if st["best"] else None,
+            "action_rms": st["best"].get("action_rms") if st["best"] else None,
+            "select_success": st["best"].get("select_success") if st["best"] else None,
+            "train_samples": int(len(tr)), "val_samples": int(len(va))}
+    return best, info
+
+
+# ----------------------------------------------------------------------------------------------
+# evaluation
+# ----------------------------------------------------------------------------------------------
+def student_policy(actor: StudentActor) -> PolicyAdapter:
+    def fn(obs):
+        with torch.no_grad():
+            return actor(obs.float())
+    return PolicyAdapter(fn)
+
+
+def eval_student(ctx: Context, actor, episodes: int, seed: int, batch: int | None = None,
+                 goal_sampler=None) -> dict:
+    """The protocol on the task's goals: summary dict (success/collision rates with Wilson
+    intervals, mean steps to settle, final distance)."""
+    pol = actor if hasattr(actor, "act") else student_policy(actor)
+    bar = ctx.progress(f"eval seed {seed}", None)
+    r = evaluate(pol, ctx.params, episodes=int(episodes), seed=int(seed),
+                 goal_sampler=goal_sampler or ctx.goal_sampler, batch=batch,
+                 env_kwargs=ctx.env_kwargs, progress=bar.update)
+    bar.close()
+    return r.summary()
+
+
+def selection_fn(ctx: Context, cfg: dict, seed: int):
+    """Held-out settled success (``fit.select_episodes`` rollouts on a training-side seed)."""
+    n = int(cfg["fit"].get("select_episodes", 100))
+    sampler = AdmittedGoalSampler(ctx.goal_sampler, ctx.teacher().canonicalize)
+
+    def fn(actor):
+        return eval_student(ctx, actor, n, seed, goal_sampler=sampler)["success"]["rate"]
+    return fn
+
+
+def final_evaluation(ctx: Context, cfg: dict, actor, tag: str = "final") -> dict:
+    """Evaluate ``actor`` (and optionally the teacher on the same goals) at the evaluation seeds
+    of ``budget.eval_seeds`` with ``budget.eval_episodes`` each."""
+    out = {}
+    b = cfg["budget"]
+    for s in b["eval_seeds"]:
+        out[f"student_seed{s}"] = eval_student(ctx, actor, int(b["eval_episodes"]), int(s),
+                                               batch=b.get("eval_batch"))
+        if cfg.get("eval", {}).get("teacher", False) and ctx.make_teacher is not None:
+            out[f"teacher_seed{s}"] = eval_student(ctx, ctx.make_teacher(),
+                                                   int(b["eval_episodes"]), int(s),
+                                                   batch=b.get("eval_batch"))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# export
+# ----------------------------------------------------------------------------------------------
+def export_metadata(ctx: Context, cfg: dict, extra: dict | None = None) -> dict:
+    p = ctx.params
+    env = ctx.make_env(1, 0)
+    layout = {k: [s.start, s.stop] for k, s in env.obs_layout.items()}
+    return {
+        "N": p.n, "obs_dim": env.obs_dim, "obs_layout": layout,
+        "obs_options": {"obs_pressure": env.obs_pressure, "obs_sincos": env.obs_sincos},
+        "encoding": cfg["student"].get("encode", "none"),
+        "action_map": "tau_i = a[2i] * tau_max; P_cmd_i = (a[2i+1] + 1) / 2 * P_max "
+                      "(hybridrl.actions.action_to_commands); inner feedback-linearizing "
+                      "pressure loop lambda_P = 50 1/s",
+        "limits": {"tau_max": p.tau_max, "P_max": p.P_max, "mdot_max": p.mdot_max},
+        "dt": 0.005, "task": cfg.get("task", {}).get("name"),
+        "teacher": cfg.get("teacher", {}).get("name"), "algo": cfg["algo"]["name"],
+        "config_hash": config_hash(cfg), **(extra or {}),
+    }
+
+
+def export_student(ctx: Context, cfg: dict, actor, extra: dict | None = None) -> dict:
+    """Write ``run_dir/export/student.{pt,onnx,json}``."""
+    return export(actor, Path(ctx.run_dir) / "export" / "student",
+                  export_metadata(ctx, cfg, extra))
+
+
+__all__ = ["AdmittedGoalSampler", "Context", "RegionGoalSampler", "Rollout", "eval_student",
+           "export_student", "final_evaluation", "fit_student", "goal_features",
+           "hold_weights", "keep_episodes", "load_checkpoint", "new_student", "read_json",
+           "rollout", "save_checkpoint", "selection_fn", "split_by_episode", "teacher_demos",
+           "torch_save_atomic", "write_json"]

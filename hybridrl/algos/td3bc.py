@@ -1,0 +1,3 @@
+"""placeholder"""
+def run(cfg, ctx):
+    raise NotImplementedError
