@@ -148,6 +148,7 @@ def hysteresis_loop(p: ArmParams, window=None, cycles: int = 3, n_pts: int = 400
             # gives z at every point of the branch.
             phi = kresling.phi_of_length(p, path)
             zb = kresling.bouc_wen_update(p, z.expand(n_pts), phi - phi[0])
+            zb = torch.cat([z.reshape(1), zb[1:]])  # the branch starts where the last ended
             z = zb[-1]
             Ls.append(path)
             Fs.append(kresling.crease_force(p, path, zb))
@@ -207,7 +208,9 @@ def normalized_mass_matrix(p: ArmParams, q: torch.Tensor) -> torch.Tensor:
     """|M_ij| / sqrt(M_ii M_jj).  q: [..., 2N] -> [..., 2N, 2N]."""
     M = mass_matrix(p, q)
     d = torch.diagonal(M, dim1=-2, dim2=-1).sqrt()
-    return M.abs() / (d.unsqueeze(-1) * d.unsqueeze(-2))
+    r = M.abs() / (d.unsqueeze(-1) * d.unsqueeze(-2))
+    eye = torch.eye(M.shape[-1], dtype=torch.bool, device=M.device)
+    return torch.where(eye, torch.ones_like(r), r)  # exactly 1, not 1 - round-off
 
 
 def coupling_stats(p: ArmParams, r: torch.Tensor) -> dict:
