@@ -78,7 +78,13 @@ def main():
     ap.add_argument("--horizon", type=int, default=25)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=str, default="outputs/bench_mpc", help="folder for the table")
+    ap.add_argument("--solver-setting", action="append", default=[], metavar="KEY=VALUE",
+                    help="extra PIQP setting for both paths, e.g. eps_abs=1e-6 (repeatable)")
     a = ap.parse_args()
+    settings = {}
+    for kv in a.solver_setting:
+        k, _, v = kv.partition("=")
+        settings[k] = int(v) if v.lstrip("-").isdigit() else (v == "True" if v in ("True", "False") else float(v))
     torch.set_num_threads(1)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     p = presets(a.n)
@@ -88,7 +94,7 @@ def main():
     targets = sample_targets(p, n_ep, gen)
     q_home = torch.tensor([[0.0, p.L_rest] * p.n], dtype=torch.float64)
     x_home, _ = equilibrium_state(p, q_home)
-    mpc = TwoTimescaleMPC(p, horizon=a.horizon, num_threads=1)
+    mpc = TwoTimescaleMPC(p, horizon=a.horizon, num_threads=1, solver_settings=settings)
     record = []
     colliding = failures = 0
     final_err = []
@@ -128,7 +134,8 @@ def main():
             S = np.diag(1 / qp.s)
             rebuilt_qps[id(qp)] = StageQP(qp.Ad, qp.Bd_s @ S, qp.Q, S @ qp.R_s @ S, qp.Qf, qp.H,
                                           qp.s, backend="qpsolvers", qp_solver="piqp",
-                                          kkt_solver=qp.kkt_solver, num_threads=1)
+                                          kkt_solver=qp.kkt_solver, num_threads=1,
+                                          solver_settings=settings)
         s = rebuilt_qps[id(qp)].solve(r["dx0"], r["u_lo"], r["u_hi"], r["x_lo"], r["x_hi"])
         reb_t.append(s.t_total)
         reb_cpu.append(s.t_cpu)
@@ -148,13 +155,34 @@ def main():
         met_wall=bool(cached.get("n") and cached["median_ms"] < 1.0 and cached["p95_ms"] < 2.0),
         met_cpu=bool(cached.get("n") and cached["cpu"]["median_ms"] < 1.0 and cached["cpu"]["p95_ms"] < 2.0),
         load_avg_1min=os.getloadavg()[0], cpus=os.cpu_count(), machine=platform.processor() or platform.machine(),
-        kkt_solver="sparse_multistage", threads=1,
+        kkt_solver="sparse_multistage", threads=1, solver_settings=settings,
     )
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
+    res["replay_warm"] = replay_warm(record, settings)
     (out / f"bench_mpc_n{a.n}.json").write_text(json.dumps(res, indent=1))
     (out / f"bench_mpc_n{a.n}.md").write_text(markdown(res))
     print(json.dumps(res))
+
+
+def replay_warm(record, settings, reps: int = 3):
+    """The same hot-path problems solved back to back (caches warm, best of ``reps`` per
+    problem, thread CPU time): what the solver needs without the plant simulation in between."""
+    qps, best = {}, None
+    hot = [r for r in record if not r["sol"].extra["setup"]]
+    for _ in range(reps):
+        ts = []
+        for r in hot:
+            qp = r["qp"]
+            if id(qp) not in qps:
+                S = np.diag(1 / qp.s)
+                qps[id(qp)] = StageQP(qp.Ad, qp.Bd_s @ S, qp.Q, S @ qp.R_s @ S, qp.Qf, qp.H, qp.s,
+                                      kkt_solver=qp.kkt_solver, num_threads=1,
+                                      solver_settings=settings)
+                qps[id(qp)].solve(r["dx0"], r["u_lo"], r["u_hi"], r["x_lo"], r["x_hi"])
+            ts.append(qps[id(qp)].solve(r["dx0"], r["u_lo"], r["u_hi"], r["x_lo"], r["x_hi"]).t_cpu)
+        best = np.asarray(ts) if best is None else np.minimum(best, ts)
+    return _stats(best if best is not None else [])
 
 
 def mpc_outer_times(record):
@@ -182,10 +210,13 @@ def markdown(r):
         f"| Python around the solver | {f(c['python_overhead'])} | {f(c['python_overhead'], 'p95_ms')} |",
         f"| whole outer step (feedforward, bounds, QP) | {f(c['outer_step'])} | {f(c['outer_step'], 'p95_ms')} |",
         f"| first solve of a reference (linearize excluded, setup included) | {f(c['first_solve_with_setup'])} | {f(c['first_solve_with_setup'], 'p95_ms')} |",
+        f"| same problems replayed back to back (warm caches, CPU, best of 3) | {f(r['replay_warm'])} | {f(r['replay_warm'], 'p95_ms')} |",
         "",
         f"Median interior-point iterations {c['iterations_median']}; colliding steps "
         f"{r['colliding_steps']}; failed solves {r['failures']}; cached vs rebuilt max relative "
-        f"difference of the first input {r['cached_rebuilt_max_rel_diff_du0']:.1e}.",
+        f"difference of the first input {r['cached_rebuilt_max_rel_diff_du0']:.1e}; PIQP settings "
+        f"beyond the defaults: {r['solver_settings'] or 'none'} (plus kkt_solver=sparse_multistage, "
+        f"num_threads=1).",
     ]
     return "\n".join(lines) + "\n"
 

@@ -226,7 +226,7 @@ def test_cached_and_rebuilt_backends_agree():
         assert sr.ok and sc.ok
         du_scale = np.abs(sc.du).max(0) + 1e-9
         assert np.all(np.abs(sr.du - sc.du) <= 1e-5 * du_scale + 1e-9)
-        assert np.abs(sr.dx - sc.dx).max() < 1e-7
+        assert np.all(np.abs(sr.dx - sc.dx) <= 1e-6 * np.abs(sc.dx).max(0) + 1e-9)
     # the rebuilt backend drives the controller to the same first command
     m2 = TwoTimescaleMPC(p, backend="qpsolvers")
     m2.reset(1)

@@ -56,6 +56,9 @@ from .pressure import FeedbackLinearizingLoop
 from .qp import BACKENDS, StageQP, terminal_weight
 
 
+DEFAULT_SOLVER_SETTINGS = {"preconditioner_iter": 2}
+
+
 class TwoTimescaleMPC:
     """Two-timescale MPC controller (``hybridrl.teachers.base.Controller``).
 
@@ -94,7 +97,12 @@ class TwoTimescaleMPC:
         self.backend, self.qp_solver, self.terminal = backend, qp_solver, terminal
         self.relin_tol = (float(relin_tol[0]), float(relin_tol[1]))
         self.num_threads = int(num_threads)
-        self.solver_settings = dict(solver_settings or {})
+        # PIQP settings beyond kkt_solver/num_threads.  Default: 2 Ruiz equilibration passes
+        # instead of 10, which takes the median interior-point iterations from 9 to 7 on the
+        # closed-loop problems at N = 3 and moves the first input by < 1 Pa and < 1e-7 N m
+        # (docs/results_mpc.md); pass {} for PIQP's defaults.
+        self.solver_settings = (dict(DEFAULT_SOLVER_SETTINGS) if solver_settings is None
+                                else dict(solver_settings))
         n = p_model.n
         self.Q = np.diag(np.tile(np.asarray(state_weights, dtype=float), n))
         self.R = np.diag(np.tile(np.asarray(input_weights, dtype=float), n))
@@ -105,6 +113,9 @@ class TwoTimescaleMPC:
             t = touching_angle(p_model, i)
             if not math.isinf(t):
                 th_lim[i] = t - self.collision_margin
+        if np.any(th_lim <= 0):
+            raise ValueError(f"collision_margin={collision_margin!r} rad leaves no admissible pitch "
+                             f"angle (touching angles {[touching_angle(p_model, i) for i in range(n)]})")
         self.theta_limit = th_lim  # [N] rad, |theta_i| bound (inf on yaw joints)
         self.record = None  # set to a list to record every solve (benchmarks)
         self.qp_hook = None  # test hook: f(env, StageQP) called before every solve

@@ -44,6 +44,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 
 BACKENDS = ("piqp", "qpsolvers")
+_PIQP_SOLVED = None  # piqp.PIQP_SOLVED, bound on first use (piqp is imported lazily)
 
 
 @dataclass
@@ -170,7 +171,10 @@ class StageQP:
 
     # ------------------------------------------------------------------------------------------
     def _new_piqp(self):
+        global _PIQP_SOLVED
         import piqp
+
+        _PIQP_SOLVED = piqp.PIQP_SOLVED
 
         s = piqp.SparseSolver()
         s.settings.kkt_solver = getattr(piqp.KKTSolver, self.kkt_solver)
@@ -206,10 +210,9 @@ class StageQP:
                           np.full((self.H, self.nx), np.nan), **kw)
 
     def _solve_piqp(self) -> QPSolution:
-        import piqp
-
-        if np.any(self.x_l > self.x_u):
-            # PIQP rejects inverted bounds as invalid data; this is an infeasible QP.
+        if self.bounds_hook is not None and np.any(self.x_l > self.x_u):
+            # PIQP rejects inverted bounds as invalid data; this is an infeasible QP.  (Callers'
+            # own boxes are ordered by construction; only the test hook can invert them.)
             return self._fail("infeasible (inverted bounds)")
         if self._solver is None:
             self._solver = self._new_piqp()
@@ -218,17 +221,17 @@ class StageQP:
         else:
             self._solver.update(b=self.b, x_l=self.x_l, x_u=self.x_u)
         status = self._solver.solve()
-        res = self._solver.result  # one conversion of the C++ result (each access copies it)
+        res = self._solver.result
         info = res.info
-        kw = dict(iterations=int(info.iter), t_setup=float(info.setup_time),
-                  t_update=float(info.update_time), t_solve=float(info.solve_time))
-        if status != piqp.PIQP_SOLVED:
+        kw = dict(iterations=info.iter, t_setup=info.setup_time, t_update=info.update_time,
+                  t_solve=info.solve_time)
+        if status != _PIQP_SOLVED:
             return self._fail(str(status), **kw)
         w = res.x
-        if not np.all(np.isfinite(w)):
+        if not np.isfinite(w).all():
             return self._fail("non-finite solution", **kw)
         du, dx = self._unpack(w)
-        return QPSolution(True, str(status), du, dx, **kw)
+        return QPSolution(True, "solved", du, dx, **kw)
 
     def _solve_qpsolvers(self) -> QPSolution:
         import qpsolvers
