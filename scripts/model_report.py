@@ -80,7 +80,8 @@ def main():
         chunks.append(C.normalized_mass_matrix(p, q[s:s + a.chunk]))
     r = torch.cat(chunks)
     out.update(C.coupling_stats(p, r))
-    out.update(C.holding_figures(p, q))
+    q_above = C.sample_configurations(p, a.configs, g, L_lo=p.L_rest)  # the goals' length box
+    out.update(C.holding_figures(p, q, q_above))
     out["paper"] = C.PAPER
     out["wall_s"] = time.time() - t0
     print(json.dumps(_clean(out)))

@@ -435,13 +435,13 @@ def bent_postures(p: ArmParams) -> dict:
     return out
 
 
-def holding_figures(p: ArmParams, q: torch.Tensor, fraction: float = 0.8) -> dict:
-    """Holding-pressure figures: the worst case, medians over the configurations q [S, 2N], and
-    the longest extension each bellows holds within ``fraction`` P_max in ``bent_postures``."""
+def holding_figures(p: ArmParams, q: torch.Tensor, q_above: torch.Tensor | None = None,
+                    fraction: float = 0.8) -> dict:
+    """Holding-pressure figures: the worst case, medians over the configurations q [S, 2N]
+    (and over q_above [S', 2N], drawn with lengths above rest as the goals are), and the
+    longest extension each bellows holds within ``fraction`` P_max in ``bent_postures``."""
     wc = worst_case_holding_pressure(p)
     P = holding_pressures(p, q)
-    q_up = q.clone()
-    q_up[:, 1::2] = q_up[:, 1::2].clamp_min(p.L_rest)  # lengths above rest (the goals' box)
     out = {
         "worst_case_holding_pressure_kpa": wc["P"] / 1e3,
         "worst_case_bellows": wc["bellows"] + 1,
@@ -454,6 +454,12 @@ def holding_figures(p: ArmParams, q: torch.Tensor, fraction: float = 0.8) -> dic
             name: [1e3 * max_holdable_extension(p, qq, i, fraction * p.P_max) for i in range(p.n)]
             for name, qq in bent_postures(p).items()},
     }
+    if q_above is not None:
+        Pa = holding_pressures(p, q_above)
+        out["median_holding_pressure_above_rest_kpa"] = Pa.median().item() / 1e3
+        out["median_max_holding_pressure_above_rest_kpa"] = Pa.max(-1).values.median().item() / 1e3
+        out["fraction_configs_above_rest_holdable"] = (
+            (Pa.max(-1).values <= fraction * p.P_max).double().mean().item())
     return out
 
 
