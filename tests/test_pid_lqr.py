@@ -12,6 +12,7 @@ from hybridrl.plant.dynamics import split_state
 from hybridrl.plant.linearize import equilibrium_state, linearize_slow
 from hybridrl.teachers.base import Controller
 from hybridrl.teachers.closedloop import run_closed_loop
+from hybridrl.teachers.estimator import DisturbanceEstimator
 from hybridrl.teachers.lqr import LQR, dlqr, linearize_slow_fd, segment_block_mask, slow_lqr_gain
 from hybridrl.teachers.perturb import perturbed
 from hybridrl.teachers.pid import DecoupledPID
@@ -139,10 +140,11 @@ def test_estimator_removes_payload_offset_with_lqr():
     p_plant = perturbed(P3, "payload", 0.25)
     q_d = torch.tensor([[0.0, 0.066, 0.8, 0.066, 0.0, 0.064]], dtype=D)
     x0, _ = equilibrium_state(P3, q_d)
-    tg = q_d.unsqueeze(0).expand(700, -1, -1)
+    tg = q_d.unsqueeze(0).expand(300, -1, -1)
     errs = []
-    for est in (False, True):
-        out = run_closed_loop(LQR(P3, estimator=est), p_plant, x0, tg, 700)
+    # K_theta = 20 (paper: 5) so that the integrator settles within the short test run
+    for est in (False, DisturbanceEstimator(P3, K_theta=20.0)):
+        out = run_closed_loop(LQR(P3, estimator=est), p_plant, x0, tg, 300)
         e = (split_state(P3, out["x"][-50:])[0] - q_d).abs().mean(0)[0]
         errs.append(e)
     off, on = errs

@@ -52,7 +52,7 @@ error.  Stage 2 (bellows): kp_L in {3e5, 1e6, 3e6} x ki_L in {1e7, 3e7, 1e8} x k
 {1e3, 3e3, 1e4}, each bellows by its own RMS error.  Stage 3 repeats stage 1 (it chose the same
 gains).  Confirmation: RMS theta = (0.0028, 0.0216, 0.0011) rad, RMS L = (0.080, 0.028, 0.016)
 mm.  ki_L and kd_L ended on the grid's upper edge (the bellows error is already below 0.1 mm).
-The yaw-3 joint's tiny inertia (M_33 ~ 2.5e-4 kg m^2) bounds kd_th: kd dt / M > 2 is unstable
+The yaw-3 joint's tiny inertia (M_33 ~ 1.7e-4 kg m^2) bounds kd_th: kd dt / M > 2 is unstable
 at the 5 ms step, which is why one shared gain set could not be used.  Gains for N != 3 cycle
 the N = 3 per-segment values (untuned)."""
 
