@@ -1,0 +1,117 @@
+"""Score a policy with the goal-reaching protocol (paper, "Problem Setting").
+
+    python scripts/evaluate.py policy=teacher arm=n2 task=raw episodes=500 seed=1000
+    python scripts/evaluate.py policy=models/n2_student.pt episodes=500 seed=2000
+
+Keys (Hydra-style ``key=value`` overrides):
+  policy     ``teacher`` (the MPC teacher, or ``teacher_name=lqr``) or a path to an exported
+             ``.pt`` / ``.onnx`` / ``.json`` student (its metadata fixes N and the observation)
+  arm        n1 | n2 | n3 (default: the export's N, else n2)
+  task       raw | narrow | widened (default: the export's task, else raw)
+  episodes   number of goals (500 per evaluation seed in the paper)
+  seed       goal seed (evaluation seeds are 1000 and 2000)
+  mass_scale, payload   plant perturbation (the policy's model stays nominal)
+  estimator, gate_radius   teacher integral action and its gate (m)
+  diagnose   true: also print the failure diagnostic (needs the goals' canonical postures)
+  out        optional path of a JSON file for the result
+Prints a short table and, last, one JSON object.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+from tqdm import tqdm
+
+from hybridrl.envs.goals import GOAL_SAMPLERS
+from hybridrl.eval.diagnostic import diagnose
+from hybridrl.eval.protocol import PolicyAdapter, evaluate
+from hybridrl.plant import presets
+from hybridrl.teachers.goal_teacher import canonicalize, default_canon, make_teacher_policy
+
+DEFAULTS = dict(policy="teacher", arm=None, task=None, episodes=500, seed=1000, batch=None,
+                mass_scale=1.0, payload=0.0, teacher_name="mpc", estimator=False,
+                gate_radius=0.03, diagnose=False, out=None, threads=1)
+ARMS = {"n1": 1, "n2": 2, "n3": 3}
+
+
+def parse(argv) -> dict:
+    bad = [a for a in argv if "=" not in a]
+    if bad:
+        raise SystemExit(f"arguments must be key=value, got {bad}; keys: {sorted(DEFAULTS)}")
+    over = OmegaConf.from_dotlist(argv)
+    unknown = set(over) - set(DEFAULTS)
+    if unknown:
+        raise SystemExit(f"unknown key(s) {sorted(unknown)}; allowed: {sorted(DEFAULTS)}")
+    cfg = {**DEFAULTS, **OmegaConf.to_container(over)}
+    if cfg["arm"] is not None and cfg["arm"] not in ARMS:
+        raise SystemExit(f"arm={cfg['arm']!r}; allowed: {sorted(ARMS)}")
+    if cfg["task"] is not None and cfg["task"] not in ("raw", "narrow", "widened"):
+        raise SystemExit(f"task={cfg['task']!r}; allowed: raw, narrow, widened")
+    if int(cfg["episodes"]) < 1:
+        raise SystemExit(f"episodes={cfg['episodes']!r} must be >= 1")
+    return cfg
+
+
+def build(cfg: dict):
+    env_kwargs = {}
+    if cfg["policy"] == "teacher":
+        n = ARMS[cfg["arm"] or "n2"]
+        task = cfg["task"] or "raw"
+        p = presets(n)
+        pol = make_teacher_policy(p, {"name": cfg["teacher_name"], "estimator": cfg["estimator"],
+                                      "gate_radius": cfg["gate_radius"]}, task)
+        meta = {"policy": "teacher", "teacher": cfg["teacher_name"]}
+    else:
+        from hybridrl.policy import load_policy
+
+        path = Path(cfg["policy"])
+        lp = load_policy(path, threads=int(cfg["threads"]))
+        meta = dict(lp.metadata)
+        n = int(meta.get("N", ARMS.get(cfg["arm"] or "n2")))
+        if cfg["arm"] is not None and ARMS[cfg["arm"]] != n:
+            raise SystemExit(f"arm={cfg['arm']} but the export {path} is for N={n}")
+        task = cfg["task"] or meta.get("task") or "raw"
+        env_kwargs = dict(meta.get("obs_options", {}))
+        p = presets(n)
+        pol = PolicyAdapter(lp)
+        meta = {"policy": str(path), "kind": lp.kind, **{k: meta.get(k) for k in
+                                                           ("N", "task", "algo", "config_hash")}}
+    sampler = GOAL_SAMPLERS[task](p)  # goals of the nominal task
+    plant = p.replace(mass_scale=float(cfg["mass_scale"]), payload=float(cfg["payload"]))
+    return p, plant, task, pol, sampler, env_kwargs, meta
+
+
+def main(argv=None):
+    cfg = parse(sys.argv[1:] if argv is None else argv)
+    torch.set_num_threads(int(cfg["threads"]))
+    p, plant, task, pol, sampler, env_kwargs, meta = build(cfg)
+    eps = int(cfg["episodes"])
+    with tqdm(total=eps * 500, desc=f"evaluate seed {cfg['seed']}", unit="step", mininterval=2.0,
+              file=sys.stderr) as bar:
+        r = evaluate(pol, plant, episodes=eps, seed=int(cfg["seed"]), goal_sampler=sampler,
+                     batch=cfg["batch"], env_kwargs=env_kwargs, progress=bar.update)
+    out = {"config": cfg, "meta": meta, "arm": f"n{p.n}", "task": task, **r.summary()}
+    if cfg["diagnose"]:
+        q, _ = canonicalize(p, torch.as_tensor(r.records["p_goal"]), default_canon(task))
+        out["diagnostic"] = diagnose(p, r.records, q.numpy())
+    s, c = r.success, r.collision
+    print(f"{'metric':<24}{'rate':>8}{'95% CI':>20}", file=sys.stderr)
+    for name, v in (("settled success", s), ("collision", c), ("divergence", r.divergence)):
+        print(f"{name:<24}{100 * v['rate']:>7.1f}%   [{100 * v['low']:5.1f}, "
+              f"{100 * v['high']:5.1f}]", file=sys.stderr)
+    print(f"{'mean steps to settle':<24}{r.mean_steps_to_settle:>8.1f}", file=sys.stderr)
+    print(f"{'median final dist (mm)':<24}{r.final_distance_mm['median']:>8.2f}", file=sys.stderr)
+    if cfg["out"]:
+        Path(cfg["out"]).write_text(json.dumps(out, indent=2, default=float))
+    print(json.dumps(out, default=float))
+    return out
+
+
+if __name__ == "__main__":
+    main()

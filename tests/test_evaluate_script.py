@@ -1,0 +1,53 @@
+"""scripts/evaluate.py end to end on a tiny budget: the teacher and an exported student."""
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from hybridrl.envs import HybridArmEnv
+from hybridrl.policy import StudentActor, export
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _main():
+    spec = importlib.util.spec_from_file_location("evaluate_script", ROOT / "scripts" / "evaluate.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.main
+
+
+def test_evaluate_teacher_tiny():
+    out = _main()(["policy=teacher", "teacher_name=lqr", "arm=n2", "episodes=2", "seed=1000"])
+    assert out["episodes"] == 2 and out["arm"] == "n2"
+    assert 0.0 <= out["success"]["rate"] <= 1.0
+    assert out["success"]["low"] <= out["success"]["rate"] <= out["success"]["high"]
+
+
+def test_evaluate_exported_student_both_formats(tmp_path):
+    env = HybridArmEnv(2, batch_size=1)
+    actor = StudentActor(env.obs_dim, 2, widths=(16, 16))
+    files = export(actor, tmp_path / "student", {"N": 2, "task": "raw",
+                                                  "obs_options": {"obs_pressure": False,
+                                                                  "obs_sincos": False}})
+    res = {}
+    for kind in ("pt", "onnx"):
+        res[kind] = _main()([f"policy={files[kind]}", "episodes=2", "seed=2000"])
+        assert res[kind]["meta"]["N"] == 2
+    # both files are the same network: same outcomes on the same goals
+    assert res["pt"]["success"] == res["onnx"]["success"]
+    assert abs(res["pt"]["final_distance_mm"]["median"]
+               - res["onnx"]["final_distance_mm"]["median"]) < 1e-2
+
+
+def test_evaluate_bad_keys_fail_with_the_key_named():
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "evaluate.py"), "polcy=teacher"],
+                       capture_output=True, text=True)
+    assert r.returncode != 0 and "polcy" in r.stderr
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "evaluate.py"), "task=wide"],
+                       capture_output=True, text=True)
+    assert r.returncode != 0 and "task='wide'" in r.stderr
