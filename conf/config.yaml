@@ -33,6 +33,7 @@ fit:                   # supervised fitting (BC, every DAgger round)
 env:                   # observation options of the goal env (HybridArmEnv)
   obs_pressure: false  # append P / P_max (the paper's model-free variant)
   obs_sincos: false    # the env encodes (sin, cos) itself (else use student.encode)
+  max_steps: 500       # episode budget of training rollouts and evaluation (protocol: 500; smaller only for smoke tests)
 
 labeller:              # hybridrl.teachers.labeller.Labeller
   backend: local       # serial | local | ray

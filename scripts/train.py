@@ -120,6 +120,7 @@ def build_context(cfg: dict, run_dir: Path, teacher_api=None):
         writer=SummaryWriter(str(run_dir / "tb")),
         env_kwargs={"obs_pressure": bool(cfg["env"]["obs_pressure"]),
                     "obs_sincos": bool(cfg["env"]["obs_sincos"])},
+        max_steps=int(cfg["env"].get("max_steps", 500)),
         resume=bool(cfg.get("resume", False)), progress=_progress(bool(cfg.get("progress", True))),
         seed=int(cfg["seed"]))
     return ctx
@@ -157,7 +158,10 @@ def run_pipeline(cfg: dict, run_dir: str | Path, teacher_api=None) -> dict:
                    "teacher": cfg["teacher"]["name"], "profile": cfg["budget"].get("name"),
                    "seed": cfg["seed"], "config_hash": config_hash(cfg), "run_dir": str(run_dir),
                    "train_seconds": t_train, **out}
-        if cfg["eval"].get("final", True):
+        if out.get("policy_wrapper") == "joint":
+            summary["evaluation_note"] = ("joint-space goals: the student's input is not the "
+                                          "env observation; see joint_goal_eval")
+        elif cfg["eval"].get("final", True):
             summary["evaluation"] = final_evaluation(ctx, cfg, actor)
             for k, v in summary["evaluation"].items():
                 ctx.log(f"final/{k}_success", v["success"]["rate"], 0)

@@ -90,6 +90,7 @@ class Context:
     resume: bool = False
     progress: Callable = _NullBar
     seed: int = 0
+    max_steps: int = 500
     _teacher_local: Any = None
 
     def make_env(self, batch: int, seed: int, goal_sampler=None, **kw) -> HybridArmEnv:
@@ -97,7 +98,7 @@ class Context:
         (default: the task's)."""
         return HybridArmEnv(self.params, batch_size=batch, seed=int(seed),
                             goal_sampler=goal_sampler or self.goal_sampler,
-                            **{**self.env_kwargs, **kw})
+                            max_steps=self.max_steps, **{**self.env_kwargs, **kw})
 
     def teacher(self):
         """A local teacher object (``factory()``): ``canonicalize`` and ``label``."""
@@ -533,7 +534,7 @@ def eval_student(ctx: Context, actor, episodes: int, seed: int, batch: int | Non
     bar = ctx.progress(f"eval seed {seed}", None)
     r = evaluate(pol, ctx.params, episodes=int(episodes), seed=int(seed),
                  goal_sampler=goal_sampler or ctx.goal_sampler, batch=batch,
-                 env_kwargs=ctx.env_kwargs, progress=bar.update)
+                 max_steps=ctx.max_steps, env_kwargs=ctx.env_kwargs, progress=bar.update)
     bar.close()
     return r.summary()
 

@@ -1,3 +1,62 @@
-"""placeholder"""
-def run(cfg, ctx):
-    raise NotImplementedError
+"""SAC fine-tuning from a cloned actor (paper, "Placed labels close half the gap": the reward
+rose from -594 to -51 per episode while settled success fell to 14-15 %).
+
+The actor starts from ``algo.actor_in`` (a student checkpoint, e.g. a DAgger run's
+``checkpoints/round_k.pt``; if null, a BC fit on ``algo.dataset_in`` or on fresh teacher
+demonstrations).  The replay buffer is seeded with ``algo.dataset_in`` (any schema dataset, e.g.
+a DAgger aggregate) when given.  The fresh critics are warmed up for ``algo.warmup_updates``
+gradient steps with the actor frozen, then the actor is unfrozen (TorchRL ``SACLoss``, same
+machinery as ``sac_her``).  ``algo.dwell_bonus`` adds a training-only reward per step inside
+10 mm (the protocol's evaluation never sees it).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from ..data import schema as S
+from ..policy import load_checkpoint, save_checkpoint
+from . import bc
+from . import common as C
+from .sac_her import GoalInput, SACAgent, make_her_buffer, train_online
+
+
+def cloned_actor(cfg: dict, ctx: C.Context):
+    """The actor to fine-tune: ``algo.actor_in`` or a BC fit.  -> (actor, source)."""
+    src = cfg["algo"].get("actor_in")
+    if src:
+        actor, _ = load_checkpoint(src)
+        return actor, str(src)
+    out = bc.run(cfg, ctx)
+    return out["actor"], out["checkpoint"]
+
+
+def run(cfg: dict, ctx: C.Context) -> dict:
+    a = cfg["algo"]
+    env = ctx.make_env(1, 0)
+    gi = GoalInput(env, "task")
+    actor, source = cloned_actor(cfg, ctx)
+    if actor.obs_dim != env.obs_dim:
+        raise ValueError(f"algo.actor_in: actor takes observations of width {actor.obs_dim}, "
+                         f"the env gives {env.obs_dim}")
+    torch.manual_seed(int(cfg["seed"]))
+    agent = SACAgent(cfg, ctx, gi.dim, actor=actor.train())
+    rb = make_her_buffer(cfg, env, gi, her=False)
+    seeded = 0
+    if a.get("dataset_in") and not (ctx.resume and (Path(ctx.run_dir) / "data" /
+                                                    "sac_finetune_replay").exists()):
+        data = S.conform(S.load_dataset(a["dataset_in"], required=S.OFFPOLICY_KEYS),
+                         env.obs_dim, ctx.params.n)
+        rb.extend(data)
+        seeded = int(data.batch_size[0])
+    hist = train_online(cfg, ctx, agent, gi, rb, "sac_finetune",
+                        warmup_updates=int(a["warmup_updates"]),
+                        dwell_bonus=float(a.get("dwell_bonus", 0.0)))
+    actor = agent.actor.eval()
+    ck = Path(ctx.run_dir) / "checkpoints" / "sac_finetune.pt"
+    save_checkpoint(actor, ck, {"source": source})
+    return {"actor": actor, "source_actor": source, "replay_seeded": seeded, "training": hist,
+            "checkpoint": str(ck), "dataset": str(Path(ctx.run_dir) / "data" /
+                                                  "sac_finetune_replay")}

@@ -1,3 +1,311 @@
-"""placeholder"""
-def run(cfg, ctx):
-    raise NotImplementedError
+"""SAC with hindsight relabelling on the goal env: the paper's model-free baseline (section
+"Settled success metric": 46.8 % at N = 2).
+
+TorchRL's ``SACLoss`` (two Q-nets, learned temperature, target Q-nets by ``SoftUpdate``) and
+``HERReplayBuffer`` (``her_strategy`` "future" by default, ``her_ratio`` 0.8) over schema
+transitions.  Collection: ``algo.envs`` parallel envs run a batch of whole episodes with the
+stochastic actor (uniform random actions for the first ``init_random_frames``); the episodes
+enter the buffer episode-contiguous (HER needs it); then ``utd`` gradient steps per collected
+transition.  The actor is the same ``StudentActor`` the distillation uses (its Gaussian head
+is SAC's policy; tanh(mu) is the exported deterministic action).
+
+Observation options (paper, "Why model-free RL stalls"): ``env.obs_pressure=true`` appends
+P / P_max; ``algo.goal_space=joint`` gives the networks q_goal instead of p_goal (the
+observation's p_goal block replaced by the episode's sampled configuration) with a joint-space
+reward r = -|W (q - q_goal)| / sqrt(2N) - 0.01 |a|^2 - 100 [collision or divergence]
+(W: 1/pi on angles, 1/stroke on lengths), relabelled in joint space.
+
+HER relabels ``desired_goal``; the policy input's goal block is rewritten from it after
+sampling (``env.relabel_observation``) and the reward recomputed by ``env.relabel_reward``
+(every term except the +10 settle bonus, which one transition does not determine).
+
+Run directory: ``checkpoints/sac.pt`` (actor, critics, optimizers, buffer as a schema dataset
+``data/replay``, frame counter; written atomically after every collection batch, so ``resume``
+continues from the last completed batch).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import SACLoss, SoftUpdate
+
+from ..data import schema as S
+from ..eval.protocol import PolicyAdapter
+from ..policy import StudentActor, save_checkpoint
+from . import common as C
+
+
+class GaussianParams(nn.Module):
+    """StudentActor -> (loc, scale) for TorchRL's TanhNormal."""
+
+    def __init__(self, actor: StudentActor):
+        super().__init__()
+        self.actor = actor
+
+    def forward(self, obs):
+        mu, log_std = self.actor.dist_params(obs)
+        return mu, log_std.exp()
+
+
+class QNet(nn.Module):
+    def __init__(self, obs_dim, act_dim, widths):
+        super().__init__()
+        self.mlp = MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=list(widths),
+                       activation_class=nn.ReLU)
+
+    def forward(self, obs, action):
+        return self.mlp(torch.cat([obs, action], -1))
+
+
+class GoalInput:
+    """Builds the networks' input from a transition (task or joint goal space)."""
+
+    def __init__(self, env, goal_space: str):
+        if goal_space not in ("task", "joint"):
+            raise ValueError(f"algo.goal_space={goal_space!r}; allowed: 'task', 'joint'")
+        self.env, self.space = env, goal_space
+        sl = env.obs_layout["p_goal"]
+        self.lo, self.hi = sl.start, sl.stop
+        self.dim = env.obs_dim if goal_space == "task" else env.obs_dim - 3 + env.params.nq
+
+    def __call__(self, obs, goal):
+        if self.space == "task":
+            return self.env.relabel_observation(obs, goal)
+        return torch.cat([obs[..., :self.lo], obs[..., self.hi:], goal.to(obs.dtype)], -1)
+
+
+def joint_q(env, state):
+    return state[..., env._pin]
+
+
+def joint_reward(env, td):
+    """Joint-space reward of stored transitions under ``td["desired_goal"]`` (= a q_goal)."""
+    p = env.params
+    q = joint_q(env, td.get(("next", "state")))
+    w = torch.tensor([1 / math.pi, 1 / (p.L_max - p.L_rest)] * p.n, dtype=q.dtype)
+    dist = ((q - td.get("desired_goal").to(q.dtype)) * w).norm(dim=-1, keepdim=True) / math.sqrt(p.nq)
+    a = td.get("action").clamp(-1, 1)
+    failed = td.get(("next", "collision")) | td.get(("next", "diverged"))
+    return -dist - 0.01 * (a * a).sum(-1, keepdim=True) - 100.0 * failed.to(dist.dtype)
+
+
+def to_joint_goals(env, data: TensorDict) -> TensorDict:
+    """Rewrite a schema dataset for joint-space goals: achieved := q, desired := goal_q."""
+    d = data.clone()
+    d.set(S.ACHIEVED, joint_q(env, d.get(S.STATE)))
+    d.set(S.DESIRED, d.get(S.GOAL_Q).clone())
+    d.set(("next", S.ACHIEVED), joint_q(env, d.get(("next", S.STATE))))
+    d.set(("next", S.DESIRED), d.get(S.GOAL_Q).clone())
+    d.set(("next", S.REWARD), joint_reward(env, d))
+    return d
+
+
+class SACAgent:
+    """Actor, twin critics, SACLoss, optimizers and target updates (TorchRL)."""
+
+    def __init__(self, cfg: dict, ctx: C.Context, in_dim: int, actor: StudentActor | None = None):
+        a = cfg["algo"]
+        n = ctx.params.n
+        self.actor = actor if actor is not None else C.new_student(cfg, in_dim, n)
+        spec = Bounded(low=-torch.ones(2 * n), high=torch.ones(2 * n), shape=(2 * n,))
+        mod = TensorDictModule(GaussianParams(self.actor), in_keys=["observation"],
+                               out_keys=["loc", "scale"])
+        self.policy = ProbabilisticActor(mod, in_keys=["loc", "scale"], spec=spec,
+                                         distribution_class=TanhNormal, return_log_prob=False)
+        q = ValueOperator(QNet(in_dim, 2 * n, a["critic_widths"]), in_keys=["observation", "action"])
+        self.loss = SACLoss(self.policy, q, num_qvalue_nets=2, loss_function="l2",
+                            alpha_init=float(a["alpha_init"]), action_spec=spec)
+        self.loss.make_value_estimator(gamma=float(a["gamma"]))
+        self.target = SoftUpdate(self.loss, tau=float(a["tau"]))
+        lr = float(a["lr"])
+        self.opt_actor = torch.optim.Adam(self.loss.actor_network_params.values(True, True), lr=lr)
+        self.opt_q = torch.optim.Adam(self.loss.qvalue_network_params.values(True, True), lr=lr)
+        self.opt_alpha = torch.optim.Adam([self.loss.log_alpha], lr=lr)
+
+    def update(self, batch: TensorDict, train_actor: bool = True) -> dict:
+        out = self.loss(batch)
+        self.opt_q.zero_grad(set_to_none=True)
+        self.opt_actor.zero_grad(set_to_none=True)
+        self.opt_alpha.zero_grad(set_to_none=True)
+        if train_actor:
+            (out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]).backward()
+            self.opt_actor.step()
+            self.opt_alpha.step()
+        else:
+            out["loss_qvalue"].backward()
+        self.opt_q.step()
+        self.target.step()
+        return {k: float(out[k].detach()) for k in ("loss_qvalue", "loss_actor", "loss_alpha",
+                                                    "alpha", "entropy")}
+
+    def state_dict(self) -> dict:
+        return {"loss": self.loss.state_dict(), "opt_actor": self.opt_actor.state_dict(),
+                "opt_q": self.opt_q.state_dict(), "opt_alpha": self.opt_alpha.state_dict()}
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.loss.load_state_dict(sd["loss"])
+        self.opt_actor.load_state_dict(sd["opt_actor"])
+        self.opt_q.load_state_dict(sd["opt_q"])
+        self.opt_alpha.load_state_dict(sd["opt_alpha"])
+
+
+class ExplorePolicy:
+    """Protocol policy: SAC's stochastic action (or uniform random before learning starts)."""
+
+    action_mode = "normalized"
+
+    def __init__(self, actor: StudentActor, goal_input: GoalInput, random: bool, gen):
+        self.actor, self.inp, self.random, self.gen = actor, goal_input, random, gen
+
+    def reset(self, td):
+        self.goal = td.get("goal_q") if self.inp.space == "joint" else td.get("desired_goal")
+
+    @torch.no_grad()
+    def act(self, td):
+        obs = td.get("observation").float()
+        B = obs.shape[0]
+        if self.random:
+            return torch.rand(B, self.actor.act_dim, generator=self.gen) * 2 - 1
+        mu, log_std = self.actor.dist_params(self.inp(obs, self.goal.float()))
+        eps = torch.randn(mu.shape, generator=self.gen)
+        return torch.tanh(mu + log_std.exp() * eps)
+
+
+class JointGoalPolicy:
+    """Protocol policy of a joint-goal actor (deterministic): q_goal from the env's goal_q."""
+
+    action_mode = "normalized"
+
+    def __init__(self, actor, goal_input):
+        self.actor, self.inp = actor, goal_input
+
+    def reset(self, td):
+        self.goal = td.get("goal_q").float()
+
+    @torch.no_grad()
+    def act(self, td):
+        return self.actor(self.inp(td.get("observation").float(), self.goal))
+
+
+def prepare_batch(batch: TensorDict, goal_input: GoalInput, dwell_bonus: float = 0.0,
+                  tol: float = 0.010) -> TensorDict:
+    """Rewrite the policy inputs from the (possibly relabelled) desired goal; optional
+    training-only dwell bonus on the reward."""
+    g = batch.get(S.DESIRED)
+    batch.set(S.OBS, goal_input(batch.get(S.OBS), g))
+    batch.set(("next", S.OBS), goal_input(batch.get(("next", S.OBS)), g))
+    if dwell_bonus:
+        d = (batch.get(("next", S.ACHIEVED)) - g).norm(dim=-1, keepdim=True)
+        r = batch.get(("next", S.REWARD))
+        batch.set(("next", S.REWARD), r + float(dwell_bonus) * (d < tol).to(r.dtype))
+    return batch.select(S.OBS, S.ACTION, ("next", S.OBS), ("next", S.REWARD), ("next", S.DONE),
+                        ("next", S.TERMINATED))
+
+
+def train_online(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInput, rb,
+                 tag: str, warmup_updates: int = 0, dwell_bonus: float = 0.0,
+                 random_frames: int = 0) -> dict:
+    """Collect-then-update loop shared by SAC + HER and SAC fine-tuning (resumable per
+    collection batch).  Returns the training history summary."""
+    a = cfg["algo"]
+    run_dir = Path(ctx.run_dir)
+    ck = run_dir / "checkpoints" / f"{tag}_state.pt"
+    st = {"frames": 0, "updates": 0, "episodes": 0, "batches": 0, "history": []}
+    if ctx.resume and ck.exists():
+        saved = torch.load(ck, map_location="cpu", weights_only=False)
+        agent.actor.load_state_dict(saved["actor"])
+        agent.load_state_dict(saved["agent"])
+        st = saved["st"]
+        rb.extend(S.load_dataset(run_dir / "data" / f"{tag}_replay"))
+    frames, B = int(a["frames"]), int(a["envs"])
+    bs, utd = int(a["batch_size"]), float(a["utd"])
+    gen = torch.Generator().manual_seed(int(cfg["seed"]) * 13 + 1)
+    torch.manual_seed(int(cfg["seed"]) + st["batches"])
+    bar = ctx.progress(f"{tag} frames", frames)
+    bar.update(st["frames"])
+    while st["frames"] < frames:
+        k = st["batches"]
+        env = ctx.make_env(B, int(cfg["seed"]) * 7_777 + k)
+        pol = ExplorePolicy(agent.actor, goal_input, st["frames"] < random_frames, gen)
+        ro = C.rollout(env, pol, episodes_offset=st["episodes"], round_index=-1)
+        data = ro.data
+        if goal_input.space == "joint":
+            data = to_joint_goals(env, data)
+        rb.extend(data)
+        n_new = int(data.batch_size[0])
+        ep_return = float(data.get(("next", S.REWARD)).sum()) / B
+        st["frames"] += n_new
+        st["episodes"] += B
+        st["batches"] += 1
+        losses = []
+        n_upd = max(1, int(utd * n_new)) if len(rb) >= bs else 0
+        for _ in range(n_upd):
+            batch = prepare_batch(rb.sample(bs), goal_input, dwell_bonus)
+            losses.append(agent.update(batch, train_actor=st["updates"] >= warmup_updates))
+            st["updates"] += 1
+        rec = {"frames": st["frames"], "episode_return": ep_return,
+               "collect_success": float(ro.outcome["settled"].mean()),
+               "collect_collision": float(ro.outcome["collision"].mean()),
+               "actor_frozen": st["updates"] < warmup_updates}
+        if losses:
+            for key in losses[0]:
+                rec[key] = float(np.mean([l[key] for l in losses]))
+        st["history"].append(rec)
+        for key, v in rec.items():
+            if isinstance(v, float):
+                ctx.log(f"{tag}/{key}", v, st["frames"])
+        S.save_dataset(rb[:len(rb)], run_dir / "data" / f"{tag}_replay")
+        C.torch_save_atomic({"actor": agent.actor.state_dict(), "agent": agent.state_dict(),
+                             "st": st}, ck)
+        bar.update(n_new)
+    bar.close()
+    last = st["history"][-1] if st["history"] else {}
+    return {"frames": st["frames"], "updates": st["updates"], "episodes": st["episodes"],
+            "last": last, "first": st["history"][0] if st["history"] else {}}
+
+
+def make_her_buffer(cfg: dict, env, goal_input: GoalInput, her: bool = True):
+    a = cfg["algo"]
+    rf = (lambda td: joint_reward(env, td)) if goal_input.space == "joint" \
+        else (lambda td: env.relabel_reward(td))
+    kw = dict(reward_fn=rf, her_ratio=float(a.get("her_ratio", 0.8)),
+              strategy=a.get("her_strategy", "future"),
+              achieved_goal_key=("next", S.ACHIEVED)) if her else None
+    return S.make_buffer(int(a["buffer_size"]), her=kw)
+
+
+def run(cfg: dict, ctx: C.Context) -> dict:
+    a = cfg["algo"]
+    env = ctx.make_env(1, 0)
+    gi = GoalInput(env, a.get("goal_space", "task"))
+    torch.manual_seed(int(cfg["seed"]))
+    agent = SACAgent(cfg, ctx, gi.dim)
+    rb = make_her_buffer(cfg, env, gi)
+    hist = train_online(cfg, ctx, agent, gi, rb, "sac_her",
+                        random_frames=int(a.get("init_random_frames", 0)))
+    actor = agent.actor.eval()
+    ck = Path(ctx.run_dir) / "checkpoints" / "sac_her.pt"
+    save_checkpoint(actor, ck, {"goal_space": gi.space})
+    out = {"actor": actor, "training": hist, "checkpoint": str(ck),
+           "dataset": str(Path(ctx.run_dir) / "data" / "sac_her_replay")}
+    if gi.space == "joint":
+        # the student's input is not the env's observation: evaluate here, export as is
+        out["actor"] = actor
+        out["joint_goal_eval"] = C.eval_student(ctx, JointGoalPolicy(actor, gi),
+                                                int(cfg["budget"]["eval_episodes"]),
+                                                int(cfg["budget"]["eval_seeds"][0]))
+        out["policy_wrapper"] = "joint"
+    return out
+
+
+__all__ = ["GoalInput", "JointGoalPolicy", "SACAgent", "make_her_buffer", "prepare_batch", "run",
+           "train_online"]
