@@ -91,10 +91,10 @@ def chamber_slopes(p: ArmParams) -> dict:
 def modes(p: ArmParams) -> list:
     """Eigen-modes of the full linearization at home, sorted by |lambda|.
 
-    Each entry: dict(lam=complex, freq_hz=|Im|/2pi, zeta=-Re/|lambda|, bellows_share) where
-    bellows_share is the part of the mode's kinetic energy (qd^H M qd, from the eigenvector's
-    velocity components) carried by the bellows coordinates, sum_ij over L rows/cols only,
-    measured as the diagonal-block share of qd^H M qd.
+    Each entry: dict(lam=complex, freq_hz=|Im|/2pi, zeta=-Re/|lambda|, bellows_share), where
+    bellows_share = v_L^H M_LL v_L / v^H M v is the share of the mode's kinetic energy in the
+    bellows block of M (v: the eigenvector's velocity components in q order, v_L: its L'
+    entries; it can exceed 1 slightly when the cross terms with the joints are negative).
     """
     A, _, x, _ = home_linearization(p)
     lam, V = np.linalg.eig(A.numpy())
@@ -256,6 +256,7 @@ def worst_case_holding_pressure(p: ArmParams) -> dict:
     bellows carries, depends on q only through the axis direction e_i (at most +1, reached at
     theta = 0 in the box) and F_elastic only on L_i (largest at L_max, where the Kresling
     stroke-end hardening of dphi/dL peaks): the supremum is bellows i at L_max pointing up.
+    Returns dict(P=the supremum in Pa, bellows=the 0-based index of the bellows attaining it).
     """
     q = home_configuration(p)
     best, arg = -math.inf, -1
