@@ -88,7 +88,8 @@ def bouc_wen_update(p: ArmParams, z: torch.Tensor, dpsi: torch.Tensor) -> torch.
     z_load = s * (1 - (1 - start) * torch.exp(-2 * beta * rem))
     z_unload = z + 2 * beta * dpsi
     crossed = (~loading) & (a > to_zero)
-    return torch.where(loading | crossed, z_load, z_unload)
+    z_new = torch.where(loading | crossed, z_load, z_unload)
+    return torch.where(dpsi == 0, z, z_new)  # no twist, no change (sign(0) = 0 above)
 
 
 def hysteretic_energy(p: ArmParams, z: torch.Tensor) -> torch.Tensor:
