@@ -154,12 +154,13 @@ def make_controller(name: str, p_model: ArmParams, estimator: bool = False,
 
 
 def run_benchmark(controller, p_plant: ArmParams, benchmark: str, steps: int | None = None,
-                  progress=None, x0: torch.Tensor | None = None) -> dict:
+                  progress=None, x0: torch.Tensor | None = None, final_steps: int = 100) -> dict:
     """One rollout of a tracking benchmark from the plant's rest at home; floats for tables.
 
     Returns rms_theta [N] (rad), rms_L_mm [N], rms_tau [N] and rms_tau_worst (N m), rms_P_err_kPa
-    [N] (when the controller commands pressure), worst_theta (rad), colliding_steps,
-    solver_failures, steps, wall_s.
+    [N] (when the controller commands pressure), worst_theta (rad), final_theta [N] (rad, mean
+    |theta - theta_d| over the last ``final_steps`` = 100 steps, 0.5 s, of the final hold),
+    colliding_steps, solver_failures, steps, wall_s.
     """
     import time
 
@@ -173,9 +174,12 @@ def run_benchmark(controller, p_plant: ArmParams, benchmark: str, steps: int | N
     out = run_closed_loop(controller, p_plant, x0, q_d, T, progress=progress)
     wall = time.perf_counter() - t0
     m = tracking_metrics(p_plant, out)
+    kf = min(int(final_steps), T)
     res = {"rms_theta": m["rms_theta"][0].tolist(), "rms_L_mm": (1e3 * m["rms_L"][0]).tolist(),
            "rms_tau": m["rms_tau"][0].tolist(), "rms_tau_worst": float(m["rms_tau_worst"][0]),
            "worst_theta": float(m["rms_theta"][0].max()),
+           "final_theta": (split_state(p_plant, out["x"][-kf:])[0][:, 0, 0::2]
+                           - out["target"][-kf:, 0, 0::2]).abs().mean(0).tolist(),
            "colliding_steps": int(m["colliding_steps"][0]),
            "solver_failures": out["solver_failures"] if not torch.is_tensor(out["solver_failures"])
            else int(out["solver_failures"].sum()), "steps": T, "wall_s": round(wall, 2)}

@@ -38,7 +38,7 @@ PAPER_FIVE = {"pid": (0.076, 4.81), "lqr": (0.044, 1.24), "lqr_decoupled": (0.04
               "mpc": (0.060, 1.27)}
 PAPER_MASS = {"pid": 0.066, "lqr": 0.031, "mpc": 0.062}
 PAPER_PAYLOAD = {("lqr", False): 0.062, ("lqr", True): 0.009, ("mpc", False): 0.077,
-                 ("mpc", True): 0.001}
+                 ("mpc", True): 0.001, ("pid", False): 0.049}  # PID: its worst joint
 
 TUNE_STAGES = [
     ("joint", {"kp_th": [1, 3, 10, 30], "kd_th": [0.003, 0.01, 0.03, 0.1], "ki_th": [1, 5, 20, 60]}),
@@ -129,8 +129,10 @@ def main(argv=None):
                      + f" | {r['worst_theta']:.3f} | {r['rms_tau_worst']:.2f} | {r['colliding_steps']}"
                      f" | {fmt(pw)}, {fmt(pt, 2)} |")
     lines += ["", "### Payload at the end effector (plant only), single target", "",
-              "| Controller | payload (kg) | estimator | θ1 | θ2 (pitch) | θ3 | worst (rad) | RMS τ | paper pitch |",
-              "|---|---|---|---|---|---|---|---|---|"]
+              "RMS over the whole benchmark, and the final error (mean |θ - θ_d| over the last 0.5 s "
+              "of the hold; the paper's payload figures are final errors on the loaded pitch joint).", "",
+              "| Controller | payload (kg) | estimator | RMS θ1 | RMS θ2 (pitch) | RMS θ3 | worst RMS (rad) | final θ1/θ2/θ3 (rad) | final worst | RMS τ | paper final pitch |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for nm in names:
         for m in payloads:
             for est in (False, True):
@@ -138,7 +140,8 @@ def main(argv=None):
                 pp = PAPER_PAYLOAD.get((nm, est)) if m == 0.25 else None
                 lines.append(f"| {CONTROLLER_LABELS[nm]} | {m:.2f} | {'on' if est else 'off'} | "
                              + " | ".join(fmt(v) for v in r["rms_theta"])
-                             + f" | {r['worst_theta']:.3f} | {r['rms_tau_worst']:.2f} | {fmt(pp)} |")
+                             + f" | {r['worst_theta']:.3f} | " + "/".join(f"{v:.3f}" for v in r["final_theta"])
+                             + f" | {max(r['final_theta']):.3f} | {r['rms_tau_worst']:.2f} | {fmt(pp)} |")
     lines += ["", "### +40 % mass and inertia (plant only), single target, no estimator", "",
               "| Controller | θ1 | θ2 | θ3 | worst (rad) | RMS τ | paper worst |", "|---|---|---|---|---|---|---|"]
     for nm in names:
