@@ -34,7 +34,7 @@ import torch
 from tqdm import tqdm
 
 from hybridrl.plant import collision_report, step
-from hybridrl.plant.kinematics import touching_angle
+from hybridrl.plant.kinematics import collision_potential, touching_angle
 from hybridrl.plant.linearize import equilibrium_state, holding_inputs
 from hybridrl.plant.params import presets
 from hybridrl.teachers.mpc import TwoTimescaleMPC
@@ -44,7 +44,9 @@ from hybridrl.teachers.qp import StageQP
 def sample_targets(p, n_targets: int, gen: torch.Generator, margin: float = 0.25):
     """Random feasible joint targets [n_targets, 2N]: yaw in [-1, 1] rad, pitch within the
     collision limit less ``margin``, lengths 3 mm inside the box, holding pressure in
-    [1 kPa, 0.8 P_max] and holding torque within 0.8 tau_max (rejection sampling)."""
+    [1 kPa, 0.8 P_max], holding torque within 0.8 tau_max, and clear of every collision (the
+    smooth collision potential with a 0.15 margin is zero, so non-adjacent bellows, which the
+    MPC does not constrain, are not in contact at the target either); rejection sampling."""
     out = []
     while len(out) < n_targets:
         th = (torch.rand(64, p.n, generator=gen, dtype=torch.float64) * 2 - 1)
@@ -57,6 +59,7 @@ def sample_targets(p, n_targets: int, gen: torch.Generator, margin: float = 0.25
         q = torch.stack([th, L], -1).flatten(-2)
         tau0, P0 = holding_inputs(p, q)
         ok = ((P0 > 1e3) & (P0 < 0.8 * p.P_max)).all(-1) & (tau0.abs() < 0.8 * p.tau_max).all(-1)
+        ok &= collision_potential(p, q, margin=0.15) == 0
         out += list(q[ok])
     return torch.stack(out[:n_targets])
 
@@ -79,7 +82,8 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=str, default="outputs/bench_mpc", help="folder for the table")
     ap.add_argument("--solver-setting", action="append", default=[], metavar="KEY=VALUE",
-                    help="extra PIQP setting for both paths, e.g. eps_abs=1e-6 (repeatable)")
+                    help="PIQP setting for both paths, e.g. eps_abs=1e-6 (repeatable); replaces "
+                         "the controller's default settings")
     a = ap.parse_args()
     settings = {}
     for kv in a.solver_setting:
@@ -94,7 +98,9 @@ def main():
     targets = sample_targets(p, n_ep, gen)
     q_home = torch.tensor([[0.0, p.L_rest] * p.n], dtype=torch.float64)
     x_home, _ = equilibrium_state(p, q_home)
-    mpc = TwoTimescaleMPC(p, horizon=a.horizon, num_threads=1, solver_settings=settings)
+    mpc = TwoTimescaleMPC(p, horizon=a.horizon, num_threads=1,
+                          solver_settings=None if not a.solver_setting else settings)
+    settings = dict(mpc.solver_settings)  # the effective settings (the controller's defaults)
     record = []
     colliding = failures = 0
     final_err = []
@@ -215,8 +221,8 @@ def markdown(r):
         f"Median interior-point iterations {c['iterations_median']}; colliding steps "
         f"{r['colliding_steps']}; failed solves {r['failures']}; cached vs rebuilt max relative "
         f"difference of the first input {r['cached_rebuilt_max_rel_diff_du0']:.1e}; PIQP settings "
-        f"beyond the defaults: {r['solver_settings'] or 'none'} (plus kkt_solver=sparse_multistage, "
-        f"num_threads=1).",
+        f"changed from PIQP's defaults: {r['solver_settings'] or 'none'} (plus "
+        f"kkt_solver=sparse_multistage, num_threads=1).",
     ]
     return "\n".join(lines) + "\n"
 

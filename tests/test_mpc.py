@@ -289,3 +289,31 @@ def test_scripts_run_end_to_end(script, args, tmp_path):
     else:
         assert res["cached"]["n"] > 0 and res["rebuilt"]["n"] == res["cached"]["n"]
         assert res["failures"] == 0 and res["cached_rebuilt_max_rel_diff_du0"] < 1e-4
+
+
+def test_reference_preview_tracks_a_ramp_tighter():
+    """On a ramp the previewed reference (linear-term update) tracks much tighter than
+    regulating to the current sample, and a constant goal leaves the linear term zero."""
+    p = P3
+    T = 40
+    q0 = torch.tensor([[0.0, p.L_rest] * p.n], dtype=torch.float64)
+    ramp = q0 + torch.linspace(0, 1, T, dtype=torch.float64)[:, None] * torch.tensor(
+        [[0.3, 0.0, 0.2, 0.002, -0.2, 0.0]], dtype=torch.float64)
+    errs = {}
+    for preview in (True, False):
+        mpc = TwoTimescaleMPC(p, reference_preview=preview, relin_tol=(1.0, 0.01))
+        mpc.reset(1)
+        x = _state_at(p, q0)
+        e = []
+        for k in range(T):
+            x = step(p, x, mpc.act(x, ramp[k:k + 1]))
+            q = x.unflatten(-1, (p.n, 6))[..., [0, 2]].flatten(-2)
+            e.append((q - ramp[k:k + 1])[0, 0::2].abs().max().item())
+        errs[preview] = float(np.sqrt(np.mean(np.square(e[T // 2:]))))
+        assert mpc.n_failures == 0
+    assert errs[True] < 0.3 * errs[False], errs
+    mpc = TwoTimescaleMPC(p)
+    mpc.reset(1)
+    for _ in range(5):
+        mpc.act(_state_at(p, TARGET), TARGET)
+    assert not np.any(mpc._qps[0].c)

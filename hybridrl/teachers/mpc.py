@@ -29,6 +29,13 @@ coordinates follow the *current* reference sample exactly (x_slow*, the feedforw
 are recomputed every solve), only the Jacobians are reused.  A constant goal is therefore
 linearized once; a tracking reference is re-linearized whenever it has moved 0.05 rad or 2 mm.
 
+Moving references (``reference_preview``, default on).  The reference velocity q_d' is the
+finite difference of successive targets (zero on the first call and across jumps faster than
+``max_ref_rate`` = (8 rad/s, 0.2 m/s), i.e. new goals).  When it is nonzero the QP tracks the
+reference extrapolated along it over the horizon, r_k = [q_d + k Ts q_d', q_d'], through the
+linear term of the cost (an update() of c; the matrices are unchanged).  The controller only sees
+the current sample, so this is the only preview it has.  Constant goals have c = 0.
+
 Reference lengths outside [L_min, L_max] are projected onto the box before linearizing (eq. 1
 is undefined or arbitrarily stiff beyond it); joint angles beyond the collision limit are kept,
 and the collision box then binds.  The estimator integrates against the unprojected target.
@@ -37,6 +44,15 @@ Failures.  A solve whose status is not "solved" or whose solution is non-finite 
 previous (tau, P_cmd) and is counted per env (``failures``, ``n_failures``; ``solves``,
 ``n_solves``); the log ``failure_log`` keeps (step, env, status).  Before the first successful
 solve the "previous command" is the feedforward clipped to the boxes.
+
+Other choices.  The estimator (if any) is updated at every dt call and its value used at each
+outer solve.  There is no warm start: PIQP 0.7.0's Python interface has none (its interior point
+restarts from its own initial point), and the QP is small enough that it is not needed.  A
+re-linearization costs about 60-90 ms (``linearize_slow``'s forward-mode Jacobians) plus about
+2-5 ms of solver setup, paid once per reference; the hot path is update() + solve().
+``act_normalized`` advances the controller like ``act`` (call one of the two per step).
+Timings: ``solve_times``/``solve_cpu_times`` (each QP solve, wall / thread CPU, s) and
+``outer_times`` (each env's whole outer step); ``record`` (a list) collects every solve's data.
 """
 
 from __future__ import annotations
@@ -71,7 +87,8 @@ class TwoTimescaleMPC:
                  collision_margin: float = 0.10, backend: str = "piqp", qp_solver: str = "piqp",
                  state_weights=(5e4, 500.0, 1e5, 100.0), input_weights=(500.0, 1e-4),
                  terminal: str = "dare", relin_tol=(0.05, 0.002), num_threads: int = 1,
-                 solver_settings: dict | None = None):
+                 solver_settings: dict | None = None, reference_preview: bool = True,
+                 max_ref_rate=(8.0, 0.2)):
         if backend not in BACKENDS:
             raise ValueError(f"backend={backend!r}; allowed: {BACKENDS}")
         if not (isinstance(horizon, int) and horizon >= 1):
@@ -97,6 +114,8 @@ class TwoTimescaleMPC:
         self.backend, self.qp_solver, self.terminal = backend, qp_solver, terminal
         self.relin_tol = (float(relin_tol[0]), float(relin_tol[1]))
         self.num_threads = int(num_threads)
+        self.reference_preview = bool(reference_preview)
+        self.max_ref_rate = (float(max_ref_rate[0]), float(max_ref_rate[1]))
         # PIQP settings beyond kkt_solver/num_threads.  Default: 2 Ruiz equilibration passes
         # instead of 10, which takes the median interior-point iterations from 9 to 7 on the
         # closed-loop problems at N = 3 and moves the first input by < 1 Pa and < 1e-7 N m
@@ -135,6 +154,8 @@ class TwoTimescaleMPC:
         old_lin = getattr(self, "_q_lin", [])
         self._q_lin = (list(old_lin) + [None] * batch)[:batch]
         self._ff_cache = [None] * batch
+        self._prev_target = None
+        self._ref_vel = None
         self.last_tau = None
         self.last_P_cmd = None
         self._have_cmd = np.zeros(batch, dtype=bool)
@@ -196,6 +217,18 @@ class TwoTimescaleMPC:
         P0 = np.stack([self._ff_cache[i][2] for i in range(self.batch)])
         return torch.from_numpy(tau0), torch.from_numpy(P0)
 
+    def _reference_velocity(self, target: torch.Tensor) -> np.ndarray:
+        """Finite difference of successive targets, q_d' [B, 2N] (numpy); zero on the first call
+        and on channels that changed faster than ``max_ref_rate`` (rad/s, m/s): a jump (new goal),
+        not a trajectory."""
+        t = target.numpy()
+        prev, self._prev_target = self._prev_target, t.copy()
+        if prev is None or prev.shape != t.shape:
+            return np.zeros_like(t)
+        v = (t - prev) / self.dt
+        lim = np.tile(self.max_ref_rate, self.p.n)
+        return np.where(np.abs(v) > lim, 0.0, v)
+
     def _outer(self, x: torch.Tensor, target: torch.Tensor, d_hat):
         p, n = self.p, self.p.n
         tau0, P0 = self._feedforward(target, x)
@@ -225,9 +258,21 @@ class TwoTimescaleMPC:
             x_hi = np.full((n, 4), np.inf)
             x_lo[:, 0], x_hi[:, 0] = -self.theta_limit - th_ref, self.theta_limit - th_ref
             x_lo[:, 2], x_hi[:, 2] = p.L_min - L_ref, p.L_max - L_ref
+            x_ref = None
+            v = self._ref_vel[i]
+            if self.reference_preview and np.any(v != 0):
+                # the reference extrapolated along its current velocity over the horizon:
+                # r_k = [q_d + k Ts q_d' - q_d, q_d'] in the deviation coordinates about q_d
+                kT = self.Ts * np.arange(1, self.horizon + 1)[:, None, None]
+                r = np.zeros((self.horizon, n, 4))
+                r[..., 0] = kT[..., 0] * v[0::2]
+                r[..., 1] = v[0::2]
+                r[..., 2] = kT[..., 0] * v[1::2]
+                r[..., 3] = v[1::2]
+                x_ref = r.reshape(self.horizon, -1)
             if self.qp_hook is not None:
                 self.qp_hook(i, qp)
-            sol = qp.solve(dx0, u_lo, u_hi, x_lo.reshape(-1), x_hi.reshape(-1))
+            sol = qp.solve(dx0, u_lo, u_hi, x_lo.reshape(-1), x_hi.reshape(-1), x_ref)
             self.solves[i] += 1
             self.solve_times.append(sol.t_total)
             self.solve_cpu_times.append(sol.t_cpu)
@@ -247,7 +292,7 @@ class TwoTimescaleMPC:
             if self.record is not None:
                 self.record.append(dict(env=i, qp=qp, dx0=dx0, u_lo=u_lo, u_hi=u_hi,
                                         x_lo=x_lo.reshape(-1), x_hi=x_hi.reshape(-1), sol=sol,
-                                        outer=t_outer))
+                                        outer=t_outer, x_ref=x_ref))
 
     def predicted(self, i: int = 0):
         """The last QP solution of env i in absolute coordinates.
@@ -275,7 +320,9 @@ class TwoTimescaleMPC:
             s = xd.unflatten(-1, (p.n, 6))
             q = torch.stack([s[..., 0], s[..., 2]], -1).flatten(-2)
             d_hat = self.estimator.update(q, td)
+        vel = self._reference_velocity(td)
         if self._k % self.every == 0:
+            self._ref_vel = vel
             # reference lengths outside the extension box are projected onto it: beyond it the
             # Kresling geometry (eq. 1) stiffens without bound and the holding pressure is
             # meaningless; the joint angles are kept (the QP's collision box then binds)

@@ -17,7 +17,8 @@ length box and the exact adjacent-bellows constraint |theta_pitch| <= touching a
 dx.  So the QP has no general inequality rows, only the dynamics equalities, and its KKT matrix is
 block tridiagonal in the stage order above, which PIQP's ``sparse_multistage`` KKT backend
 exploits.  Between solves only b (through dx_0) and the variable bounds change; they are written
-into preallocated arrays and handed to the solver's own ``update()``.
+into preallocated arrays and handed to the solver's own ``update()``; with a moving reference the
+linear term c = -Q r_k of a state reference trajectory r_k changes too.
 
 The initial deviation dx_0 is not a decision variable, so its (possibly violated) boxes never make
 the problem infeasible; the boxes hold on every *predicted* state dx_1 .. dx_H.
@@ -119,6 +120,8 @@ class StageQP:
         self.neq = H * nx
         self.P, self.A = self._matrices()
         self.c = np.zeros(self.nz)
+        self._c_st = self.c.reshape(H, nu + nx)
+        self._c_nonzero = self._c_changed = False
         self.b = np.zeros(self.neq)
         self.x_l = np.full(self.nz, -np.inf)
         self.x_u = np.full(self.nz, np.inf)
@@ -156,12 +159,26 @@ class StageQP:
                           shape=(self.neq, self.nz))
         return P, A
 
-    def set_data(self, dx0, u_lo, u_hi, x_lo, x_hi):
-        """Write the parts that change: b from dx0 [n_x], stage-invariant boxes (SI units).
+    def set_data(self, dx0, u_lo, u_hi, x_lo, x_hi, x_ref=None):
+        """Write the parts that change: b from dx0 [n_x], stage-invariant boxes (SI units), and
+        the linear term from a state reference trajectory.
 
-        u_lo, u_hi: [n_u]; x_lo, x_hi: [n_x] (+-inf for no bound).
+        u_lo, u_hi: [n_u]; x_lo, x_hi: [n_x] (+-inf for no bound); x_ref: [H, n_x] reference for
+        dx_1 .. dx_H (None: zero), entering the cost as (dx_k - r_k)' Q (dx_k - r_k), i.e. the
+        linear term c = -Q r_k (-Q_f r_H on the last stage).
         """
         self.b[: self.nx] = self.Ad @ np.asarray(dx0, dtype=float)
+        if x_ref is None:
+            self._c_changed = self._c_nonzero
+            if self._c_nonzero:
+                self.c[:] = 0.0
+                self._c_nonzero = False
+        else:
+            r = np.asarray(x_ref, dtype=float)
+            cx = self._c_st[:, self.nu:]
+            cx[:-1] = -(r[:-1] @ self.Q)  # Q symmetric
+            cx[-1] = -(self.Qf @ r[-1])
+            self._c_nonzero = self._c_changed = True
         self._xl_st[:, : self.nu] = np.asarray(u_lo, dtype=float) / self.s
         self._xu_st[:, : self.nu] = np.asarray(u_hi, dtype=float) / self.s
         self._xl_st[:, self.nu:] = x_lo
@@ -189,10 +206,11 @@ class StageQP:
         s.settings.verbose = False
         return s
 
-    def solve(self, dx0, u_lo, u_hi, x_lo, x_hi) -> QPSolution:
-        """Solve with the configured backend for the given initial deviation and boxes."""
+    def solve(self, dx0, u_lo, u_hi, x_lo, x_hi, x_ref=None) -> QPSolution:
+        """Solve with the configured backend for the given initial deviation, boxes and
+        (optional) state reference trajectory x_ref [H, n_x]."""
         t0, c0 = time.perf_counter(), time.thread_time()
-        self.set_data(dx0, u_lo, u_hi, x_lo, x_hi)
+        self.set_data(dx0, u_lo, u_hi, x_lo, x_hi, x_ref)
         if self.backend == "piqp":
             sol = self._solve_piqp()
         else:
@@ -218,6 +236,8 @@ class StageQP:
             self._solver = self._new_piqp()
             self._solver.setup(self.P, self.c, self.A, self.b, None, None, None, self.x_l, self.x_u)
             self.n_setups += 1
+        elif self._c_changed:
+            self._solver.update(c=self.c, b=self.b, x_l=self.x_l, x_u=self.x_u)
         else:
             self._solver.update(b=self.b, x_l=self.x_l, x_u=self.x_u)
         status = self._solver.solve()
