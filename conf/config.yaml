@@ -12,7 +12,7 @@ seed: 0                # training seed: goal draws, initialization, shuffling (e
 run_dir: null          # run directory; null: Hydra's output directory
 resume: false          # continue the run in run_dir from its last completed round or epoch
 progress: true         # tqdm progress bars (stderr)
-threads: null          # torch intra-op threads in the main process (null: torch's default)
+threads: 1             # torch intra-op threads in the main process (null: torch default; labeller workers use 1 each)
 
 student:               # the SAC-style actor (hybridrl.policy.StudentActor)
   widths: [256, 256]   # hidden widths, one per layer (paper: [256, 256] at N=2, [1024]*3 at N=3)

@@ -1,3 +1,3 @@
 # The MDP's task: FK of uniform collision-free configurations with lengths above rest.
 name: raw
-sampler: uniform       # key of hybridrl.envs.goals.GOAL_SAMPLERS
+sampler: raw           # key of hybridrl.envs.goals.GOAL_SAMPLERS

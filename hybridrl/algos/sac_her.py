@@ -248,20 +248,23 @@ def train_online(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
         st["batches"] += 1
         losses = []
         n_upd = max(1, int(utd * n_new)) if len(rb) >= bs else 0
+        frozen = 0
         for _ in range(n_upd):
             batch = prepare_batch(rb.sample(bs), goal_input, dwell_bonus)
-            losses.append(agent.update(batch, train_actor=st["updates"] >= warmup_updates))
+            train_actor = st["updates"] >= warmup_updates
+            losses.append(agent.update(batch, train_actor=train_actor))
+            frozen += int(not train_actor)
             st["updates"] += 1
         rec = {"frames": st["frames"], "episode_return": ep_return,
                "collect_success": float(ro.outcome["settled"].mean()),
                "collect_collision": float(ro.outcome["collision"].mean()),
-               "actor_frozen": st["updates"] < warmup_updates}
+               "frozen_updates": frozen, "updates": n_upd}
         if losses:
             for key in losses[0]:
                 rec[key] = float(np.mean([l[key] for l in losses]))
         st["history"].append(rec)
         for key, v in rec.items():
-            if isinstance(v, float):
+            if isinstance(v, (int, float)):
                 ctx.log(f"{tag}/{key}", v, st["frames"])
         S.save_dataset(rb[:len(rb)], run_dir / "data" / f"{tag}_replay")
         C.torch_save_atomic({"actor": agent.actor.state_dict(), "agent": agent.state_dict(),

@@ -1,0 +1,115 @@
+"""Single-decision latency of the student on one thread: torch eager, TorchScript, ONNX Runtime.
+
+    python scripts/bench_policy.py                       # N=2 [256, 256] and N=3 [1024]*3
+    python scripts/bench_policy.py n=3 widths=1024,1024,1024 encode=sincos repeats=5000
+    python scripts/bench_policy.py policy=models/n2_student.pt   # an exported file (+ its .onnx)
+
+Each figure is the median over ``repeats`` calls of one observation [1, D] (after ``warmup``
+calls), in microseconds; targets on this machine: N = 2 [256, 256] < 15 us, N = 3 [1024]*3
+< 0.3 ms (paper, i7-12700K: 0.18 and 0.32 ms).  Prints one JSON line per configuration, the
+last line a JSON object with all of them.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+TARGET_US = {2: 15.0, 3: 300.0}
+
+
+def _median_us(fn, x, repeats, warmup):
+    for _ in range(warmup):
+        fn(x)
+    ts = np.empty(repeats)
+    for i in range(repeats):
+        t0 = time.perf_counter_ns()
+        fn(x)
+        ts[i] = time.perf_counter_ns() - t0
+    return float(np.median(ts) / 1e3)
+
+
+def bench(actor, stem, repeats, warmup, meta):
+    import onnxruntime as ort
+
+    from hybridrl.policy import export
+
+    paths = export(actor, stem, meta)
+    x = torch.randn(1, actor.obs_dim)
+    actor.eval()
+
+    def eager(o):
+        with torch.inference_mode():
+            return actor(o)
+
+    ts = torch.jit.load(paths["pt"])
+
+    def script(o):
+        with torch.inference_mode():
+            return ts(o)
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    sess = ort.InferenceSession(paths["onnx"], sess_options=so, providers=["CPUExecutionProvider"])
+    xn = x.numpy()
+
+    def onnx(o):
+        return sess.run(None, {"observation": o})[0]
+
+    out = {"eager_us": _median_us(eager, x, repeats, warmup),
+           "torchscript_us": _median_us(script, x, repeats, warmup),
+           "onnx_us": _median_us(onnx, xn, repeats, warmup)}
+    return out
+
+
+def main(argv):
+    args = dict(a.split("=", 1) for a in argv)
+    torch.set_num_threads(1)
+    repeats, warmup = int(args.get("repeats", 3000)), int(args.get("warmup", 300))
+    from hybridrl.plant.params import presets
+    from hybridrl.policy import StudentActor, load_checkpoint
+
+    configs = []
+    if "policy" in args:
+        p = Path(args["policy"])
+        if p.suffix == ".pt" and "checkpoints" in p.parts:
+            actor, _ = load_checkpoint(p)
+        else:
+            from hybridrl.policy import load_policy
+            meta = load_policy(p).metadata["network"]
+            actor = StudentActor.from_config(meta)
+            sd = torch.jit.load(str(p.with_suffix(".pt"))).state_dict()
+            actor.load_state_dict({k.removeprefix("actor."): v for k, v in sd.items()})
+        configs.append((actor.n, actor))
+    else:
+        specs = [(int(args["n"]), [int(w) for w in args["widths"].split(",")],
+                  args.get("encode", "none"))] if "n" in args else \
+            [(2, [256, 256], "none"), (3, [1024, 1024, 1024], "sincos")]
+        for n, widths, enc in specs:
+            D = 4 * n + 6
+            actor = StudentActor(D, n, widths, enc)
+            configs.append((n, actor))
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n, actor in configs:
+            r = bench(actor, Path(tmp) / f"bench_n{n}", repeats, warmup,
+                      {"N": n, "limits": {"tau_max": presets(n).tau_max}})
+            r = {"n": n, "widths": actor.widths, "encode": actor.encode, "obs_dim": actor.obs_dim,
+                 "threads": 1, "repeats": repeats, **r, "target_us": TARGET_US.get(n),
+                 "best_us": min(r.values())}
+            r["meets_target"] = r["target_us"] is None or r["best_us"] < r["target_us"]
+            results.append(r)
+            print(json.dumps(r), flush=True)
+    print(json.dumps({"bench_policy": results}))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,281 @@
+"""Every algorithm through scripts/train.py's pipeline with tiny budgets, the schema carried from
+one algorithm to the next (BC demos -> DAgger -> TD3+BC and SAC fine-tuning), DAgger's label
+accounting, and the goal-sampler wrappers.
+
+The teacher here is an in-test stand-in with the goal_teacher interface (a PD law with gravity
+and elastic feedforward toward the canonical posture; it "fails" a solve where a command
+saturates), so that failed solves occur and the test does not depend on the MPC's speed.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+ROOT = Path(__file__).resolve().parent.parent
+torch.set_num_threads(1)
+
+
+def _load_train():
+    spec = importlib.util.spec_from_file_location("train_script", ROOT / "scripts" / "train.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+train = _load_train()
+
+
+# ---------------------------------------------------------------------------------------------
+# stand-in teacher (same interface as hybridrl.teachers.goal_teacher)
+# ---------------------------------------------------------------------------------------------
+def _pd_action(p, x, q_goal):
+    from hybridrl.actions import commands_to_action
+    from hybridrl.plant.dynamics import split_state
+    from hybridrl.plant.linearize import holding_inputs
+
+    q, qd, _, _ = split_state(p, x)
+    tau0, P0 = holding_inputs(p, q_goal)
+    tau = tau0 + 4.0 * (q_goal[:, 0::2] - q[:, 0::2]) - 0.3 * qd[:, 0::2]
+    Pc = P0 + 2e6 * (q_goal[:, 1::2] - q[:, 1::2]) - 2e4 * qd[:, 1::2]
+    return commands_to_action(p, tau, Pc, clip=False)
+
+
+class StandInLabeller:
+    def __init__(self, params_dict):
+        from hybridrl.plant.params import ArmParams
+
+        self.p = ArmParams.from_dict(params_dict)
+
+    def canonicalize(self, p_goal):
+        from hybridrl.teachers.ik import canonicalize_first
+
+        c = canonicalize_first(self.p, torch.as_tensor(np.asarray(p_goal), dtype=torch.float64))
+        return c.q.numpy(), c.ok.numpy()
+
+    def label(self, x, q_goal):
+        a = _pd_action(self.p, torch.as_tensor(x, dtype=torch.float64),
+                       torch.as_tensor(q_goal, dtype=torch.float64))
+        ok = (a.abs() <= 1).all(-1)  # a saturated command counts as a failed solve
+        return a.clamp(-1, 1).numpy(), ok.numpy()
+
+
+class StandInFactory:
+    def __init__(self, params_dict, teacher_cfg=None):
+        self.params_dict = dict(params_dict)
+
+    def __call__(self):
+        return StandInLabeller(self.params_dict)
+
+
+class StandInPolicy:
+    action_mode = "normalized"
+
+    def __init__(self, params):
+        self.p = params
+        self.lab = StandInLabeller(params.to_dict())
+
+    def reset(self, td):
+        q, ok = self.lab.canonicalize(td.get("desired_goal").double().numpy())
+        self.q_goal = torch.as_tensor(q)
+        self.goal_ok = torch.as_tensor(ok)
+
+    def act(self, td):
+        a = _pd_action(self.p, td.get("state").double(), self.q_goal)
+        return a.clamp(-1, 1).to(td.get("state").dtype)
+
+
+class StandInAPI:
+    TeacherFactory = StandInFactory
+
+    @staticmethod
+    def make_teacher_policy(params, teacher_cfg, task):
+        return StandInPolicy(params)
+
+
+TINY = ["teacher=lqr", "labeller.backend=serial", "progress=false", "eval.teacher=false",
+        "env.max_steps=30", "budget.demo_episodes=6", "budget.rollout_batch=6",
+        "budget.dagger_episodes=4", "budget.epochs=2", "budget.eval_episodes=3",
+        "budget.round_eval_episodes=3", "fit.batch_size=128", "student.widths=[32,32]",
+        ]
+
+
+def config(overrides):
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=list(overrides))
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def run(tmp: Path, name: str, overrides, api=StandInAPI):
+    cfg = config(TINY + list(overrides))
+    cfg["run_dir"] = str(tmp / name)
+    return train.run_pipeline(cfg, tmp / name, teacher_api=api), tmp / name
+
+
+def _assert_run_outputs(run_dir: Path, summary: dict, ckpt: str):
+    from hybridrl.policy import load_policy
+
+    assert (run_dir / "checkpoints" / ckpt).exists()
+    assert list((run_dir / "tb").glob("events.out.tfevents.*"))
+    assert (run_dir / "config.yaml").exists()
+    assert json.loads((run_dir / "summary.json").read_text())["algo"] == summary["algo"]
+    obs = torch.randn(5, 14)
+    a_pt = load_policy(run_dir / "export" / "student.pt")(obs)
+    a_ox = load_policy(run_dir / "export" / "student.onnx")(obs)
+    assert a_pt.shape == (5, 4) and torch.allclose(a_pt, a_ox, atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def chain(tmp_path_factory):
+    """bc -> dagger (seeded by BC's demos) -> td3bc and sac_finetune (on DAgger's aggregate)."""
+    tmp = tmp_path_factory.mktemp("chain")
+    out = {}
+    out["bc"] = run(tmp, "bc", ["algo=bc", "algo.demo_keep=all"])
+    bc_data = out["bc"][0]["dataset"]
+    out["dagger"] = run(tmp, "dagger", ["algo=dagger", f"algo.dataset_in={bc_data}",
+                                        "budget.dagger_rounds=2", "algo.stop_on_plateau=false"])
+    agg = out["dagger"][0]["dataset"]
+    ck = Path(out["dagger"][1]) / "checkpoints" / "round_2.pt"
+    out["td3bc"] = run(tmp, "td3bc", ["algo=td3bc", f"algo.dataset_in={agg}", "algo.updates=20",
+                                      "algo.log_every=10", "algo.batch_size=64",
+                                      "algo.critic_widths=[32]"])
+    out["sac_finetune"] = run(tmp, "ft", ["algo=sac_finetune", f"algo.dataset_in={agg}",
+                                          f"algo.actor_in={ck}", "algo.frames=60", "algo.envs=2",
+                                          "algo.batch_size=32", "algo.warmup_updates=5",
+                                          "algo.buffer_size=20000", "algo.critic_widths=[32]",
+                                          "algo.utd=0.2", "algo.dwell_bonus=1.0"])
+    return out
+
+
+def test_bc_smoke_and_heldout_action_error(chain):
+    s, d = chain["bc"]
+    _assert_run_outputs(d, s, "bc.pt")
+    assert s["demos"]["episodes"] == 6 and s["fit"]["epochs"] == 2
+    assert 0 < s["heldout_action_rms"] < 2
+    assert s["evaluation"]["student_seed1000"]["episodes"] == 3
+
+
+def test_dagger_reads_bc_demos_and_aggregate_accounting(chain):
+    from hybridrl.data import load_dataset
+
+    s, d = chain["dagger"]
+    _assert_run_outputs(d, s, "round_2.pt")
+    bc_data = load_dataset(chain["bc"][0]["dataset"])
+    r0 = load_dataset(d / "data" / "round_0")
+    assert r0.batch_size == bc_data.batch_size  # BC's demonstrations seeded round 0
+    assert torch.equal(r0["teacher_action"], bc_data["teacher_action"])
+    rounds = s["rounds"]
+    assert [r["round"] for r in rounds] == [0, 1, 2]
+    assert rounds[0]["aggregate"] == r0.batch_size[0]
+    failed = 0
+    for prev, r in zip(rounds, rounds[1:]):
+        # the aggregate grows by exactly the labelled states minus the failed solves
+        assert r["aggregate"] == prev["aggregate"] + r["visited"] - r["failed_solves"]
+        assert r["labelled"] == r["visited"] - r["failed_solves"]
+        dk = load_dataset(d / "data" / f"round_{r['round']}")
+        assert dk.batch_size[0] == r["labelled"]
+        assert (dk["round"] == r["round"]).all()
+        failed += r["failed_solves"]
+    assert failed > 0, "the stand-in teacher saturates on some states: failures must be counted"
+    assert s["failed_solves"] == failed
+    agg = load_dataset(s["dataset"])
+    assert agg.batch_size[0] == rounds[-1]["aggregate"]
+    # every label kept is a successful (unsaturated) stand-in solve at the stored state
+    lab = StandInLabeller(__import__("hybridrl.plant.params", fromlist=["presets"]).presets(2)
+                          .to_dict())
+    dk = load_dataset(d / "data" / "round_1")
+    a, ok = lab.label(dk["state"].double().numpy(), dk["goal_q"].double().numpy())
+    assert ok.all()
+    np.testing.assert_allclose(a, dk["teacher_action"].numpy(), atol=1e-5)
+
+
+def test_td3bc_and_finetune_read_the_dagger_aggregate(chain):
+    s, d = chain["td3bc"]
+    _assert_run_outputs(d, s, "td3bc.pt")
+    assert s["transitions"] == chain["dagger"][0]["rounds"][-1]["aggregate"]
+    assert s["updates"] == 20
+    s, d = chain["sac_finetune"]
+    _assert_run_outputs(d, s, "sac_finetune.pt")
+    assert s["replay_seeded"] == chain["dagger"][0]["rounds"][-1]["aggregate"]
+    assert s["training"]["frames"] >= 60
+    # the critic warmed up first: exactly warmup_updates updates with the actor frozen
+    assert s["training"]["first"]["frozen_updates"] == 5 < s["training"]["first"]["updates"]
+
+
+def test_sac_her_smoke_relabels(tmp_path):
+    s, d = run(tmp_path, "sac", ["algo=sac_her", "algo.frames=60", "algo.envs=2",
+                                 "algo.init_random_frames=30", "algo.batch_size=32",
+                                 "algo.buffer_size=5000", "algo.critic_widths=[32]",
+                                 "algo.utd=0.2", "env.obs_pressure=true"])
+    from hybridrl.policy import load_policy
+
+    assert (d / "checkpoints" / "sac_her.pt").exists()
+    assert list((d / "tb").glob("events.out.tfevents.*"))
+    pol = load_policy(d / "export" / "student.onnx")
+    assert pol.metadata["obs_dim"] == 16  # 4N + 6 + N pressures
+    assert pol(torch.randn(2, 16)).shape == (2, 4)
+    assert s["training"]["updates"] > 0
+
+
+def test_her_buffer_relabels_goal_and_reward():
+    from hybridrl.algos.sac_her import GoalInput, make_her_buffer, prepare_batch
+    from hybridrl.algos.common import rollout
+    from hybridrl.envs import HybridArmEnv
+    from hybridrl.eval.protocol import PolicyAdapter
+
+    env = HybridArmEnv(2, batch_size=3, seed=0, max_steps=12)
+    ro = rollout(env, PolicyAdapter(lambda o: torch.zeros(o.shape[0], 4)))
+    cfg = {"algo": {"buffer_size": 1000, "her_ratio": 1.0, "her_strategy": "final"}}
+    gi = GoalInput(env, "task")
+    rb = make_her_buffer(cfg, env, gi)
+    rb.extend(ro.data)
+    b = rb.sample(16)
+    # "final": the relabelled goal is the last achieved goal of the transition's episode
+    ep = b["episode"].squeeze(-1)
+    for i in range(16):
+        last = ro.data[ro.data["episode"].squeeze(-1) == ep[i]][-1]
+        assert torch.allclose(b["desired_goal"][i], last["next", "achieved_goal"])
+    torch.testing.assert_close(b["next", "reward"], env.relabel_reward(b))
+    pb = prepare_batch(b.clone(), gi)
+    assert torch.allclose(pb["observation"][:, env.obs_layout["p_goal"]], b["desired_goal"])
+
+
+def test_region_sampler_rejects_outside_goals():
+    from hybridrl.algos.common import RegionGoalSampler, goal_features
+    from hybridrl.envs.goals import UniformGoalSampler
+    from hybridrl.plant.params import presets
+
+    p = presets(2)
+    base = UniformGoalSampler(p)
+    s = RegionGoalSampler(base, p, {"reach_max": 0.2, "bend_min": 1.2, "combine": "any"})
+    g, q = s.sample(64, torch.Generator().manual_seed(0), dtype=torch.float64)
+    f = goal_features(p, g, q)
+    assert ((f["reach"] < 0.2) | (f["bend"] > 1.2)).all()
+    g0, q0 = base.sample(400, torch.Generator().manual_seed(1), dtype=torch.float64)
+    f0 = goal_features(p, g0, q0)
+    assert not ((f0["reach"] < 0.2) | (f0["bend"] > 1.2)).all()  # the base has goals outside
+    with pytest.raises(ValueError, match="hard_region"):
+        RegionGoalSampler(base, p, {"reach_below": 0.3})
+
+
+def test_beta_one_executes_the_teacher():
+    from hybridrl.algos.common import rollout
+    from hybridrl.envs import HybridArmEnv
+    from hybridrl.eval.protocol import PolicyAdapter
+    from hybridrl.plant.params import presets
+
+    env = HybridArmEnv(2, batch_size=2, seed=3, max_steps=5)
+    teacher = StandInPolicy(presets(2))
+    ro = rollout(env, PolicyAdapter(lambda o: torch.zeros(o.shape[0], 4)), teacher=teacher,
+                 beta=1.0, rng=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(ro.data["action"], ro.data["teacher_action"])
+    ro0 = rollout(env, PolicyAdapter(lambda o: torch.zeros(o.shape[0], 4)), teacher=teacher,
+                  beta=0.0)
+    assert (ro0.data["action"] == 0).all() and not (ro0.data["teacher_action"] == 0).all()
