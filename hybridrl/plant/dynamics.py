@@ -232,6 +232,22 @@ def _chain_constants(p: ArmParams):
     return segs
 
 
+_SCALARS: dict = {}
+
+
+def _sc(v: float, like: torch.Tensor) -> torch.Tensor:
+    """A cached 0-dim tensor holding ``v`` in the dtype/device of ``like``.
+
+    On the CPU, ``tensor * 2.0`` wraps and converts the Python number on every call (about
+    10 us at batch 1, several times the op itself); a 0-dim tensor operand skips that.
+    """
+    key = (float(v), like.dtype, like.device)
+    t = _SCALARS.get(key)
+    if t is None:
+        t = _SCALARS[key] = torch.tensor(float(v), dtype=like.dtype, device=like.device)
+    return t
+
+
 def _ext(v: torch.Tensor) -> torch.Tensor:
     """[3, B] -> [5, B] (x, y, z, x, y): cyclic shifts become views (see ``_cross``)."""
     return torch.cat([v, v[:2]])
@@ -243,8 +259,8 @@ def _cross(a5: torch.Tensor, b5: torch.Tensor) -> torch.Tensor:
 
 
 def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Row-wise dot product of [3, B] vectors (the first three rows) -> [B]."""
-    return (a[:3] * b[:3]).sum(0)
+    """Row-wise dot product of [3, B] vectors -> [B]."""
+    return (a * b).sum(0)
 
 
 def _local(X, Y, Z, v):
@@ -252,8 +268,13 @@ def _local(X, Y, Z, v):
     out = None
     for col, c in zip((X, Y, Z), v):
         if c != 0.0:
-            out = col * c if out is None else out + col * c
+            out = col * _sc(c, col) if out is None else torch.add(out, col, alpha=c)
     return out
+
+
+@lru_cache(maxsize=16)
+def _eye3(dtype, device):
+    return torch.eye(3, dtype=dtype, device=device)
 
 
 def rigid_terms_soa(p: ArmParams, theta: torch.Tensor, L: torch.Tensor, theta_d: torch.Tensor,
@@ -278,7 +299,7 @@ def rigid_terms_soa(p: ArmParams, theta: torch.Tensor, L: torch.Tensor, theta_d:
     if theta.shape[0] != n:
         raise ValueError(f"theta has leading dimension {theta.shape[0]}, expected N = {n}")
     Bshape = theta.shape[1:]
-    eye = torch.eye(3, dtype=dt, device=dev).view(3, 3, *([1] * len(Bshape)))
+    eye = _eye3(dt, dev).view(3, 3, *([1] * len(Bshape)))
     Xp, Yp, Zp = eye[:, 0], eye[:, 1], eye[:, 2]
     cth, sth = torch.cos(theta), torch.sin(theta)
     g = p.g
@@ -299,7 +320,7 @@ def rigid_terms_soa(p: ArmParams, theta: torch.Tensor, L: torch.Tensor, theta_d:
         if i == 0:  # the base frame's constant columns broadcast: give them the batch shape
             X, Y, Z = (t.expand(3, *Bshape) for t in (X, Y, Z))
             axis = Y if sg["pitch"] else Z
-        D = L[i] + sg["l"]
+        D = L[i] + _sc(sg["l"], L)
         o_plate = Z * D if o is None else o + Z * D
         Z5 = _ext(Z)
         # velocities (revolute joint: w += a theta'; alpha += w_parent x a theta')
@@ -313,14 +334,16 @@ def rigid_terms_soa(p: ArmParams, theta: torch.Tensor, L: torch.Tensor, theta_d:
         u = _cross(w5, Z5)  # w x Z
         ww = _cross(_ext(al), Z5) + _cross(w5, _ext(u))  # alpha x Z + w x (w x Z)
         if a_o is None:
-            a_o = (Zp * g).expand(3, *Bshape)
-        a_p = a_o + ww * D + u * (2 * L_d[i])  # plate origin (Coriolis 2 w x Z L')
+            a_o = (Zp * _sc(g, Zp)).expand(3, *Bshape)
+        a_p = torch.addcmul(a_o + ww * D, u, L_d[i], value=2.0)  # plate origin; Coriolis 2 w x Z L'
+
         bodies_i = []
         for key, base_acc, origin in (("h", a_o, o), ("p", a_p, o_plate)):
             bd = sg[key]
             if bd["axial"]:
-                r = Z * bd["com"][2] if bd["com"][2] != 0.0 else None
-                acc = base_acc + ww * bd["com"][2] if bd["com"][2] != 0.0 else base_acc
+                cz = bd["com"][2]
+                r = Z * _sc(cz, Z) if cz != 0.0 else None
+                acc = torch.add(base_acc, ww, alpha=cz) if cz != 0.0 else base_acc
             else:
                 r = _local(X, Y, Z, bd["com"])
                 r5 = _ext(r)
@@ -332,7 +355,7 @@ def rigid_terms_soa(p: ArmParams, theta: torch.Tensor, L: torch.Tensor, theta_d:
                 cpos = r if origin is None else origin + r
             bodies_i.append((bd, acc, cpos, r))
         # moments about the COMs (n = I alpha + w x I w), both bodies of the segment together
-        n_seg = al * (segs[i]["h"]["lam"] + segs[i]["p"]["lam"])
+        n_seg = al * _sc(segs[i]["h"]["lam"] + segs[i]["p"]["lam"], al)
         gterms = {}
         for key in ("h", "p"):
             for mu, v in sg[key]["terms"]:
@@ -344,7 +367,7 @@ def rigid_terms_soa(p: ArmParams, theta: torch.Tensor, L: torch.Tensor, theta_d:
             gv = Z if v == (0.0, 0.0, 1.0) else _local(X, Y, Z, v)
             wxg = u if v == (0.0, 0.0, 1.0) else _cross(w5, _ext(gv))
             gvec[v] = gv
-            n_seg = n_seg + (gv * _dot(gv, al) + wxg * _dot(gv, w)) * mu
+            n_seg = torch.add(n_seg, gv * _dot(gv, al) + wxg * _dot(gv, w), alpha=mu)
         fr.append(dict(X=X, Y=Y, Z=Z, axis=axis, o=o, o_plate=o_plate, D=D, Z5=Z5,
                        bodies=bodies_i, n_seg=n_seg, gvec=gvec))
         a_o = a_p
@@ -362,7 +385,7 @@ def rigid_terms_soa(p: ArmParams, theta: torch.Tensor, L: torch.Tensor, theta_d:
         f = fr[i]
         Z, D, Z5 = f["Z"], f["D"], f["Z5"]
         (bh, acc_h, c_h, r_h), (bp, acc_p, c_p, r_p) = f["bodies"]
-        f_h, f_p = acc_h * bh["m"], acc_p * bp["m"]
+        f_h, f_p = acc_h * _sc(bh["m"], acc_h), acc_p * _sc(bp["m"], acc_p)
         F_plate = f_p if F is None else F + f_p
         b_L[i] = _dot(Z, F_plate)
         # moment about o_rev_i: n_seg + r_h x f_h + (D Z + r_p) x f_p + D Z x F_next + N_next
@@ -372,7 +395,7 @@ def rigid_terms_soa(p: ArmParams, theta: torch.Tensor, L: torch.Tensor, theta_d:
             if r is None:
                 continue
             if bd["axial"]:
-                zacc = zacc + fb * bd["com"][2]
+                zacc = torch.add(zacc, fb, alpha=bd["com"][2])
             else:
                 t = _cross(_ext(r), _ext(fb))
                 extra = t if extra is None else extra + t
@@ -388,10 +411,10 @@ def rigid_terms_soa(p: ArmParams, theta: torch.Tensor, L: torch.Tensor, theta_d:
         for j, (bd, cpos, key) in ((2 * i + 1, (bp, c_p, "p")), (2 * i, (bh, c_h, "h"))):
             m = bd["m"]
             mc += m
-            hc = cpos * m if hc is None else hc + cpos * m
-            sb = _dot(cpos, cpos) * m + bd["lam"]
+            hc = cpos * _sc(m, cpos) if hc is None else torch.add(hc, cpos, alpha=m)
+            sb = torch.add(_sc(bd["lam"], cpos), _dot(cpos, cpos), alpha=m)
             sc = sb if sc is None else sc + sb
-            Qb = -m * (cpos.unsqueeze(1) * cpos.unsqueeze(0))
+            Qb = (cpos.unsqueeze(1) * cpos.unsqueeze(0)) * _sc(-m, cpos)
             for mu, v in bd["terms"]:
                 gv = f["gvec"].get(v)
                 if gv is None:
@@ -412,10 +435,10 @@ def rigid_terms_soa(p: ArmParams, theta: torch.Tensor, L: torch.Tensor, theta_d:
         h5 = _ext(h)
         Ia = a * s + (Q * a.unsqueeze(0)).sum(1)
         Nk = Ia + _cross(h5, _ext(v)) if o_i is not None else Ia
-        pk = _cross(_ext(a), h5) + v * m
+        pk = torch.add(_cross(_ext(a), h5), v, alpha=m)
         Fk.append(torch.cat([Nk, pk]))
         m, h, s, Q = comp[2 * i + 1]
-        Fk.append(torch.cat([_cross(_ext(h), f["Z5"]), f["Z"] * m]))
+        Fk.append(torch.cat([_cross(_ext(h), f["Z5"]), f["Z"] * _sc(m, h)]))
     nq = 2 * n
     Sst = torch.stack(S)  # [2N, 6, B]
     cols = [(Sst[:k + 1] * Fk[k].unsqueeze(0)).sum(1) for k in range(nq)]  # M_jk, j <= k

@@ -25,6 +25,8 @@ as a sum over its leading axis.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
+from types import SimpleNamespace
 
 import torch
 
@@ -32,7 +34,8 @@ from .dynamics import rigid_terms_soa
 from .params import ArmParams
 
 
-STOP_SWEEPS = 2  # Gauss-Seidel sweeps of the end-stop impulses per substep (N >= 2)
+STOP_EPS = 1e-7  # m, a bellows this close to a stop rests on it (float32 resolves 8 nm at L_max)
+STOP_ITERS = 3  # active-set passes of the end-stop impulses (a neighbour's impulse may add one)
 
 
 def clip_box(p: ArmParams, L: torch.Tensor, Ld: torch.Tensor):
@@ -46,13 +49,31 @@ def clip_box(p: ArmParams, L: torch.Tensor, Ld: torch.Tensor):
     return Lc, Ld - s * (Ld * s).clamp_min(0.0)
 
 
-def _geometry(p: ArmParams, L: torch.Tensor):
+@lru_cache(maxsize=256)
+def _consts(p: ArmParams, dtype: torch.dtype, device: torch.device, h: float):
+    """The scalars of the substep loop as 0-dim tensors (a Python number operand costs a
+    wrap-and-convert on every CPU op, several times the op itself at small batch)."""
+    def t(v):
+        return torch.tensor(float(v), dtype=dtype, device=device)
+    phi0 = math.acos(1 - (p.b_crease**2 - p.L_rest**2) / (2 * p.R_plate**2)) - p.delta
+    return SimpleNamespace(
+        one=t(1.0), b2=t(p.b_crease**2), k_c=t(0.5 / p.R_plate**2), k_d=t(-1.0 / p.R_plate**2),
+        delta=t(p.delta), phi0=t(phi0), a_phi=t(p.alpha * p.K_phi), a_z=t((1 - p.alpha) * p.K_phi),
+        area=t(p.area), V_dead=t(p.V_dead), P_atm=t(p.P_atm), kappa=t(p.kappa),
+        damp_L=t(p.damp_L), L_max=t(p.L_max), L_min=t(p.L_min), big=t(1e20), inv_h=t(1.0 / h),
+        L_max_in=t(p.L_max - STOP_EPS), L_min_in=t(p.L_min + STOP_EPS),
+        d_th=torch.tensor(p.damp_theta, dtype=dtype, device=device).unsqueeze(-1))
+
+
+def _geometry(p: ArmParams, L: torch.Tensor, K=None):
     """phi(L) and dphi/dL(L) of eq. (1) sharing one evaluation of cos(delta + phi)."""
-    c = (L * L - p.b_crease**2) * (0.5 / p.R_plate**2) + 1.0
+    if K is None:
+        K = _consts(p, L.dtype, L.device, p.dt)
+    c = (L * L - K.b2) * K.k_c + K.one
     phi = torch.arccos(c.clamp(-1.0, 1.0))
     if p.delta != 0.0:
-        phi = phi - p.delta
-    dphi = L / torch.sqrt((1.0 - c * c).clamp_min(1e-12)) * (-1.0 / p.R_plate**2)
+        phi = phi - K.delta
+    dphi = L / torch.sqrt((K.one - c * c).clamp_min(1e-12)) * K.k_d
     return phi, dphi
 
 
@@ -66,13 +87,19 @@ def _bouc_wen(beta: float, z: torch.Tensor, dpsi: torch.Tensor) -> torch.Tensor:
     crossing (or when loading from the start), which is written without branches as
     w+ = 1 - (1 - w^+) exp(w^+ - w_lin^+) + min(w_lin, 0).  A zero increment leaves z unchanged.
     """
-    s = torch.copysign(torch.ones_like(dpsi), dpsi)
+    one = _consts_one(z.dtype, z.device)
+    s = torch.copysign(one, dpsi)
     w = s * z
     w_lin = torch.addcmul(w, dpsi, s, value=2.0 * beta)
     wp = w.clamp_min(0.0)
     e = torch.exp(wp - w_lin.clamp_min(0.0))
-    w_new = (1.0 - (1.0 - wp) * e) + w_lin.clamp_max(0.0)
+    w_new = (one - (one - wp) * e) + w_lin.clamp_max(0.0)
     return (s * w_new).clamp(-1.0, 1.0)
+
+
+@lru_cache(maxsize=16)
+def _consts_one(dtype, device):
+    return torch.ones((), dtype=dtype, device=device)
 
 
 def _inverse_spd(M: torch.Tensor) -> torch.Tensor:
@@ -90,6 +117,48 @@ def _inverse_spd(M: torch.Tensor) -> torch.Tensor:
                 rows[i] = torch.addcmul(rows[i], piv, rows[i][k], value=-1.0)
         rows[k] = piv
     return torch.stack([r[n:] for r in rows])
+
+
+def _stop_impulses(thd, Ld, v_lo, v_hi, col_th, W, iters=STOP_ITERS):
+    """Inelastic end-stop impulses: keep v_lo <= L' <= v_hi (all [N, B]).
+
+    The bellows whose L' is out of bounds form the active set A; the impulses mu on their L
+    coordinates solve W_AA mu = clamp(L') - L' with W = (M^-1)_LL, and q' += M^-1 E_A mu puts
+    every active L' on its bound while moving all other velocities consistently with the
+    coupled inertia (an M-orthogonal projection: it never adds kinetic energy when the bounds
+    admit q' = 0).  A bellows pushed out of bounds by its neighbours' impulses joins A and the
+    solve is repeated (``iters`` times at most).  Nothing is done (one reduction) when every
+    bellows is inside its bounds.  col_th: N x [N, B] (M^-1)_{theta L_i}; W: [N, N, B].
+    """
+    n = Ld.shape[0]
+    act = None
+    for _ in range(iters):
+        dv = Ld.clamp(v_lo, v_hi) - Ld
+        new = dv != 0
+        if not bool(new.any()):
+            break
+        act = new if act is None else act | new
+        a = act.to(Ld.dtype)
+        G = W * (a.unsqueeze(0) * a.unsqueeze(1))
+        G = G + torch.diag_embed((1.0 - a).t()).permute(1, 2, 0)
+        mu = _solve_spd(G, dv * a)
+        for i in range(n):
+            thd = torch.addcmul(thd, col_th[i], mu[i])
+            Ld = torch.addcmul(Ld, W[i], mu[i])
+    return thd, Ld
+
+
+def _solve_spd(G: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+    """Solve G x = r for batch-last SPD G [n, n, B], r [n, B] (Gauss-Jordan, no pivoting)."""
+    n = G.shape[0]
+    rows = list(torch.cat([G, r.unsqueeze(1)], 1).unbind(0))  # n x [n + 1, B]
+    for k in range(n):
+        piv = rows[k] / rows[k][k]
+        for i in range(n):
+            if i != k:
+                rows[i] = torch.addcmul(rows[i], piv, rows[i][k], value=-1.0)
+        rows[k] = piv
+    return torch.stack([row[n] for row in rows])
 
 
 def _check_inputs(p: ArmParams, x: torch.Tensor, u: torch.Tensor):
@@ -134,47 +203,47 @@ def step(p: ArmParams, x: torch.Tensor, u: torch.Tensor, dt: float | None = None
     mdot = ut[1::2].clamp(-p.mdot_max, p.mdot_max)
     m_in, m_out = mdot.clamp_min(0.0), mdot.clamp_max(0.0)  # venting only while P > 0 gauge
     flow_gain = h * p.kappa * p.RgT
-    d_th = torch.tensor(p.damp_theta, dtype=x.dtype, device=x.device).unsqueeze(-1)
-    a_phi, a_z = p.alpha * p.K_phi, (1 - p.alpha) * p.K_phi
-    phi0 = math.acos(1 - (p.b_crease**2 - p.L_rest**2) / (2 * p.R_plate**2)) - p.delta
-    phi, dphi = _geometry(p, L)
-    V = L * p.area + p.V_dead
+    K = _consts(p, x.dtype, x.device, h)
+    phi, dphi = _geometry(p, L, K)
+    V = torch.addcmul(K.V_dead, L, K.area)
     logV = torch.log(V)
-    Minv = c_th = c_L = inv_d = None
-    sweeps = 1 if n == 1 else STOP_SWEEPS
+    Mrows = col_th = W = c_th = c_L = None
     for j in range(k):
         if j % every == 0:
             M, b = rigid_terms_soa(p, th, L, thd, Ld, order="split")
             Minv = _inverse_spd(M)
-            inv_d = 1.0 / torch.diagonal(Minv[n:, n:]).t()  # [N, B]: 1 / (M^-1)_{L_i L_i}
+            Mrows = Minv.unbind(0)  # row i = column i (symmetric)
+            col_th = [r[:n] for r in Mrows[n:]]  # d theta' per unit impulse on L_i
+            W = Minv[n:, n:]  # (M^-1)_LL: d L' per unit impulse on L_i
             c_th, c_L = tau - b[:n], -b[n:]
-        F = ((phi - phi0) * a_phi + z * a_z) * dphi  # eq. (2) through dphi/dL
-        rhs_th = torch.addcmul(c_th, d_th, thd, value=-1.0)
-        rhs_L = c_L + P * p.area - F - Ld * p.damp_L
-        rhs = torch.cat([rhs_th, rhs_L])
-        acc = Minv[0] * rhs[0]
+        F = ((phi - K.phi0) * K.a_phi + z * K.a_z) * dphi  # eq. (2) through dphi/dL
+        rhs_th = torch.addcmul(c_th, K.d_th, thd, value=-1.0)
+        rhs_L = torch.addcmul(torch.addcmul(c_L, P, K.area) - F, Ld, K.damp_L, value=-1.0)
+        rhs = torch.cat([rhs_th, rhs_L]).unbind(0)
+        acc = Mrows[0] * rhs[0]
         for i in range(1, 2 * n):
-            acc = torch.addcmul(acc, Minv[i], rhs[i])
+            acc = torch.addcmul(acc, Mrows[i], rhs[i])
         thd = torch.add(thd, acc[:n], alpha=h)
         Ld = torch.add(Ld, acc[n:], alpha=h)
-        # end stops: inelastic impulses on the L coordinates (projected Gauss-Seidel)
-        v_hi = (p.L_max - L) * (1.0 / h)
-        v_lo = v_hi - (p.L_max - p.L_min) / h
-        for _ in range(sweeps):
-            for i in range(n):
-                viol = (Ld[i] - Ld[i].clamp(v_lo[i], v_hi[i])) * inv_d[i]
-                thd = torch.addcmul(thd, Minv[n + i, :n], viol, value=-1.0)
-                Ld = torch.addcmul(Ld, Minv[n + i, n:], viol, value=-1.0)
+        # end stops: where L' would carry a bellows past a stop within this substep, an
+        # inelastic impulse on its L coordinate lands it exactly on the stop (below)
+        v_hi = (K.L_max - L) * K.inv_h
+        v_lo = (K.L_min - L) * K.inv_h
+        thd, Ld = _stop_impulses(thd, Ld, v_lo, v_hi, col_th, W)
         th = torch.add(th, thd, alpha=h)
         L_new, Ld = clip_box(p, torch.add(L, Ld, alpha=h), Ld)
-        phi_new, dphi = _geometry(p, L_new)
+        phi_new, dphi = _geometry(p, L_new, K)
         # eq. (4): adiabatic volume term exactly, valve flow by Euler (venting cut at P <= 0)
-        V_new = L_new * p.area + p.V_dead
+        V_new = torch.addcmul(K.V_dead, L_new, K.area)
         logV_new = torch.log(V_new)
-        Pabs = (P + p.P_atm) * torch.exp((logV - logV_new) * p.kappa)
+        Pabs = (P + K.P_atm) * torch.exp((logV - logV_new) * K.kappa)
         flow = m_in + m_out * torch.sign(P).clamp_min(0.0)
-        P = torch.addcdiv(Pabs, flow, V_new, value=flow_gain).clamp_min(0.0) - p.P_atm
+        P = torch.addcdiv(Pabs, flow, V_new, value=flow_gain).clamp_min(0.0) - K.P_atm
         z = _bouc_wen(p.beta_bw, z, phi_new - phi)  # eq. (3), exact
         L, phi, V, logV = L_new, phi_new, V_new, logV_new
+    # a bellows that landed on a stop in the last substep: its velocity into the stop goes
+    v_hi = (K.L_max_in - L).clamp_min(0.0) * K.big  # 0 on the stop, +huge inside
+    v_lo = (K.L_min_in - L).clamp_max(0.0) * K.big
+    thd, Ld = _stop_impulses(thd, Ld, v_lo, v_hi, col_th, W)
     out = torch.stack([th, thd, L, Ld, P, z], 1)  # [N, 6, B]
     return out.reshape(p.nx, -1).t().contiguous().reshape(*batch, p.nx)
