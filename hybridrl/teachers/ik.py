@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import torch
 
@@ -50,21 +51,47 @@ def home(p: ArmParams, dtype=torch.float64) -> torch.Tensor:
     return torch.tensor([0.0, p.L_rest] * p.n, dtype=dtype)
 
 
+@lru_cache(maxsize=64)
+def holdable_ceiling(p: ArmParams, frac: float = 0.8) -> tuple:
+    """Longest extension of each bellows holdable within ``frac`` of P_max (m), per segment.
+
+    Evaluated at home (the chain straight up, the other bellows at rest), where each bellows
+    carries its full distal weight; bisection on the holding pressure of eq. (5) at rest, which
+    rises monotonically with L (crease spring with stroke-end hardening).  -> tuple of N floats.
+    """
+    out = []
+    for i in range(p.n):
+        lo, hi = p.L_rest, p.L_max
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            q = home(p)
+            q[2 * i + 1] = mid
+            P0 = holding_inputs(p, q)[1][i].item()
+            lo, hi = (mid, hi) if P0 <= frac * p.P_max else (lo, mid)
+        out.append(lo)
+    return tuple(out)
+
+
 def feasibility_box(p: ArmParams, cfg: IKConfig = IKConfig(), cap: float | None = None):
     """The MPC's feasibility box for IK: (lo [2N], hi [2N]) in q order.
 
     Joint angles within the touching angles less ``cfg.margin`` (yaw joints in [-pi, pi]);
-    lengths between rest and ``cap`` (default: the box's L_max; the holdability of a posture is
-    checked on its holding pressures, see ``holding_feasible``).
+    lengths between rest and the longest extension holdable within ``cfg.hold_frac`` of the
+    pressure limit (``holdable_ceiling``), or, when ``cap`` is given (the pressure-aware rule's
+    extension caps), between rest and min(cap, L_max); the holdability of a capped posture is
+    checked on its holding pressures (``holding_feasible``).
     """
     jlo, jhi = joint_limits(p, margin=cfg.margin)
-    top = p.L_max if cap is None else min(cap, p.L_max)
-    if top <= p.L_rest:
-        raise ValueError(f"extension cap {top} m must exceed L_rest = {p.L_rest} m")
+    if cap is None:
+        tops = holdable_ceiling(p, cfg.hold_frac)
+    else:
+        tops = (min(cap, p.L_max),) * p.n
+    if min(tops) <= p.L_rest:
+        raise ValueError(f"extension cap {min(tops)} m must exceed L_rest = {p.L_rest} m")
     lo, hi = [], []
     for i in range(p.n):
         lo += [jlo[i], p.L_rest]
-        hi += [jhi[i], top]
+        hi += [jhi[i], tops[i]]
     return torch.tensor(lo, dtype=torch.float64), torch.tensor(hi, dtype=torch.float64)
 
 
