@@ -266,7 +266,7 @@ def train_online(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
         for key, v in rec.items():
             if isinstance(v, (int, float)):
                 ctx.log(f"{tag}/{key}", v, st["frames"])
-        S.save_dataset(rb[:len(rb)], run_dir / "data" / f"{tag}_replay")
+        S.save_buffer(rb, run_dir / "data" / f"{tag}_replay")
         C.torch_save_atomic({"actor": agent.actor.state_dict(), "agent": agent.state_dict(),
                              "st": st}, ck)
         bar.update(n_new)

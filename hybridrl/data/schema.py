@@ -218,8 +218,9 @@ def load_dataset(path: str | os.PathLike, required=None) -> TensorDict:
 
 
 def save_buffer(rb: ReplayBuffer, path: str | os.PathLike) -> Path:
-    """Write a replay buffer's contents (``rb[:]``) as a dataset (atomic)."""
-    return save_dataset(rb[:len(rb)], path)
+    """Write a replay buffer's contents (``rb[:]``, without TorchRL's ``index`` entry) as a
+    dataset (atomic)."""
+    return save_dataset(rb[:len(rb)].exclude("index"), path)
 
 
 __all__ = ["ALL_KEYS", "OFFPOLICY_KEYS", "SUPERVISED_KEYS", "ROOT_KEYS", "NEXT_KEYS", "cat",

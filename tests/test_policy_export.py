@@ -1,0 +1,100 @@
+"""Student network and export: eager, TorchScript and ONNX Runtime agree; metadata travels in
+both files and the sidecar; checkpoints round-trip; the loaded file runs in the protocol."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from hybridrl.policy import (StudentActor, config_hash, export, load_checkpoint, load_policy,
+                             save_checkpoint)
+
+torch.set_num_threads(1)
+
+
+def _actor(encode="none", widths=(64, 64), D=14, n=2, seed=0):
+    torch.manual_seed(seed)
+    a = StudentActor(D, n, list(widths), encode)
+    a.set_normalization(torch.randn(256, D) * torch.linspace(0.1, 3, D) + 0.5)
+    return a.eval()
+
+
+@pytest.mark.parametrize("encode", ["none", "sincos"])
+def test_exports_agree_with_the_module(tmp_path, encode):
+    a = _actor(encode)
+    meta = {"N": 2, "task": "raw", "config_hash": config_hash({"x": 1})}
+    paths = export(a, tmp_path / "student", meta)
+    obs = torch.randn(64, 14) * 2
+    ref = a(obs)
+    pt, ox = load_policy(paths["pt"]), load_policy(paths["onnx"])
+    assert pt.kind == "torchscript" and ox.kind == "onnx"
+    torch.testing.assert_close(pt(obs), ref, atol=1e-6, rtol=0)
+    torch.testing.assert_close(ox(obs), ref, atol=1e-5, rtol=0)
+    torch.testing.assert_close(ox(obs.numpy()), ref, atol=1e-5, rtol=0)  # numpy input too
+    for p in (pt, ox):
+        assert p.metadata["N"] == 2 and p.metadata["network"]["encode"] == encode
+        assert p.metadata["config_hash"] == meta["config_hash"]
+    side = json.loads((tmp_path / "student.json").read_text())
+    assert side == pt.metadata == ox.metadata
+    assert load_policy(tmp_path / "student.json").kind == "torchscript"
+    # batch of one gives the batch's row
+    torch.testing.assert_close(ox(obs[:1]), ref[:1], atol=1e-5, rtol=0)
+
+
+def test_deterministic_action_is_tanh_mu_and_gaussian_head():
+    a = _actor()
+    obs = torch.randn(8, 14)
+    mu, log_std = a.dist_params(obs)
+    torch.testing.assert_close(a(obs), torch.tanh(mu))
+    assert mu.shape == log_std.shape == (8, 4)
+    assert (a(obs).abs() < 1).all()
+
+
+def test_sincos_encoding_is_periodic_in_the_joint_angles():
+    a = _actor("sincos")
+    obs = torch.randn(4, 14)
+    shifted = obs.clone()
+    shifted[:, 0] += 2 * np.pi  # theta_1
+    shifted[:, 4] -= 2 * np.pi  # theta_2
+    torch.testing.assert_close(a(obs), a(shifted), atol=1e-5, rtol=0)
+    b = _actor("none")
+    assert not torch.allclose(b(obs), b(shifted), atol=1e-3)
+
+
+def test_normalization_statistics_live_in_the_module(tmp_path):
+    a = _actor()
+    assert a.obs_std.min() > 0 and a.obs_mean.abs().sum() > 0
+    save_checkpoint(a, tmp_path / "c.pt", {"info": {"k": 1}})
+    b, ck = load_checkpoint(tmp_path / "c.pt")
+    assert ck["info"] == {"k": 1}
+    torch.testing.assert_close(b.obs_mean, a.obs_mean)
+    obs = torch.randn(5, 14)
+    torch.testing.assert_close(b(obs), a(obs))
+
+
+def test_bad_network_configs_name_the_value():
+    with pytest.raises(ValueError, match="widths"):
+        StudentActor(14, 2, [])
+    with pytest.raises(ValueError, match="widths"):
+        StudentActor(14, 2, [256, 0])
+    with pytest.raises(ValueError, match="encode"):
+        StudentActor(14, 2, [8], encode="fourier")
+    with pytest.raises(ValueError, match=r"\.pt or \.onnx"):
+        load_policy(__file__)
+
+
+def test_loaded_export_runs_in_the_protocol(tmp_path):
+    from hybridrl.eval.protocol import PolicyAdapter, evaluate
+    from hybridrl.plant.params import presets
+
+    a = _actor(widths=(16,))
+    paths = export(a, tmp_path / "s", {"N": 2})
+    r_file = evaluate(PolicyAdapter(load_policy(paths["onnx"])), presets(2), episodes=3, seed=5,
+                      max_steps=15)
+    r_mod = evaluate(PolicyAdapter(lambda o: a(o.float())), presets(2), episodes=3, seed=5,
+                     max_steps=15)
+    np.testing.assert_allclose(r_file.records["final_dist"], r_mod.records["final_dist"],
+                               atol=1e-4)

@@ -1,0 +1,113 @@
+"""scripts/train.py: the command line (a real run with the LQR teacher; a bad config fails at
+start naming the key), config validation, and resume after an interruption at a DAgger round
+boundary giving the same aggregate as an uninterrupted run."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from test_algos import TINY, StandInAPI, config, run, train
+
+ROOT = Path(__file__).resolve().parent.parent
+torch.set_num_threads(1)
+
+
+def _cli(args, tmp):
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), *args,
+                           f"hydra.run.dir={tmp}/hydra"], capture_output=True, text=True,
+                          cwd=tmp, timeout=300)
+
+
+def test_cli_runs_with_the_lqr_teacher_and_prints_json_last(tmp_path):
+    from hybridrl.policy import load_policy
+
+    rd = tmp_path / "run"
+    r = _cli(["algo=bc", f"run_dir={rd}", "teacher=lqr", "labeller.backend=serial",
+              "progress=false", "eval.teacher=false", "env.max_steps=25",
+              "budget.demo_episodes=3", "budget.rollout_batch=3", "budget.epochs=1",
+              "budget.eval_episodes=2", "student.widths=[16]", "algo.demo_keep=all"], tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["algo"] == "bc" and summary["teacher"] == "lqr"
+    assert summary["demos"]["episodes"] == 3
+    assert (rd / "checkpoints" / "bc.pt").exists() and (rd / "config.yaml").exists()
+    assert list((rd / "tb").glob("events.out.tfevents.*"))
+    pol = load_policy(summary["export"]["onnx"])
+    assert pol.metadata["teacher"] == "lqr" and pol.metadata["N"] == 2
+    assert pol(torch.zeros(1, 14)).shape == (1, 4)
+
+
+def test_cli_unknown_algo_fails_naming_the_key(tmp_path):
+    r = _cli(["algo=nope"], tmp_path)
+    assert r.returncode != 0
+    assert "algo" in r.stderr and "nope" in r.stderr
+
+
+@pytest.mark.parametrize("override,key", [
+    (["student.widths=[256,0]"], "student.widths"),
+    (["student.widths=[]"], "student.widths"),
+    (["arm=n3", "teacher.supported_n=[1,2]"], "arm.n"),
+    (["algo.name=ppo"], "algo.name"),
+    (["fit.select=loss"], "fit.select"),
+    (["task.sampler=ring"], "task.sampler"),
+    (["labeller.backend=mpi"], "labeller.backend"),
+    (["budget.demo_episodes=0"], "budget.demo_episodes"),
+    (["resume=true"], "run_dir"),
+])
+def test_bad_configs_fail_at_start_naming_the_key(override, key):
+    cfg = config(TINY + override)
+    with pytest.raises(train.ConfigError, match=key.replace(".", r"\.")):
+        train.validate(cfg)
+
+
+def test_good_config_validates_and_profiles_differ():
+    train.validate(config([]))
+    paper, default = config(["profile=paper"])["budget"], config([])["budget"]
+    assert paper["dagger_episodes"] == 1000 and paper["epochs"] == 100
+    assert paper["eval_seeds"] == [1000, 2000] and paper["eval_episodes"] == 500
+    assert default["dagger_rounds"] == 2
+    assert config(["arm=n3"])["student"]["widths"] == [1024, 1024, 1024]
+
+
+def test_resume_at_a_round_boundary_gives_the_same_aggregate(tmp_path, monkeypatch):
+    from hybridrl.algos import dagger
+    from hybridrl.data import load_dataset
+
+    ov = ["algo=dagger", "algo.demo_keep=all", "budget.dagger_rounds=2",
+          "algo.stop_on_plateau=false", "budget.demo_episodes=4", "budget.rollout_batch=4",
+          "budget.dagger_episodes=3", "env.max_steps=20", "student.widths=[16]",
+          "eval.final=false", "eval.export=false"]
+    full, d_full = run(tmp_path, "full", ov)
+    real = dagger.collect_round
+
+    def interrupted(cfg, ctx, actor, k, offset):
+        if k == 2:
+            raise KeyboardInterrupt("simulated interruption after round 1")
+        return real(cfg, ctx, actor, k, offset)
+
+    monkeypatch.setattr(dagger, "collect_round", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path, "resumed", ov)
+    state = json.loads((tmp_path / "resumed" / "dagger_state.json").read_text())
+    assert state["completed"] == 1
+    monkeypatch.setattr(dagger, "collect_round", real)
+    cfg = config(TINY + ov + ["resume=true"])
+    cfg["run_dir"] = str(tmp_path / "resumed")
+    res = train.run_pipeline(cfg, tmp_path / "resumed", teacher_api=StandInAPI)
+    a = load_dataset(d_full / "data" / "aggregate")
+    b = load_dataset(tmp_path / "resumed" / "data" / "aggregate")
+    assert a.batch_size == b.batch_size
+    assert (a == b).all()
+    assert [r["aggregate"] for r in res["rounds"]] == [r["aggregate"] for r in full["rounds"]]
+    assert [r["round"] for r in res["rounds"]] == [0, 1, 2]  # round 1 not repeated
+    # a changed config cannot resume the run
+    bad = config(TINY + ov + ["resume=true", "fit.lr=0.5"])
+    bad["run_dir"] = str(tmp_path / "resumed")
+    with pytest.raises(train.ConfigError, match="fit"):
+        train.run_pipeline(bad, tmp_path / "resumed", teacher_api=StandInAPI)
