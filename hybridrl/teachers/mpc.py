@@ -158,7 +158,6 @@ class TwoTimescaleMPC:
         self._ref_vel = None
         self.last_tau = None
         self.last_P_cmd = None
-        self._have_cmd = np.zeros(batch, dtype=bool)
         self.failures = np.zeros(batch, dtype=np.int64)
         self.solves = np.zeros(batch, dtype=np.int64)
         self.failure_log = []
