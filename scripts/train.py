@@ -167,8 +167,11 @@ def run_pipeline(cfg: dict, run_dir: str | Path, teacher_api=None) -> dict:
                 ctx.log(f"final/{k}_success", v["success"]["rate"], 0)
                 ctx.log(f"final/{k}_collision", v["collision"]["rate"], 0)
         if cfg["eval"].get("export", True):
-            summary["export"] = export_student(ctx, cfg, actor,
-                                               {"summary_success": _headline(summary)})
+            extra = {"summary_success": _headline(summary)}
+            if out.get("policy_wrapper") == "joint":
+                extra.update(obs_dim=actor.obs_dim, goal_space="joint",
+                             input_layout="[observation without its p_goal block, q_goal [2N]]")
+            summary["export"] = export_student(ctx, cfg, actor, extra)
         summary["wall_seconds"] = time.perf_counter() - t0
         write_json(run_dir / "summary.json", summary)
     finally:

@@ -224,6 +224,18 @@ def test_sac_her_smoke_relabels(tmp_path):
     assert s["training"]["updates"] > 0
 
 
+def test_sac_her_joint_goals(tmp_path):
+    s, d = run(tmp_path, "sacj", ["algo=sac_her", "algo.frames=40", "algo.envs=2",
+                                  "algo.init_random_frames=20", "algo.batch_size=16",
+                                  "algo.buffer_size=2000", "algo.critic_widths=[16]",
+                                  "algo.utd=0.2", "algo.goal_space=joint"])
+    from hybridrl.policy import load_policy
+
+    pol = load_policy(d / "export" / "student.pt")
+    assert pol.metadata["goal_space"] == "joint" and pol.metadata["obs_dim"] == 14 - 3 + 4
+    assert s["joint_goal_eval"]["episodes"] == 3 and "evaluation" not in s
+
+
 def test_her_buffer_relabels_goal_and_reward():
     from hybridrl.algos.sac_her import GoalInput, make_her_buffer, prepare_batch
     from hybridrl.algos.common import rollout
