@@ -25,6 +25,7 @@ as a sum over its leading axis.
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 from types import SimpleNamespace
 
@@ -192,10 +193,39 @@ def step(p: ArmParams, x: torch.Tensor, u: torch.Tensor, dt: float | None = None
         raise ValueError(f"dt={dt!r} must be a finite positive number of seconds")
     if k < 1 or every < 1:
         raise ValueError(f"substeps={k} and rigid_every={every} must be positive integers")
-    h = dt / k
-    n = p.n
     xf = x.expand(*batch, p.nx).reshape(-1, p.nx)
     uf = u.to(x.dtype).expand(*batch, p.nq).reshape(-1, p.nq)
+    B = xf.shape[0]
+    workers = min(torch.get_num_threads(), B // PARALLEL_MIN_CHUNK)
+    if workers > 1 and xf.device.type == "cpu":
+        # every batch column is integrated independently (bitwise), so the batch can be split
+        # over threads: torch releases the GIL inside its ops, and ops on [3, B] tensors are
+        # too small for torch's own intra-op parallelism
+        chunks = zip(xf.tensor_split(workers), uf.tensor_split(workers))
+        parts = list(_pool(workers).map(lambda xu: _step_flat(p, xu[0], xu[1], dt, k, every), chunks))
+        out = torch.cat(parts)
+    else:
+        out = _step_flat(p, xf, uf, dt, k, every)
+    return out.reshape(*batch, p.nx)
+
+
+PARALLEL_MIN_CHUNK = 1024  # batch columns per thread below which step() stays on one thread
+_POOLS: dict = {}
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    pool = _POOLS.get(workers)
+    if pool is None:
+        pool = _POOLS[workers] = ThreadPoolExecutor(max_workers=workers,
+                                                    thread_name_prefix="hybridrl-step")
+    return pool
+
+
+def _step_flat(p: ArmParams, xf: torch.Tensor, uf: torch.Tensor, dt: float, k: int,
+               every: int) -> torch.Tensor:
+    """``step`` on flat inputs xf: [B, 6N], uf: [B, 2N] -> [B, 6N] (contiguous)."""
+    h = dt / k
+    n = p.n
     s = xf.t().reshape(n, 6, -1)  # [N, 6, B] view
     th, thd, L, Ld, P, z = (s[:, i].contiguous() for i in range(6))
     ut = uf.t()
@@ -203,7 +233,7 @@ def step(p: ArmParams, x: torch.Tensor, u: torch.Tensor, dt: float | None = None
     mdot = ut[1::2].clamp(-p.mdot_max, p.mdot_max)
     m_in, m_out = mdot.clamp_min(0.0), mdot.clamp_max(0.0)  # venting only while P > 0 gauge
     flow_gain = h * p.kappa * p.RgT
-    K = _consts(p, x.dtype, x.device, h)
+    K = _consts(p, xf.dtype, xf.device, h)
     phi, dphi = _geometry(p, L, K)
     V = torch.addcmul(K.V_dead, L, K.area)
     logV = torch.log(V)
@@ -246,4 +276,4 @@ def step(p: ArmParams, x: torch.Tensor, u: torch.Tensor, dt: float | None = None
     v_lo = (K.L_min_in - L).clamp_max(0.0) * K.big
     thd, Ld = _stop_impulses(thd, Ld, v_lo, v_hi, col_th, W)
     out = torch.stack([th, thd, L, Ld, P, z], 1)  # [N, 6, B]
-    return out.reshape(p.nx, -1).t().contiguous().reshape(*batch, p.nx)
+    return out.reshape(p.nx, -1).t().contiguous()
