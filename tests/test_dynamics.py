@@ -313,14 +313,14 @@ def test_batch_of_one_equals_batch_of_many():
         "coriolis": lambda s: coriolis(p, q[s], qd[s]),
         "derivative": lambda s: derivative(p, x[s], u[s]),
     }
-    for name, fn in calls.items():
+    for name, fn in calls.items():  # identical, not merely close (DESIGN.md)
         many = fn(slice(None))
         for b in range(7):
             one = fn(slice(b, b + 1))
             assert one.shape[0] == 1
-            torch.testing.assert_close(one[0], many[b], rtol=1e-14, atol=1e-14, msg=name)
-            single = fn(b)  # unbatched [2N] / [6N]
-            torch.testing.assert_close(single, many[b], rtol=1e-14, atol=1e-14, msg=name)
+            assert torch.equal(one[0], many[b]), f"{name}: batch of one differs at {b}"
+            single = fn(b)  # unbatched [2N] / [6N]: equal to round-off (coriolis differs in ulps)
+            torch.testing.assert_close(single, many[b], rtol=1e-14, atol=1e-15, msg=name)
         # extra leading dimensions
         two = {"mass_matrix": lambda: mass_matrix(p, q.view(7, 1, -1).expand(7, 2, -1)),
                "gravity": lambda: gravity(p, q.view(7, 1, -1).expand(7, 2, -1)),

@@ -4,7 +4,8 @@ The file describes exactly the rigid multibody model of ``dynamics.py`` (the sam
 centres of mass and inertia tensors), so that standard rigid-body libraries can check
 M(q), C(q, q') q' and G(q) of eq. (5) independently.  The bellows' pneumatics (eq. 4) and the
 crease spring with hysteresis (eqs. 2-3) are forces on the prismatic joints and are not part of
-the file.
+the file.  The Kresling top plate's twist (phi follows L, eq. 1) is not a joint: as in
+``dynamics.py``, the plate moves with its segment frame and the twist adds no inertia.
 
 Frame convention (segment i = 1..N, paper numbering; l_i = ``link_lengths[i-1]``)::
 
