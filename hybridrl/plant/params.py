@@ -188,4 +188,4 @@ def presets(n: int, **overrides) -> ArmParams:
     """
     if not isinstance(n, int) or not (N_MIN <= n <= N_MAX):
         raise ValueError(f"n={n!r} is not supported; allowed: integers {N_MIN}..{N_MAX}")
-    return ArmParams(n=n, link_lengths=_LINKS[n], **overrides)
+    return ArmParams(n=n, **{"link_lengths": _LINKS[n], **overrides})
