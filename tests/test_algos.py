@@ -104,6 +104,7 @@ TINY = ["teacher=lqr", "labeller.backend=serial", "progress=false", "eval.teache
         "env.max_steps=30", "budget.demo_episodes=6", "budget.rollout_batch=6",
         "budget.dagger_episodes=4", "budget.epochs=2", "budget.eval_episodes=3",
         "budget.round_eval_episodes=3", "fit.batch_size=128", "student.widths=[32,32]",
+        "budget.label_stride=1",
         ]
 
 
@@ -177,6 +178,7 @@ def test_dagger_reads_bc_demos_and_aggregate_accounting(chain):
     failed = 0
     for prev, r in zip(rounds, rounds[1:]):
         # the aggregate grows by exactly the labelled states minus the failed solves
+        assert r["label_stride"] == 1 and r["requested"] == r["visited"]
         assert r["aggregate"] == prev["aggregate"] + r["visited"] - r["failed_solves"]
         assert r["labelled"] == r["visited"] - r["failed_solves"]
         dk = load_dataset(d / "data" / f"round_{r['round']}")

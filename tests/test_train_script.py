@@ -82,7 +82,7 @@ def test_resume_at_a_round_boundary_gives_the_same_aggregate(tmp_path, monkeypat
     ov = ["algo=dagger", "algo.demo_keep=all", "budget.dagger_rounds=2",
           "algo.stop_on_plateau=false", "budget.demo_episodes=4", "budget.rollout_batch=4",
           "budget.dagger_episodes=3", "env.max_steps=20", "student.widths=[16]",
-          "eval.final=false", "eval.export=false"]
+          "eval.final=false", "eval.export=false", "budget.label_stride=2"]
     full, d_full = run(tmp_path, "full", ov)
     real = dagger.collect_round
 
@@ -106,6 +106,8 @@ def test_resume_at_a_round_boundary_gives_the_same_aggregate(tmp_path, monkeypat
     assert (a == b).all()
     assert [r["aggregate"] for r in res["rounds"]] == [r["aggregate"] for r in full["rounds"]]
     assert [r["round"] for r in res["rounds"]] == [0, 1, 2]  # round 1 not repeated
+    for r in res["rounds"][1:]:  # every 2nd state labelled: fewer requests than visits
+        assert r["label_stride"] == 2 and r["visited"] // 2 <= r["requested"] < r["visited"]
     # a changed config cannot resume the run
     bad = config(TINY + ov + ["resume=true", "fit.lr=0.5"])
     bad["run_dir"] = str(tmp_path / "resumed")

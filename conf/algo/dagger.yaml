@@ -1,6 +1,7 @@
 # DAgger, Algorithm 1 (hybridrl.algos.dagger).  Round 0 is BC.
 name: dagger
 rounds: ${budget.dagger_rounds}   # K
+label_stride: ${budget.label_stride}  # label every k-th visited state (paper: 1, every state)
 beta: 0.0               # teacher mixing probability per step in rounds >= 1 (number or per-round list)
 stop_on_plateau: true   # stop when held-out settled success did not improve
 hard_region: null       # e.g. {reach_max: 0.317, bend_min: 0.6, combine: any} (reach m, bend/yaw rad)

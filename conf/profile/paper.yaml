@@ -5,6 +5,7 @@ name: paper
 demo_episodes: 3400
 dagger_rounds: 2
 dagger_episodes: 1000
+label_stride: 1
 epochs: 100
 round_eval_episodes: 500
 eval_episodes: 500

@@ -11,7 +11,9 @@ Round 0 is behavior cloning (``bc.demonstrations`` + a fit).  Each round k = 1..
    ``budget.dagger_episodes`` episodes, recording every visited state, including those on the
    way into a collision;
 3. label every visited state through the labeller pool (a fresh teacher solve toward the
-   episode's canonical q_goal), drop failed solves and count them;
+   episode's canonical q_goal), drop failed solves and count them (``algo.label_stride`` > 1
+   labels only every k-th state of each episode: a budget option of the default profile, the
+   paper labels every state);
 4. aggregate, refit from scratch, evaluate settled success on held-out rollouts
    (``budget.round_eval_episodes``, the same goals every round);
 5. stop when settled success did not improve (``algo.stop_on_plateau``); pi_hat := pi_hat_k.
@@ -103,11 +105,18 @@ def collect_round(cfg: dict, ctx: C.Context, actor, k: int, episode_offset: int)
     t_roll = time.perf_counter() - t0
     data = S.cat(parts)
     visited = int(data.batch_size[0])
+    stride = int(cfg["algo"].get("label_stride", 1))
+    if stride < 1:
+        raise ValueError(f"algo.label_stride={stride!r} must be >= 1")
+    if stride > 1:  # label every stride-th visited state of each episode (budget option)
+        data = data[(data.get(S.STEP).squeeze(-1) % stride) == 0]
+    requested = int(data.batch_size[0])
     action, ok, secs, restarts = label_states(ctx, data, f"round {k} labels")
     data.set(S.TEACHER_ACTION, action)
     data = data[ok]
-    stats = {"round": k, "episodes": episodes, "visited": visited, "labelled": int(ok.sum()),
-             "failed_solves": int((~ok).sum()), "labels_per_s": visited / max(secs, 1e-9),
+    stats = {"round": k, "episodes": episodes, "visited": visited, "requested": requested,
+             "label_stride": stride, "labelled": int(ok.sum()),
+             "failed_solves": int((~ok).sum()), "labels_per_s": requested / max(secs, 1e-9),
              "label_seconds": secs, "rollout_seconds": t_roll, "beta": beta,
              "hard_region": hard, "rollout_settled": out["settled"],
              "rollout_collision": out["collision"], "worker_restarts": restarts}
