@@ -3,8 +3,8 @@
 name: default
 demo_episodes: 256        # teacher episodes (settled ones kept; paper 3400)
 dagger_rounds: 2          # DAgger rounds after BC
-dagger_episodes: 120      # student episodes per round (paper 1000)
-label_stride: 4           # label every 4th visited state (an MPC label is a fresh QP solve, ~10-30 ms here)
+dagger_episodes: 100      # student episodes per round (paper 1000)
+label_stride: 8           # label every 8th visited state (an MPC label is a fresh QP solve, 10-30 ms here)
 epochs: 30                # fit epochs (paper: up to 100)
 round_eval_episodes: 100  # held-out rollouts per round (stopping rule)
 eval_episodes: 200        # final evaluation episodes per seed (paper 500)
