@@ -144,6 +144,7 @@ class GoalLabeller:
         self.p = params
         self.cfg = _check_cfg(teacher_cfg)
         self.controller = make_controller(params, self.cfg)
+        self._qp_cache = {}
 
     def canonicalize(self, p_goal, rule: str | None = None):
         q, ok = canonicalize(self.p, torch.as_tensor(p_goal), rule or self.cfg.get("canon")
@@ -168,12 +169,36 @@ class GoalLabeller:
             c.reset(M)
             a = c.act_normalized(xt, qt)
             return a.numpy(), np.isfinite(a.numpy()).all(-1)
-        for i in range(M):
-            c.reset(1)
-            a = c.act_normalized(xt[i:i + 1], qt[i:i + 1])
-            out[i] = a[0].numpy()
-            ok[i] = c.n_failures == 0 and bool(np.isfinite(out[i]).all())
+        # rows sharing a goal share one QP: the solver is set up once per goal (per worker) and
+        # every state of the group is a fresh outer solve on it (held commands cleared)
+        start = 0
+        while start < M:
+            stop = start + 1
+            while stop < M and torch.equal(qt[stop], qt[start]):
+                stop += 1
+            q_ref = qt[start]
+            qp = self._qp_cache.get(tuple(q_ref.tolist()))
+            Mg = stop - start
+            c.reset(Mg)
+            if qp is None:
+                # the MPC builds (and linearizes) env 0's QP on its first solve; keep it
+                c._qps = [None] * Mg
+                c._q_lin = [None] * Mg
+                c._linearize(0, self._clip_ref(q_ref).numpy())
+                qp = (c._qps[0], c._q_lin[0])
+                self._qp_cache = {tuple(q_ref.tolist()): qp}  # one goal at a time: rows are grouped
+            c._qps = [qp[0]] * Mg
+            c._q_lin = [qp[1]] * Mg
+            a = c.act_normalized(xt[start:stop], qt[start:stop])
+            out[start:stop] = a.numpy()
+            ok[start:stop] = (c.failures == 0) & np.isfinite(out[start:stop]).all(-1)
+            start = stop
         return out, ok
+
+    def _clip_ref(self, q_ref: torch.Tensor) -> torch.Tensor:
+        q = q_ref.clone()
+        q[1::2] = q[1::2].clamp(self.p.L_min, self.p.L_max)  # as TwoTimescaleMPC.act does
+        return q
 
 
 class TeacherFactory:
