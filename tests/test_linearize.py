@@ -106,7 +106,12 @@ def test_linearize_slow_matches_finite_differences(n, seed):
     sB = B_fd.abs().amax(-1, keepdim=True).clamp_min(1.0)
     assert ((A - A_fd).abs() / sA).max().item() < 1e-5
     assert ((B - B_fd).abs() / sB).max().item() < 1e-5
-    # the slow model is the full model's rows [theta, theta', L, L'] with P an input:
+    # the slow model is the full model's rows [theta, theta', L, L'] with P an input; the
+    # autodiff method is exact to round-off, the default central differences to ~1e-8
+    A_ad, B_ad, _, _ = linearize_slow(p, q, z, method="autodiff")
+    assert ((A - A_ad).abs() / A_ad.abs().amax(-1, keepdim=True).clamp_min(1.0)).max() < 1e-6
+    assert ((B - B_ad).abs() / B_ad.abs().amax(-1, keepdim=True).clamp_min(1.0)).max() < 1e-6
+    A, B = A_ad, B_ad
     x_full, u_full = equilibrium_state(p, q, z)
     Af, Bf = linearize_full(p, x_full, u_full)
     idx = slow_state_indices(p)
