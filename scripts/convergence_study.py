@@ -6,16 +6,22 @@ measures, on representative trajectories,
 * closed loop: random targets q* held by a gravity-feedforward PD on the torques and a length
   PD feeding the feedback-linearizing pressure loop (``feedback_linearizing_flow``), from rest
   at the home posture (``--t-end`` seconds);
-* free motion: random postures and velocities, torques zero, valves shut (same duration);
-* energy: the conservative model (alpha = 1, no damping, valves shut) in free motion for
-  ``--t-energy`` seconds: drift of ``energy(p, x)`` relative to the largest kinetic energy of
-  the run (the mechanical energy that sloshes between kinetic and potential forms);
+* free motion: random postures at rest with their holding pressures, kicked (theta' ~ 0.3 rad/s,
+  L' ~ 1 cm/s), the joints held by the same PD, the valves shut (same duration): the bellows
+  modes ring freely;
+* energy: the conservative model (alpha = 1, no damping, valves shut, no torque, g = 0 so that
+  the chain neither falls onto the stops nor diverges like an inverted pendulum) kicked the same
+  way, for ``--t-energy`` seconds: drift of energy(p, x) relative to the largest kinetic energy
+  of the run;
 
-the largest error over the run of theta (rad), L (mm), P (kPa) and z, for every setting, and
-the wall time of one step at batch 4096 in float32 on one thread.  The cheapest setting whose
+the error of theta (rad), L (mm), P (kPa) and z at the end of the run (``final``, the figure the
+choice is made on) and the largest error over the run (``max``), for every setting, with its
+cost: torch ops dispatched per step (deterministic) and the CPU time of one step at batch 4096
+in float32 on one thread (noisy on a shared machine).  The cheapest setting by ops whose final
 errors are all below the tolerances is reported as ``choice``.
 
     python scripts/convergence_study.py --n 3          # prints one JSON object last
+    python scripts/convergence_study.py --table out.json   # that object as a markdown table
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 
 import torch
@@ -73,45 +80,82 @@ class Controller:
         return torch.stack([tau, mdot], -1).flatten(-2).to(x.dtype)
 
 
-def rollout(p, x0, policy, steps, k, every, dtype=torch.float64, with_energy=False):
+def rollout(p, x0, policy, steps, k, every, dtype=torch.float64, energy_fn=None):
     """States every control step [steps + 1, B, 6N] (float64) and energies [steps + 1, B]."""
     x = x0.to(dtype)
     xs, es = [x0.to(torch.float64)], []
-    if with_energy:
-        es.append(energy(p, x0.to(torch.float64)))
+    if energy_fn is not None:
+        es.append(energy_fn(x0.to(torch.float64)))
     for _ in range(steps):
         u = policy(x)
         x = step(p, x, u, substeps=k, rigid_every=every)
         x64 = x.to(torch.float64)
         xs.append(x64)
-        if with_energy:
-            es.append(energy(p, x64))
-    return torch.stack(xs), (torch.stack(es) if with_energy else None)
+        if energy_fn is not None:
+            es.append(energy_fn(x64))
+    return torch.stack(xs), (torch.stack(es) if energy_fn is not None else None)
 
 
 def errors(xs, ref, p):
-    """Largest error over time and batch of theta (rad), L (mm), P (kPa), z."""
+    """Error of theta (rad), L (mm), P (kPa), z at the end ("final") and over the run ("max")."""
     d = (xs - ref).abs().nan_to_num(float("inf")).unflatten(-1, (p.n, 6))
-    return {"theta_rad": d[..., 0].max().item(), "L_mm": 1e3 * d[..., 2].max().item(),
-            "P_kpa": 1e-3 * d[..., 4].max().item(), "z": d[..., 5].max().item()}
+    out = {}
+    for tag, dd in (("final", d[-1]), ("max", d.amax(0))):
+        out[tag] = {"theta_rad": dd[..., 0].max().item(), "L_mm": 1e3 * dd[..., 2].max().item(),
+                    "P_kpa": 1e-3 * dd[..., 4].max().item(), "z": dd[..., 5].max().item()}
+    return out
 
 
-def time_step(p, k, every, B=4096, reps=5):
+def _state(p, B):
     q = torch.zeros(p.nq, dtype=torch.float64)
     q[1::2] = p.L_rest
     x, u = equilibrium_state(p, q)
-    x = x.float().expand(B, -1).contiguous()
-    u = u.float().expand(B, -1).contiguous()
+    return x.float().expand(B, -1).contiguous(), u.float().expand(B, -1).contiguous()
+
+
+def time_step(p, k, every, B=4096, reps=3):
+    x, u = _state(p, B)
     step(p, x, u, substeps=k, rigid_every=every)
     best = math.inf
     for _ in range(reps):
-        t = time.perf_counter()
+        t = time.process_time()
         step(p, x, u, substeps=k, rigid_every=every)
-        best = min(best, time.perf_counter() - t)
+        best = min(best, time.process_time() - t)
     return best
 
 
+def count_ops(p, k, every):
+    """Top-level torch ops dispatched by one step at batch 1 (the cost at small batch)."""
+    from torch.profiler import profile
+    x, u = _state(p, 1)
+    step(p, x, u, substeps=k, rigid_every=every)
+    with profile() as prof:
+        step(p, x, u, substeps=k, rigid_every=every)
+    return sum(1 for e in prof.events() if e.name.startswith("aten::")
+               and (e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::")))
+
+
+def markdown_table(out: dict) -> str:
+    """The study's rows as a markdown table (final errors: worst of closed loop and free motion)."""
+    lines = ["| substeps | rigid_every | theta (rad) | L (mm) | P (kPa) | z | theta max (rad) | "
+             "L max (mm) | energy drift | ops/step | CPU ms/step B=4096 | ok |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|:-:|"]
+    for r in out["rows"]:
+        fin = {k: max(r["closed_loop"]["final"][k], r["free"]["final"][k]) for k in TOL if k != "energy_rel"}
+        mx = {k: max(r["closed_loop"]["max"][k], r["free"]["max"][k]) for k in ("theta_rad", "L_mm")}
+        ms = r.get("cpu_ms_per_step_b4096")
+        lines.append(f"| {r['substeps']} | {r['rigid_every']} | {fin['theta_rad']:.2g} | {fin['L_mm']:.2g} | "
+                     f"{fin['P_kpa']:.2g} | {fin['z']:.2g} | {mx['theta_rad']:.2g} | {mx['L_mm']:.2g} | "
+                     f"{r['energy_rel']:.2g} | {r['ops_per_step']} | "
+                     f"{'-' if ms is None else f'{ms:.1f}'} | {'yes' if r['ok'] else 'no'} |")
+    return "\n".join(lines)
+
+
 def main():
+    if len(sys.argv) == 3 and sys.argv[1] == "--table":  # format a saved run: --table out.json
+        with open(sys.argv[2]) as fh:
+            print(markdown_table(json.loads(fh.read().strip().splitlines()[-1])))
+        return
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=3)
     ap.add_argument("--batch", type=int, default=16, help="trajectories per scenario")
@@ -135,39 +179,42 @@ def main():
     x_cl, _ = equilibrium_state(p, q_home)
     x_cl[:, 4::6] = x_cl[:, 4::6].clamp(0.0, p.P_max)
     ctrl = Controller(p, targets(p, B, g))
+
+    def kicked(pp, q):
+        x, u = equilibrium_state(pp, q)
+        x = x.clone()
+        x[:, 1::6] += 0.3 * torch.randn(B, pp.n, generator=g, dtype=torch.float64)  # rad/s
+        x[:, 3::6] += 0.01 * torch.randn(B, pp.n, generator=g, dtype=torch.float64)  # m/s
+        return x, u
+
     q_f = targets(p, B, g)
-    x_f, _ = equilibrium_state(p, q_f)
-    x_f = x_f.clone()
-    x_f[:, 1::6] = 0.5 * torch.randn(B, p.n, generator=g, dtype=torch.float64)  # theta' rad/s
-    x_f[:, 3::6] = 0.02 * torch.randn(B, p.n, generator=g, dtype=torch.float64)  # L' m/s
-    x_f[:, 4::6] = x_f[:, 4::6].clamp(0.0, p.P_max)
-    x_f[:, 5::6] = 0.4 * torch.rand(B, p.n, generator=g, dtype=torch.float64) - 0.2
+    x_f, _ = kicked(p, q_f)
+    ctrl_f = Controller(p, q_f)
     x0 = torch.cat([x_cl, x_f])
 
     def policy(x):
-        u = torch.zeros_like(x[:, : p.nq])
-        u[:B] = ctrl(x[:B])
-        return u
+        u_cl, u_f = ctrl(x[:B]), ctrl_f(x[B:])
+        u_f[:, 1::2] = 0.0  # valves shut: the bellows ring freely
+        return torch.cat([u_cl, u_f])
 
-    # conservative model: alpha = 1, no damping, valves shut, torques zero
-    pc = p.replace(alpha=1.0, damp_L=0.0, damp_theta=(0.0,) * p.n)
+    # conservative model: alpha = 1, no damping, valves shut, no torque; without gravity, so that
+    # the chain neither falls onto the stops nor diverges like an inverted pendulum
+    pc = p.replace(alpha=1.0, damp_L=0.0, damp_theta=(0.0,) * p.n, g=0.0)
     q_e = targets(pc, B, g)
-    q_e[:, 1::2] = 0.062 + 0.008 * torch.rand(B, p.n, generator=g, dtype=torch.float64)
-    x_e, _ = equilibrium_state(pc, q_e)
-    qd_e = torch.zeros(B, p.nq, dtype=torch.float64)
-    qd_e[:, 0::2] = 0.5 * torch.randn(B, p.n, generator=g, dtype=torch.float64)
-    qd_e[:, 1::2] = 0.01 * torch.randn(B, p.n, generator=g, dtype=torch.float64)
-    qe, _, Pe, ze = split_state(pc, x_e)
-    x_e = join_state(pc, qe, qd_e, Pe, ze)
+    q_e[:, 1::2] = 0.060 + 0.010 * torch.rand(B, p.n, generator=g, dtype=torch.float64)
+    x_e, u_e = kicked(pc, q_e)
 
-    def zero(x):
-        return torch.zeros_like(x[:, : p.nq])
+    def hold(x):
+        return torch.zeros(x.shape[0], pc.nq, dtype=x.dtype)
+
+    def energy_c(x):
+        return energy(pc, x)
 
     settings = [(k, e) for k in SUBSTEPS for e in sorted(set(EVERY + (k,))) if e <= k]
     bar = tqdm(total=2 + len(settings), desc="convergence")
     ref, _ = rollout(p, x0, policy, steps, args.ref_substeps, 1)
     bar.update()
-    ref_e, E_ref = rollout(pc, x_e, zero, steps_e, args.ref_substeps, 1, with_energy=True)
+    ref_e, E_ref = rollout(pc, x_e, hold, steps_e, args.ref_substeps, 1, energy_fn=energy_c)
     bar.update()
     T_scale = []
     for xs in ref_e:
@@ -180,33 +227,28 @@ def main():
     rows = []
     for k, e in settings:
         xs, _ = rollout(p, x0, policy, steps, k, e)
-        xs_e, E = rollout(pc, x_e, zero, steps_e, k, e, with_energy=True)
+        xs_e, E = rollout(pc, x_e, hold, steps_e, k, e, energy_fn=energy_c)
         err_cl = errors(xs[:, :B], ref[:, :B], p)
         err_f = errors(xs[:, B:], ref[:, B:], p)
         drift = ((E - E[0]).abs().amax(0) / T_max).nan_to_num(float("inf")).max().item()
-        row = {"substeps": k, "rigid_every": e,
-               "closed_loop": err_cl, "free": err_f, "energy_rel": drift,
-               "ms_per_step_b4096": None if args.no_timing else 1e3 * time_step(p, k, e)}
-        worst = {key: max(err_cl[key], err_f[key]) for key in ("theta_rad", "L_mm", "P_kpa", "z")}
+        row = {"substeps": k, "rigid_every": e, "closed_loop": err_cl, "free": err_f,
+               "energy_rel": drift, "ops_per_step": count_ops(p, k, e),
+               "cpu_ms_per_step_b4096": None if args.no_timing else 1e3 * time_step(p, k, e)}
+        worst = {key: max(err_cl["final"][key], err_f["final"][key]) for key in ("theta_rad", "L_mm", "P_kpa", "z")}
         worst["energy_rel"] = drift
         row["ok"] = all(worst[key] < TOL[key] for key in TOL)
         rows.append(row)
         bar.update()
     bar.close()
     ok = [r for r in rows if r["ok"]]
-    if ok and not args.no_timing:
-        choice = min(ok, key=lambda r: r["ms_per_step_b4096"])
-    elif ok:
-        choice = min(ok, key=lambda r: r["substeps"] * (1 + 4 / r["rigid_every"]))
-    else:
-        choice = None
+    choice = min(ok, key=lambda r: r["ops_per_step"]) if ok else None
     # the chosen setting in float32 against the float64 reference
     f32 = None
     if choice is not None:
         xs32, _ = rollout(p, x0, policy, steps, choice["substeps"], choice["rigid_every"],
                           dtype=torch.float32)
-        f32 = {"closed_loop": errors(xs32[:, :B], ref[:, :B], p),
-               "free": errors(xs32[:, B:], ref[:, B:], p)}
+        f32 = {"closed_loop": errors(xs32[:, :B], ref[:, :B], p)["final"],
+               "free": errors(xs32[:, B:], ref[:, B:], p)["final"]}
     out = {"n": p.n, "batch": B, "t_end_s": args.t_end, "t_energy_s": args.t_energy,
            "reference": {"substeps": args.ref_substeps, "rigid_every": 1, "dtype": "float64",
                          "energy_rel": ref_drift},

@@ -72,7 +72,7 @@ class ArmParams:
     mdot_max: float = 5e-3  # kg/s (paper: 5 g/s)
     g: float = 9.81  # m/s^2
     dt: float = 0.005  # s, control step (paper)
-    substeps: int = 10  # -, integrator substeps per dt (convergence study, docs/model.md)
+    substeps: int = 20  # -, integrator substeps per dt (convergence study, docs/integrator_study.md)
     rigid_every: int = 5  # -, substeps between refreshes of M and C q' + G (convergence study)
 
     def __post_init__(self):
