@@ -38,7 +38,6 @@ from hybridrl.plant.kinematics import collision_potential, touching_angle
 from hybridrl.plant.linearize import equilibrium_state, holding_inputs
 from hybridrl.plant.params import presets
 from hybridrl.teachers.mpc import TwoTimescaleMPC
-from hybridrl.teachers.qp import StageQP
 
 
 def sample_targets(p, n_targets: int, gen: torch.Generator, margin: float = 0.25):
@@ -84,6 +83,10 @@ def main():
     ap.add_argument("--solver-setting", action="append", default=[], metavar="KEY=VALUE",
                     help="PIQP setting for both paths, e.g. eps_abs=1e-6 (repeatable); replaces "
                          "the controller's default settings")
+    ap.add_argument("--soft", choices=["fallback", "always", "off"], default="fallback",
+                    help="soft state boxes: the exact-penalty QP only when the hard one fails "
+                         "(default), always, or never (hard boxes)")
+    ap.add_argument("--no-affine", action="store_true", help="no affine linearization-error term")
     a = ap.parse_args()
     settings = {}
     for kv in a.solver_setting:
@@ -98,11 +101,13 @@ def main():
     targets = sample_targets(p, n_ep, gen)
     q_home = torch.tensor([[0.0, p.L_rest] * p.n], dtype=torch.float64)
     x_home, _ = equilibrium_state(p, q_home)
-    mpc = TwoTimescaleMPC(p, horizon=a.horizon, num_threads=1,
+    mpc = TwoTimescaleMPC(p, horizon=a.horizon, num_threads=1, soft_state=a.soft,
+                          affine_correction=not a.no_affine,
                           solver_settings=None if not a.solver_setting else settings)
     settings = dict(mpc.solver_settings)  # the effective settings (the controller's defaults)
     record = []
-    colliding = failures = 0
+    colliding = failures = relaxed = colliding_adj = 0
+    viol = dict(theta_rad=0.0, L_m=0.0)
     final_err = []
     with tqdm(total=n_ep * a.episode_steps, desc=f"closed loop N={a.n}", unit="step") as bar:
         for e in range(n_ep):
@@ -115,8 +120,11 @@ def main():
                 q = x.unflatten(-1, (p.n, 6))[..., [0, 2]].flatten(-2)
                 adj, non = collision_report(p, q)
                 colliding += int((adj | non).sum())
+                colliding_adj += int(adj.sum())
                 bar.update(1)
             failures += mpc.n_failures
+            relaxed += mpc.n_slack_active
+            viol = {k: max(v, mpc.max_violation[k]) for k, v in viol.items()}
             final_err.append(float((q - tgt).abs()[0, 0::2].max()))
     # hot path: solves that reuse a set-up solver
     hot = [r for r in record if not r["sol"].extra["setup"]]
@@ -137,12 +145,10 @@ def main():
     for r in tqdm(hot, desc="rebuilt (qpsolvers)", unit="solve"):
         qp = r["qp"]
         if id(qp) not in rebuilt_qps:
-            S = np.diag(1 / qp.s)
-            rebuilt_qps[id(qp)] = StageQP(qp.Ad, qp.Bd_s @ S, qp.Q, S @ qp.R_s @ S, qp.Qf, qp.H,
-                                          qp.s, backend="qpsolvers", qp_solver="piqp",
-                                          kkt_solver=qp.kkt_solver, num_threads=1,
+            rebuilt_qps[id(qp)] = qp.like(backend="qpsolvers", qp_solver="piqp", num_threads=1,
                                           solver_settings=settings)
-        s = rebuilt_qps[id(qp)].solve(r["dx0"], r["u_lo"], r["u_hi"], r["x_lo"], r["x_hi"])
+        s = rebuilt_qps[id(qp)].solve(r["dx0"], r["u_lo"], r["u_hi"], r["x_lo"], r["x_hi"],
+                                      r["x_ref"], r["d_aff"])
         reb_t.append(s.t_total)
         reb_cpu.append(s.t_cpu)
         if s.ok and r["sol"].ok:
@@ -153,6 +159,9 @@ def main():
     res = dict(
         n=a.n, horizon=a.horizon, episodes=n_ep, episode_steps=a.episode_steps,
         solves_total=len(record), colliding_steps=colliding, failures=failures,
+        colliding_steps_adjacent=colliding_adj, slack_active=relaxed, max_violation=viol,
+        soft_state=mpc.soft_mode, affine_correction=mpc.affine_correction,
+        reference_preview=mpc.reference_preview,
         final_max_joint_err_rad_median=float(np.median(final_err)),
         cached=cached, rebuilt=rebuilt,
         speedup_median=(rebuilt.get("median_ms", math.nan) / cached["median_ms"]) if cached.get("n") else None,
@@ -180,13 +189,11 @@ def replay_warm(record, settings, reps: int = 3):
         ts = []
         for r in hot:
             qp = r["qp"]
+            args = (r["dx0"], r["u_lo"], r["u_hi"], r["x_lo"], r["x_hi"], r["x_ref"], r["d_aff"])
             if id(qp) not in qps:
-                S = np.diag(1 / qp.s)
-                qps[id(qp)] = StageQP(qp.Ad, qp.Bd_s @ S, qp.Q, S @ qp.R_s @ S, qp.Qf, qp.H, qp.s,
-                                      kkt_solver=qp.kkt_solver, num_threads=1,
-                                      solver_settings=settings)
-                qps[id(qp)].solve(r["dx0"], r["u_lo"], r["u_hi"], r["x_lo"], r["x_hi"])
-            ts.append(qps[id(qp)].solve(r["dx0"], r["u_lo"], r["u_hi"], r["x_lo"], r["x_hi"]).t_cpu)
+                qps[id(qp)] = qp.like(backend="piqp", num_threads=1, solver_settings=settings)
+                qps[id(qp)].solve(*args)
+            ts.append(qps[id(qp)].solve(*args).t_cpu)
         best = np.asarray(ts) if best is None else np.minimum(best, ts)
     return _stats(best if best is not None else [])
 
@@ -219,7 +226,9 @@ def markdown(r):
         f"| same problems replayed back to back (warm caches, CPU, best of 3) | {f(r['replay_warm'])} | {f(r['replay_warm'], 'p95_ms')} |",
         "",
         f"Median interior-point iterations {c['iterations_median']}; colliding steps "
-        f"{r['colliding_steps']}; failed solves {r['failures']}; cached vs rebuilt max relative "
+        f"{r['colliding_steps']}; failed solves {r['failures']}; relaxed solves (a slack active) "
+        f"{r['slack_active']}, largest predicted violation {r['max_violation']['theta_rad']:.2e} rad "
+        f"/ {r['max_violation']['L_m'] * 1e3:.3f} mm; cached vs rebuilt max relative "
         f"difference of the first input {r['cached_rebuilt_max_rel_diff_du0']:.1e}; PIQP settings "
         f"changed from PIQP's defaults: {r['solver_settings'] or 'none'} (plus "
         f"kkt_solver=sparse_multistage, num_threads=1).",

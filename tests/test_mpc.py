@@ -63,7 +63,9 @@ def test_protocol():
 @pytest.mark.parametrize("terminal", ["Q", "dare"])
 def test_inactive_constraints_equal_unconstrained_lq(terminal):
     p, H = P3, 25
-    mpc = TwoTimescaleMPC(p, horizon=H, terminal=terminal)
+    # the plain linear MPC of the paper (no affine linearization-error term: that term is
+    # second order in the deviation and moves the first input by ~1e-3 relative here)
+    mpc = TwoTimescaleMPC(p, horizon=H, terminal=terminal, affine_correction=False)
     mpc.reset(1)
     dq = torch.tensor([[2e-3, 1e-5, -1e-3, -2e-5, 1.5e-3, 1e-5]], dtype=torch.float64)
     dqd = torch.tensor([[1e-3, 1e-5, 0.0, 0.0, -2e-3, -1e-5]], dtype=torch.float64)
@@ -218,10 +220,11 @@ def test_cached_and_rebuilt_backends_agree():
     assert len(rec) == 3
     for e in rec:
         qp = e["qp"]
-        S = np.diag(1 / qp.s)
-        reb = StageQP(qp.Ad, qp.Bd_s @ S, qp.Q, S @ qp.R_s @ S, qp.Qf, qp.H, qp.s,
-                      backend="qpsolvers", qp_solver="piqp", kkt_solver="sparse_ldlt")
-        sr = reb.solve(e["dx0"], e["u_lo"], e["u_hi"], e["x_lo"], e["x_hi"])
+        # fallback mode: the hard QP on the hot path, its soft twin (lengths + pitch angles) idle
+        assert qp.ns == 0 and qp.soft_twin.ns == p.n + int(np.isfinite(mpc.theta_limit).sum())
+        assert qp.soft_twin._solver is None
+        reb = qp.like(backend="qpsolvers", qp_solver="piqp", kkt_solver="sparse_ldlt")
+        sr = reb.solve(e["dx0"], e["u_lo"], e["u_hi"], e["x_lo"], e["x_hi"], d_aff=e["d_aff"])
         sc = e["sol"]
         assert sr.ok and sc.ok
         du_scale = np.abs(sc.du).max(0) + 1e-9
@@ -316,4 +319,120 @@ def test_reference_preview_tracks_a_ramp_tighter():
     mpc.reset(1)
     for _ in range(5):
         mpc.act(_state_at(p, TARGET), TARGET)
-    assert not np.any(mpc._qps[0].c)
+    qp = mpc._qps[0]
+    assert not np.any(qp.c.reshape(qp.H, qp.nb)[:, : qp.nu + qp.nx])  # only the slacks' rho
+    assert np.all(qp.c.reshape(qp.H, qp.nb)[:, qp.nu + qp.nx:] > 0)
+
+
+# ---------------------------------------------------------------------------------------------
+# soft state boxes (exact penalty) and the affine linearization-error term
+
+def test_far_goal_from_home_solves_and_is_reached_without_collision():
+    """Home (L = 60 mm) toward a goal with a bellows at 77 mm, where the Kresling crease is much
+    stiffer than at home: the QP about the goal used to be primal infeasible on the first solve
+    and the held command drove the arm into a collision."""
+    p = presets(2)
+    x, _ = equilibrium_state(p, torch.tensor([[0, p.L_rest, 0, p.L_rest]], dtype=torch.float64))
+    tgt = torch.tensor([[1.9173, 0.077, -0.0751, 0.0657]], dtype=torch.float64)
+    m = TwoTimescaleMPC(p)
+    m.reset(1)
+    m.act(x, tgt)
+    assert m.last_solutions[0].ok and m.last_solutions[0].status == "solved"
+    m.reset(1)
+    colliding, err_late = 0, []
+    for k in range(400):
+        x = step(p, x, m.act(x, tgt))
+        q = x.unflatten(-1, (p.n, 6))[..., [0, 2]].flatten(-2)
+        adj, non = collision_report(p, q)
+        colliding += int((adj | non).sum())
+        if k >= 300:
+            err_late.append((q - tgt).abs()[0])
+    err = torch.stack(err_late).max(0).values  # held over the last 100 steps
+    assert colliding == 0 and m.n_failures == 0
+    assert err[0::2].max() < 0.01 and err[1::2].max() < 5e-4, err
+
+
+def _box_case_records():
+    """Closed-loop solves where the collision and length boxes bind but are feasible (the
+    narrowed-box scenario of test_honours_boxes_and_collision_on_random_references)."""
+    p = presets(3, L_min=0.058, L_max=0.070)
+    lim = touching_angle(p, 1) - 0.10
+    rec = []
+    mpc = TwoTimescaleMPC(p, soft_state="off")
+    for sgn, up in ((1.0, True), (-1.0, False)):
+        q_start = torch.tensor([[0.2, 0.064, sgn * (lim - 0.005), 0.064, -0.1,
+                                 p.L_max - 0.0003 if up else p.L_min + 0.0003]], dtype=torch.float64)
+        dqd = torch.zeros(1, p.nq, dtype=torch.float64)
+        dqd[0, 2], dqd[0, 5] = sgn * 2.0, 0.3 if up else -0.3
+        x = _state_at(p, q_start, dqd=dqd)
+        mpc.reset(1)
+        mpc.record = rec
+        for _ in range(9):
+            x = step(p, x, mpc.act(x, q_start))
+    return p, mpc, rec
+
+
+def test_soft_qp_equals_hard_qp_when_feasible():
+    p, mpc, rec = _box_case_records()
+    active = 0
+    idx, rho, mu = (v for v in TwoTimescaleMPC(p)._soft_kwargs().values())
+    for e in rec:
+        hard = e["sol"]
+        assert hard.ok and hard.slack.size == 0
+        soft_qp = e["qp"].like(soft_idx=idx, soft_linear=rho, soft_quadratic=mu)
+        assert soft_qp.G is not None and soft_qp.nb == soft_qp.nu + soft_qp.nx + len(idx)
+        soft = soft_qp.solve(e["dx0"], e["u_lo"], e["u_hi"], e["x_lo"], e["x_hi"], d_aff=e["d_aff"])
+        assert soft.ok and soft.slack.shape == (soft_qp.H, len(idx))
+        assert soft.slack.max() < 1e-7
+        scale = np.abs(hard.du).max(0) + 1e-9
+        assert np.all(np.abs(soft.du - hard.du) <= 1e-4 * scale), np.abs(soft.du - hard.du).max(0)
+        assert np.abs(soft.dx - hard.dx).max() < 1e-6
+        x_pred = e["sol"].extra["x_star"] + hard.dx
+        active += int(np.abs(x_pred[:, 4]).max() > touching_angle(p, 1) - 0.10 - 1e-5
+                      or (x_pred[:, 2::4] > p.L_max - 1e-6).any()
+                      or (x_pred[:, 2::4] < p.L_min + 1e-6).any())
+    assert active >= 2  # the boxes really bound
+    # the rebuilt (qpsolvers) path of the soft problem agrees as well
+    e = rec[0]
+    reb = e["qp"].like(soft_idx=idx, soft_linear=rho, soft_quadratic=mu, backend="qpsolvers",
+                       kkt_solver="sparse_ldlt")
+    sr = reb.solve(e["dx0"], e["u_lo"], e["u_hi"], e["x_lo"], e["x_hi"], d_aff=e["d_aff"])
+    assert sr.ok and np.abs(sr.du - e["sol"].du).max(0).max() <= 1e-4 * np.abs(e["sol"].du).max()
+
+
+@pytest.mark.parametrize("mode", ["fallback", "always"])
+def test_start_outside_the_collision_box_is_relaxed_and_reported(mode):
+    """The pitch joint 0.15 rad beyond its collision bound (touching angle - 0.10 rad) and still
+    turning outward at 5 rad/s: no torque within the box brings the predicted state back inside
+    the box one outer step later, so the hard QP is infeasible; the soft one solves and reports
+    the relaxation (a relaxed solve is not a failure).  (Start states beyond the length box
+    are not enough: the axial dynamics are fast enough to recover within one outer step.)"""
+    p = P3
+    lim = touching_angle(p, 1) - 0.10
+    q = torch.tensor([[0.2, 0.064, lim + 0.15, 0.064, -0.1, 0.064]], dtype=torch.float64)
+    dqd = torch.zeros(1, p.nq, dtype=torch.float64)
+    dqd[0, 2] = 5.0
+    x = _state_at(p, q, dqd=dqd)
+    tgt = q.clone()
+    tgt[0, 2] = lim - 0.2
+    hard = TwoTimescaleMPC(p, soft_state="off")
+    hard.reset(1)
+    hard.act(x, tgt)
+    assert hard.n_failures == 1 and "INFEASIBLE" in hard.last_solutions[0].status.upper()
+    m = TwoTimescaleMPC(p, soft_state=mode)
+    m.reset(1)
+    m.act(x, tgt)
+    sol = m.last_solutions[0]
+    assert sol.ok and m.n_failures == 0
+    assert m.slack_active.tolist() == [1] and m.n_slack_active == 1
+    assert sol.extra["relaxed"] and m.slack_log[0][:2] == (0, 0)
+    viol = m.max_violation
+    assert viol["theta_rad"] > 0.01 and viol["theta_rad"] == pytest.approx(m.max_violation_theta[0])
+    assert max(viol.values()) == pytest.approx(sol.slack.max(), rel=1e-9)
+    x_pred, _ = m.predicted(0)
+    assert x_pred[0, 4] > lim + 0.01  # the first predicted pitch angle is really outside the box
+    if mode == "fallback":
+        assert m.fallbacks.tolist() == [1] and "INFEASIBLE" in sol.extra["hard_status"].upper()
+    # the commands stay in their hard boxes
+    assert np.all((m.last_P_cmd.numpy() >= 0) & (m.last_P_cmd.numpy() <= p.P_max))
+    assert np.all(np.abs(m.last_tau.numpy()) <= p.tau_max)

@@ -13,11 +13,14 @@ compensation):
          |tau| <= tau_max,  0 <= P_cmd <= P_max,  L_min <= L <= L_max,
          |theta_pitch| <= touching_angle - collision_margin     (every predicted state)
 
+(the two state boxes soft, see "Soft state boxes" below; the input boxes are hard).
+
 Q = diag([5e4, 500, 1e5, 100]) per segment, R = diag([500, 1e-4]) per segment (SI: rad, m, N m,
 Pa), Q_f = the DARE solution of (Ad, Bd, Q, R) by default (``terminal="Q"`` uses Q).  The QP is
 the sparse, stage-ordered form of ``teachers.qp`` (states as variables, dynamics as equalities,
-every constraint a variable box), solved by PIQP's ``sparse_multistage`` KKT backend; it is set
-up once per linearization and then only ``update(b, x_l, x_u)`` + ``solve()`` run.
+input boxes as variable boxes, soft state boxes as stage-local rows with their slacks in the same
+stage block), solved by PIQP's ``sparse_multistage`` KKT backend; it is set up once per
+linearization and then only ``update(b, [h,] x_l, x_u)`` + ``solve()`` run.
 
 Inner loop, every dt = 5 ms: the pressure loop (default the feedback-linearizing inversion of
 eq. 4, lambda_P = 50 1/s) turns the held P_cmd into valve flow mdot.
@@ -29,12 +32,59 @@ coordinates follow the *current* reference sample exactly (x_slow*, the feedforw
 are recomputed every solve), only the Jacobians are reused.  A constant goal is therefore
 linearized once; a tracking reference is re-linearized whenever it has moved 0.05 rad or 2 mm.
 
-Moving references (``reference_preview``, default on).  The reference velocity q_d' is the
+Soft state boxes (``soft_state``).  Far from the reference the linear prediction is poor and
+the hard length and collision boxes can make the QP primal infeasible (e.g. home, L = 60 mm,
+toward a goal with a bellows at 77 mm, where the Kresling crease is much stiffer; or a pitch joint
+already beyond its bound and still turning outward).  The state boxes are therefore softened with
+an exact penalty: one slack s >= 0 per softened component and stage (the pitch angles with a
+finite touching angle and every length), rows dx - s <= x_hi and -dx - s <= -x_lo, and the cost
+rho s + mu s^2 / 2.  rho = (1e7 per rad, 1e8 per m) (``SOFT_LINEAR``): the largest box multipliers
+of the hard QP measured in closed-loop runs toward random feasible targets were 1.6e6 per m at
+N = 3 (pitch boxes inactive there) and 3.3e6 per rad / 1.1e8 per m at N = 4, the latter from
+nearly infeasible problems (multipliers grow without bound as a QP approaches infeasibility, so no
+finite rho is exact on every feasible problem; there the soft QP relaxes a little and reports
+it).  The soft QP then returns the hard solution whenever the hard QP is feasible with smaller
+multipliers (tested: first inputs agree to < 1e-6 relative on the box-binding problems).
+mu = the state's own tracking weight (5e4 per rad^2, 1e5 per m^2) only makes the slack block
+strictly convex; at s = 0 it has zero slope and does not affect exactness.  The input boxes
+(torque, pressure) stay hard: they are physical limits the commands are clipped to anyway.
+
+Modes: ``"fallback"`` (default) solves the hard QP and, only if that fails, the soft QP on the
+same data (its own PIQP solver, set up on first use); ``"always"`` solves only the soft QP;
+``"off"`` is the hard problem.  By the exact-penalty property both soft modes give the same
+commands; ``"fallback"`` is the default because the slack rows roughly double PIQP's
+interior-point iterations on every solve (median 8 -> 15 to 18 at N = 3, docs/results_mpc.md)
+while relaxations are rare.  A relaxed solve (any slack above ``slack_tol`` = (1e-5 rad, 1e-6 m))
+is reported, not hidden: ``slack_active`` [B] counts them per env (``n_slack_active`` in total),
+``max_violation_theta``/``max_violation_L`` [B] and ``max_violation`` (dict) hold the largest
+predicted violation, ``slack_log`` keeps (step, env, theta violation rad, L violation m), the
+solution's ``extra["relaxed"]`` is set and, in fallback mode, ``extra["hard_status"]`` keeps the
+hard solve's status (``fallbacks`` [B] counts those).  The slack is the *predicted* violation
+of the linear model, not a measured one.
+
+Axial linearization error (``affine_correction``, default on; not in the paper).  The Kresling
+crease force (eq. 2) is strongly nonlinear in L: linearized at 77 mm its stiffness is many times
+the stiffness near the rest length, so from L = 60 mm the linear model predicts a huge extension
+force that is not there, the QP answers with zero pressure and the arm stays at the wrong length
+(soft boxes alone only turn the infeasibility into this deadlock).  Each solve therefore adds the
+crease force's linearization error at the measured lengths, dF_i = F_c(L_i) - F_c(L*_i) -
+k*_i (L_i - L*_i), as a constant input offset over the horizon: it acts like a pressure change
+-dF_i / A, i.e. an affine term d = Bd_P (-dF / A) in the prediction (an update of b only).  It is
+second order in the deviation and zero at the reference, so the controller near its reference
+is the paper's linear MPC (``affine_correction=False`` gives the plain linearization; the LQ
+equivalence test uses it).  Only the crease force is corrected: holding the full slow model's
+residual (rigid-body terms included) constant over the horizon destabilized the loop.
+
+Moving references (``reference_preview``, default off).  The reference velocity q_d' is the
 finite difference of successive targets (zero on the first call and across jumps faster than
 ``max_ref_rate`` = (8 rad/s, 0.2 m/s), i.e. new goals).  When it is nonzero the QP tracks the
 reference extrapolated along it over the horizon, r_k = [q_d + k Ts q_d', q_d'], through the
 linear term of the cost (an update() of c; the matrices are unchanged).  The controller only sees
-the current sample, so this is the only preview it has.  Constant goals have c = 0.
+the current sample, so this is the only preview it has.  Constant goals have c = 0 (on the
+states; the slacks' rho is constant).  The preview is a deviation from the paper's design, which
+regulates to the current sample, and the LQR and PID baselines have no preview either, so the
+RQ3 comparison must be run without it: it is off by default and kept as an option (it tracks a
+ramp about 10x tighter, docs/results_mpc.md).
 
 Reference lengths outside [L_min, L_max] are projected onto the box before linearizing (eq. 1
 is undefined or arbitrarily stiff beyond it); joint angles beyond the collision limit are kept,
@@ -65,6 +115,7 @@ import torch
 
 from ..actions import commands_to_action
 from ..plant.kinematics import touching_angle
+from ..plant.kresling import crease_force
 from ..plant.linearize import discretize, linearize_slow
 from ..plant.params import ArmParams
 from .feedforward import feedforward
@@ -73,6 +124,11 @@ from .qp import BACKENDS, StageQP, terminal_weight
 
 
 DEFAULT_SOLVER_SETTINGS = {"preconditioner_iter": 2}
+# exact-penalty weights of the soft state boxes, per unit of violation [theta (1/rad), L (1/m)],
+# and the slack above which a box counts as relaxed [rad, m]; see the module docstring
+SOFT_LINEAR = (1e7, 1e8)
+SOFT_MODES = ("fallback", "always", "off")
+SLACK_TOL = (1e-5, 1e-6)
 
 
 class TwoTimescaleMPC:
@@ -87,8 +143,10 @@ class TwoTimescaleMPC:
                  collision_margin: float = 0.10, backend: str = "piqp", qp_solver: str = "piqp",
                  state_weights=(5e4, 500.0, 1e5, 100.0), input_weights=(500.0, 1e-4),
                  terminal: str = "dare", relin_tol=(0.05, 0.002), num_threads: int = 1,
-                 solver_settings: dict | None = None, reference_preview: bool = True,
-                 max_ref_rate=(8.0, 0.2)):
+                 solver_settings: dict | None = None, reference_preview: bool = False,
+                 max_ref_rate=(8.0, 0.2), soft_state="fallback",
+                 soft_linear=SOFT_LINEAR, soft_quadratic=None, slack_tol=SLACK_TOL,
+                 affine_correction: bool = True):
         if backend not in BACKENDS:
             raise ValueError(f"backend={backend!r}; allowed: {BACKENDS}")
         if not (isinstance(horizon, int) and horizon >= 1):
@@ -115,6 +173,25 @@ class TwoTimescaleMPC:
         self.relin_tol = (float(relin_tol[0]), float(relin_tol[1]))
         self.num_threads = int(num_threads)
         self.reference_preview = bool(reference_preview)
+        if soft_state is True or soft_state is False:
+            soft_state = "always" if soft_state else "off"
+        if soft_state not in SOFT_MODES:
+            raise ValueError(f"soft_state={soft_state!r}; allowed: {SOFT_MODES} (or True/False)")
+        self.soft_mode = soft_state
+        self.soft_state = soft_state != "off"
+        self.affine_correction = bool(affine_correction)
+        if len(soft_linear) != 2 or len(slack_tol) != 2:
+            raise ValueError("soft_linear and slack_tol need 2 entries [theta (rad), L (m)]")
+        self.soft_linear = (float(soft_linear[0]), float(soft_linear[1]))
+        if soft_quadratic is None:  # default: the state's own tracking weight
+            soft_quadratic = (state_weights[0], state_weights[2])
+        if len(soft_quadratic) != 2:
+            raise ValueError("soft_quadratic needs 2 entries [theta (rad^-2), L (m^-2)]")
+        self.soft_quadratic = (float(soft_quadratic[0]), float(soft_quadratic[1]))
+        if not (min(self.soft_linear) > 0 and min(self.soft_quadratic) >= 0):
+            raise ValueError(f"need soft_linear > 0 and soft_quadratic >= 0, got "
+                             f"{self.soft_linear}, {self.soft_quadratic}")
+        self.slack_tol = (float(slack_tol[0]), float(slack_tol[1]))
         self.max_ref_rate = (float(max_ref_rate[0]), float(max_ref_rate[1]))
         # PIQP settings beyond kkt_solver/num_threads.  Default: 2 Ruiz equilibration passes
         # instead of 10, which takes the median interior-point iterations from 9 to 7 on the
@@ -136,6 +213,16 @@ class TwoTimescaleMPC:
             raise ValueError(f"collision_margin={collision_margin!r} rad leaves no admissible pitch "
                              f"angle (touching angles {[touching_angle(p_model, i) for i in range(n)]})")
         self.theta_limit = th_lim  # [N] rad, |theta_i| bound (inf on yaw joints)
+        # softened state components (slow-state index 4 i + 0: theta_i, 4 i + 2: L_i): every
+        # bounded one, i.e. the pitch angles and all lengths
+        soft = [4 * i for i in range(n) if not math.isinf(th_lim[i])] + [4 * i + 2 for i in range(n)]
+        self._soft_idx = np.sort(np.asarray(soft, dtype=np.int64)) if self.soft_state else None
+        if self.soft_state:
+            is_L = (self._soft_idx % 4) == 2
+            self._soft_rho = np.where(is_L, self.soft_linear[1], self.soft_linear[0])
+            self._soft_mu = np.where(is_L, self.soft_quadratic[1], self.soft_quadratic[0])
+            self._soft_tol = np.where(is_L, self.slack_tol[1], self.slack_tol[0])
+            self._soft_is_L = is_L
         self.record = None  # set to a list to record every solve (benchmarks)
         self.qp_hook = None  # test hook: f(env, StageQP) called before every solve
         self.relinearizations = 0  # lifetime count of linearizations (solver rebuilds)
@@ -159,6 +246,11 @@ class TwoTimescaleMPC:
         self.last_tau = None
         self.last_P_cmd = None
         self.failures = np.zeros(batch, dtype=np.int64)
+        self.slack_active = np.zeros(batch, dtype=np.int64)  # solves with a relaxed state box
+        self.fallbacks = np.zeros(batch, dtype=np.int64)  # hard solves that failed -> soft solve
+        self.max_violation_theta = np.zeros(batch)  # largest predicted pitch-box violation, rad
+        self.max_violation_L = np.zeros(batch)  # largest predicted length-box violation, m
+        self.slack_log = []  # (step, env, max theta violation rad, max L violation m)
         self.solves = np.zeros(batch, dtype=np.int64)
         self.failure_log = []
         self.last_solutions = [None] * batch
@@ -177,21 +269,49 @@ class TwoTimescaleMPC:
     def n_solves(self) -> int:
         return int(self.solves.sum())
 
+    @property
+    def n_slack_active(self) -> int:
+        """Solves (all envs) that relaxed a state box since the last reset."""
+        return int(self.slack_active.sum())
+
+    @property
+    def max_violation(self) -> dict:
+        """Largest predicted state-box violation over all envs since the last reset:
+        {"theta_rad": pitch (collision) box, "L_m": length box}."""
+        return dict(theta_rad=float(self.max_violation_theta.max(initial=0.0)),
+                    L_m=float(self.max_violation_L.max(initial=0.0)))
+
     # ------------------------------------------------------------------------------------------
     def _linearize(self, i: int, q_ref: np.ndarray) -> StageQP:
         """Slow model at q_ref [2N] -> a new StageQP for env i."""
-        A, B, _, _ = linearize_slow(self.p, torch.as_tensor(q_ref, dtype=torch.float64))
+        A, B, xs, us = linearize_slow(self.p, torch.as_tensor(q_ref, dtype=torch.float64))
         Ad, Bd = discretize(A, B, self.Ts)
         Ad, Bd = Ad.numpy(), Bd.numpy()
         S = np.diag(self._p_scale)
         Qf, used = terminal_weight(Ad, Bd @ S, self.Q, S @ self.R @ S, self.terminal)
         qp = StageQP(Ad, Bd, self.Q, self.R, Qf, self.horizon, self._p_scale, backend=self.backend,
                      qp_solver=self.qp_solver, num_threads=self.num_threads,
-                     solver_settings=self.solver_settings)
+                     solver_settings=self.solver_settings,
+                     **(self._soft_kwargs() if self.soft_mode == "always" else {}))
         qp.terminal_used = used
+        # for the affine correction: crease force F_c(L*) and stiffness k* = dF_c/dL at L*
+        Ls = torch.as_tensor(q_ref[1::2], dtype=torch.float64)
+        z0 = torch.zeros_like(Ls)
+        qp.F_star = crease_force(self.p, Ls, z0).numpy()
+        qp.k_star = torch.func.jacfwd(lambda v: crease_force(self.p, v, z0))(Ls).diagonal().numpy()
+        qp.Bd_P = Bd[:, 1::2]  # SI columns of the pressure inputs
+        if self.soft_mode == "fallback":  # the soft twin, set up on its first use
+            qp.soft_twin = qp.like(**self._soft_kwargs())
         self._qps[i], self._q_lin[i] = qp, q_ref.copy()
         self.relinearizations += 1
         return qp
+
+    def _soft_kwargs(self) -> dict:
+        """StageQP arguments of the soft state boxes (empty for the hard problem)."""
+        if not self.soft_state:
+            return {}
+        return dict(soft_idx=self._soft_idx, soft_linear=self._soft_rho,
+                    soft_quadratic=self._soft_mu)
 
     def _needs_relin(self, i: int, q_ref: np.ndarray) -> bool:
         if self._qps[i] is None:
@@ -269,9 +389,27 @@ class TwoTimescaleMPC:
                 r[..., 2] = kT[..., 0] * v[1::2]
                 r[..., 3] = v[1::2]
                 x_ref = r.reshape(self.horizon, -1)
+            d_aff = self._affine_term(qp, xs[i, :, :4].reshape(-1), dx0) if self.affine_correction else None
+            args = (dx0, u_lo, u_hi, x_lo.reshape(-1), x_hi.reshape(-1), x_ref, d_aff)
             if self.qp_hook is not None:
                 self.qp_hook(i, qp)
-            sol = qp.solve(dx0, u_lo, u_hi, x_lo.reshape(-1), x_hi.reshape(-1), x_ref)
+            sol = qp.solve(*args)
+            qp_used = qp
+            if not sol.ok and self.soft_mode == "fallback":
+                # the hard problem failed: solve the exact-penalty soft problem (equal to the hard
+                # one wherever that is feasible), with the same data
+                tw = qp.soft_twin
+                if self.qp_hook is not None:
+                    self.qp_hook(i, tw)
+                first = first or tw._solver is None
+                hard = sol
+                sol = tw.solve(*args)
+                sol.t_total += hard.t_total
+                sol.t_cpu += hard.t_cpu
+                sol.extra["hard_status"] = hard.status
+                sol.iterations += max(hard.iterations, 0)
+                self.fallbacks[i] += 1
+                qp_used = tw
             self.solves[i] += 1
             self.solve_times.append(sol.t_total)
             self.solve_cpu_times.append(sol.t_cpu)
@@ -280,6 +418,16 @@ class TwoTimescaleMPC:
                              relinearized=relin, setup=first)
             self.last_solutions[i] = sol
             if sol.ok:
+                if self.soft_state and sol.slack.size:
+                    viol = sol.slack.max(0)  # [n_s] over the horizon
+                    if np.any(viol > self._soft_tol):
+                        vt = float(viol[~self._soft_is_L].max(initial=0.0))
+                        vL = float(viol[self._soft_is_L].max(initial=0.0))
+                        self.slack_active[i] += 1
+                        self.max_violation_theta[i] = max(self.max_violation_theta[i], vt)
+                        self.max_violation_L[i] = max(self.max_violation_L[i], vL)
+                        self.slack_log.append((self._k, i, vt, vL))
+                        sol.extra["relaxed"] = True
                 u0 = u_ff + sol.du[0]
                 self._tau[i] = np.clip(u0[0::2], -p.tau_max, p.tau_max)
                 self._P[i] = np.clip(u0[1::2], 0.0, p.P_max)
@@ -289,9 +437,20 @@ class TwoTimescaleMPC:
             t_outer = time.perf_counter() - t0
             self.outer_times.append(t_outer)
             if self.record is not None:
-                self.record.append(dict(env=i, qp=qp, dx0=dx0, u_lo=u_lo, u_hi=u_hi,
+                self.record.append(dict(env=i, qp=qp_used, dx0=dx0, u_lo=u_lo, u_hi=u_hi,
                                         x_lo=x_lo.reshape(-1), x_hi=x_hi.reshape(-1), sol=sol,
-                                        outer=t_outer, x_ref=x_ref))
+                                        outer=t_outer, x_ref=x_ref, d_aff=d_aff))
+
+    def _affine_term(self, qp: StageQP, x_slow: np.ndarray, dx0: np.ndarray) -> np.ndarray:
+        """Discrete affine term d [4N] of the crease-force linearization error at the measured
+        lengths, held over the horizon: dF_i = F_c(L_i) - F_c(L*_i) - k*_i (L_i - L*_i) (eq. 2,
+        ``kresling.crease_force`` at z = 0 as in the linearization) acts on L_i like a pressure
+        change -dF_i / A, so d = Bd[:, P columns] (-dF / A)."""
+        L = torch.from_numpy(np.ascontiguousarray(x_slow[2::4], dtype=np.float64))
+        with torch.no_grad():
+            F = crease_force(self.p, L, torch.zeros_like(L)).numpy()
+        dF = F - qp.F_star - qp.k_star * dx0[2::4]
+        return qp.Bd_P @ (-dF / self.p.area)
 
     def predicted(self, i: int = 0):
         """The last QP solution of env i in absolute coordinates.
