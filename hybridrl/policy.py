@@ -212,6 +212,7 @@ class LoadedPolicy:
             if threads is not None:
                 so.intra_op_num_threads = int(threads)
                 so.inter_op_num_threads = 1
+                so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
             self.session = ort.InferenceSession(str(path), sess_options=so,
                                                 providers=["CPUExecutionProvider"])
             meta = self.session.get_modelmeta().custom_metadata_map

@@ -70,6 +70,34 @@ def bench(actor, stem, repeats, warmup, meta):
     return out
 
 
+def bench_files(path: Path, repeats: int, warmup: int) -> dict:
+    """TorchScript and ONNX Runtime medians of an exported policy (``.pt`` and ``.onnx``)."""
+    from hybridrl.policy import load_policy
+
+    meta = load_policy(path).metadata
+    D, n = int(meta["network"]["obs_dim"]), int(meta["network"]["n"])
+    x = torch.randn(1, D)
+    out = {"policy": str(path), "n": n, "widths": meta["network"]["widths"], "threads": 1,
+           "repeats": repeats}
+    pt, ox = path.with_suffix(".pt"), path.with_suffix(".onnx")
+    if pt.exists():
+        ts = torch.jit.load(str(pt))
+
+        def script(o):
+            with torch.inference_mode():
+                return ts(o)
+        out["torchscript_us"] = _median_us(script, x, repeats, warmup)
+    if ox.exists():
+        lp = load_policy(ox, threads=1)
+        sess = lp.session
+        out["onnx_us"] = _median_us(lambda o: sess.run(None, {"observation": o})[0], x.numpy(),
+                                    repeats, warmup)
+    best = min(v for k, v in out.items() if k.endswith("_us"))
+    out.update(target_us=TARGET_US.get(n), best_us=best,
+               meets_target=TARGET_US.get(n) is None or best < TARGET_US[n])
+    return out
+
+
 def main(argv):
     args = dict(a.split("=", 1) for a in argv)
     torch.set_num_threads(1)
@@ -80,15 +108,12 @@ def main(argv):
     configs = []
     if "policy" in args:
         p = Path(args["policy"])
-        if p.suffix == ".pt" and "checkpoints" in p.parts:
+        if "checkpoints" in p.parts:  # a training checkpoint: export it and bench all three
             actor, _ = load_checkpoint(p)
-        else:
-            from hybridrl.policy import load_policy
-            meta = load_policy(p).metadata["network"]
-            actor = StudentActor.from_config(meta)
-            sd = torch.jit.load(str(p.with_suffix(".pt"))).state_dict()
-            actor.load_state_dict({k.removeprefix("actor."): v for k, v in sd.items()})
-        configs.append((actor.n, actor))
+            configs.append((actor.n, actor))
+        else:  # an exported file: bench the files themselves (no eager module)
+            print(json.dumps({"bench_policy": [bench_files(p, repeats, warmup)]}))
+            return
     else:
         specs = [(int(args["n"]), [int(w) for w in args["widths"].split(",")],
                   args.get("encode", "none"))] if "n" in args else \
