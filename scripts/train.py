@@ -173,12 +173,24 @@ def run_pipeline(cfg: dict, run_dir: str | Path, teacher_api=None) -> dict:
                              input_layout="[observation without its p_goal block, q_goal [2N]]")
             summary["export"] = export_student(ctx, cfg, actor, extra)
         summary["wall_seconds"] = time.perf_counter() - t0
+        summary = _finite(summary)
         write_json(run_dir / "summary.json", summary)
     finally:
         ctx.writer.flush()
         ctx.writer.close()
         ctx.labeller.close()
     return summary
+
+
+def _finite(o):
+    """JSON-safe copy: non-finite floats become null (strict JSON has no NaN)."""
+    if isinstance(o, float):
+        return o if o == o and abs(o) != float("inf") else None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    return o
 
 
 def _headline(summary):
@@ -198,7 +210,7 @@ def main(dcfg: DictConfig) -> None:
     except ConfigError as e:
         print(f"config error: {e}", file=sys.stderr)
         sys.exit(2)
-    print(json.dumps(summary, default=str))
+    print(json.dumps(summary, default=str, allow_nan=False))
 
 
 if __name__ == "__main__":
