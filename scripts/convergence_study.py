@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from hybridrl.plant import energy, mass_matrix, presets, step
 from hybridrl.plant.chamber import feedback_linearizing_flow
-from hybridrl.plant.dynamics import join_state, split_state
+from hybridrl.plant.dynamics import split_state
 from hybridrl.plant.linearize import equilibrium_state, holding_inputs
 
 SUBSTEPS = (1, 2, 4, 5, 10, 20)

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from . import chamber, kresling
-from .kinematics import (_body_tensors, bodies, body_poses, joint_axes, joint_origins, mm3, mv3,
+from .kinematics import (_body_tensors, bodies, body_poses, joint_axes, joint_origins,
                          point_jacobian)
 from .params import ArmParams
 
