@@ -150,12 +150,16 @@ def _atomic_file(path: Path, write):
     os.replace(tmp, path)
 
 
-def export(actor: StudentActor, path_stem, metadata: dict | None = None) -> dict:
+def export(actor: StudentActor, path_stem, metadata: dict | None = None,
+           int8: bool = False) -> dict:
     """Write ``<stem>.pt`` (TorchScript), ``<stem>.onnx`` and ``<stem>.json`` (the metadata).
 
     metadata: anything JSON-able the user of the file needs (N, observation layout, action map,
     limits, training config hash, ...); the network's own config (obs_dim, widths, encode) is
-    added under ``"network"``.  Returns {"pt", "onnx", "json"} paths.
+    added under ``"network"``.  int8: also write ``<stem>_int8.onnx``, ONNX Runtime's dynamic
+    int8 quantization of the weights (about 4x faster at [1024]*3 on this CPU; its actions differ
+    from the float model's by ~1e-3, so score it with the protocol before using it).
+    Returns {"pt", "onnx", "json"} paths (and "onnx_int8").
     """
     import onnx
 
@@ -190,7 +194,34 @@ def export(actor: StudentActor, path_stem, metadata: dict | None = None) -> dict
         _atomic_file(ox, write_onnx)
     _atomic_file(js, lambda p: p.write_text(json.dumps(meta, indent=2, sort_keys=True, default=str)))
     actor.train(was_training)
-    return {"pt": str(pt), "onnx": str(ox), "json": str(js)}
+    out = {"pt": str(pt), "onnx": str(ox), "json": str(js)}
+    if int8:
+        import logging
+
+        from onnxruntime.quantization import QuantType, quantize_dynamic
+
+        q = stem.parent / f"{stem.name}_int8.onnx"
+        q_meta = json.dumps({**meta, "quantization": "dynamic int8 weights (onnxruntime)"},
+                            sort_keys=True, default=str)
+
+        def write_q(p):
+            level = logging.getLogger().level
+            logging.getLogger().setLevel(logging.ERROR)  # its pre-processing advice
+            try:
+                quantize_dynamic(str(ox), str(p), weight_type=QuantType.QInt8)
+            finally:
+                logging.getLogger().setLevel(level)
+            model = onnx.load(str(p))
+            for e in list(model.metadata_props):
+                if e.key == "metadata.json":
+                    model.metadata_props.remove(e)
+            entry = model.metadata_props.add()
+            entry.key, entry.value = "metadata.json", q_meta
+            onnx.save(model, str(p))
+
+        _atomic_file(q, write_q)
+        out["onnx_int8"] = str(q)
+    return out
 
 
 class LoadedPolicy:

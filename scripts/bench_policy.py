@@ -5,7 +5,8 @@
     python scripts/bench_policy.py policy=models/n2_student.pt   # an exported file (+ its .onnx)
 
 Each figure is the median over ``repeats`` calls of one observation [1, D] (after ``warmup``
-calls), in microseconds; targets on this machine: N = 2 [256, 256] < 15 us, N = 3 [1024]*3
+calls), in microseconds, for the float model and for ONNX Runtime's dynamic int8 quantization
+(``onnx_int8_us``, with its largest action difference on 256 random observations); targets on this machine: N = 2 [256, 256] < 15 us, N = 3 [1024]*3
 < 0.3 ms (paper, i7-12700K: 0.18 and 0.32 ms).  Prints one JSON line per configuration, the
 last line a JSON object with all of them.
 """
@@ -40,7 +41,7 @@ def bench(actor, stem, repeats, warmup, meta):
 
     from hybridrl.policy import export
 
-    paths = export(actor, stem, meta)
+    paths = export(actor, stem, meta, int8=True)
     x = torch.randn(1, actor.obs_dim)
     actor.eval()
 
@@ -64,9 +65,17 @@ def bench(actor, stem, repeats, warmup, meta):
     def onnx(o):
         return sess.run(None, {"observation": o})[0]
 
+    sq = ort.InferenceSession(paths["onnx_int8"], sess_options=so,
+                              providers=["CPUExecutionProvider"])
+    xb = torch.randn(256, actor.obs_dim).numpy()
+    gap = float(np.abs(sq.run(None, {"observation": xb})[0]
+                       - sess.run(None, {"observation": xb})[0]).max())
     out = {"eager_us": _median_us(eager, x, repeats, warmup),
            "torchscript_us": _median_us(script, x, repeats, warmup),
-           "onnx_us": _median_us(onnx, xn, repeats, warmup)}
+           "onnx_us": _median_us(onnx, xn, repeats, warmup),
+           "onnx_int8_us": _median_us(lambda o: sq.run(None, {"observation": o})[0], xn, repeats,
+                                      warmup),
+           "int8_max_action_diff": gap}
     return out
 
 
@@ -129,8 +138,10 @@ def main(argv):
                       {"N": n, "limits": {"tau_max": presets(n).tau_max}})
             r = {"n": n, "widths": actor.widths, "encode": actor.encode, "obs_dim": actor.obs_dim,
                  "threads": 1, "repeats": repeats, **r, "target_us": TARGET_US.get(n),
-                 "best_us": min(r.values())}
+                 "best_float_us": min(r[k] for k in ("eager_us", "torchscript_us", "onnx_us")),
+                 "best_us": min(v for k, v in r.items() if k.endswith("_us"))}
             r["meets_target"] = r["target_us"] is None or r["best_us"] < r["target_us"]
+            r["float_meets_target"] = r["target_us"] is None or r["best_float_us"] < r["target_us"]
             results.append(r)
             print(json.dumps(r), flush=True)
     print(json.dumps({"bench_policy": results}))

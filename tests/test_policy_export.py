@@ -98,3 +98,13 @@ def test_loaded_export_runs_in_the_protocol(tmp_path):
                      max_steps=15)
     np.testing.assert_allclose(r_file.records["final_dist"], r_mod.records["final_dist"],
                                atol=1e-4)
+
+
+def test_int8_export_is_close_and_carries_metadata(tmp_path):
+    a = _actor(widths=(128, 128))
+    paths = export(a, tmp_path / "q", {"N": 2}, int8=True)
+    q = load_policy(paths["onnx_int8"])
+    assert q.kind == "onnx" and q.metadata["N"] == 2 and "int8" in q.metadata["quantization"]
+    obs = torch.randn(128, 14)
+    gap = (q(obs) - a(obs)).abs().max().item()
+    assert 0 < gap < 0.05  # quantized, so not bit-equal, but close
