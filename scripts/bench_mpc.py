@@ -15,6 +15,12 @@ linearize or set up a new solver (the first of each reference) are reported sepa
 the hot-path columns.
 
     python scripts/bench_mpc.py --n 3 --solves 600
+    python scripts/bench_mpc.py --n 4 --soft off --no-affine     # the controller before issue 3's follow-up
+
+Also reported: failed solves, colliding steps (all, and between adjacent bellows), relaxed solves
+(a soft state box's slack active) and the largest predicted violation (rad, m).  The controller
+runs with its defaults (soft boxes in fallback mode, axial affine correction, no preview) unless
+``--soft`` / ``--no-affine`` say otherwise.
 
 Prints one JSON object last and writes ``bench_mpc_n{N}.md`` and ``.json`` into ``--out``.
 """
