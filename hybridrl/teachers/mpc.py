@@ -67,8 +67,9 @@ crease force (eq. 2) is strongly nonlinear in L: linearized at 77 mm its stiffne
 the stiffness near the rest length, so from L = 60 mm the linear model predicts a huge extension
 force that is not there, the QP answers with zero pressure and the arm stays at the wrong length
 (soft boxes alone only turn the infeasibility into this deadlock).  Each solve therefore adds the
-crease force's linearization error at the measured lengths, dF_i = F_c(L_i) - F_c(L*_i) -
-k*_i (L_i - L*_i), as a constant input offset over the horizon: it acts like a pressure change
+crease force's linearization error at the measured lengths, dF_i = F_c(L_i) - F_c(L_r,i) -
+k*_i (L_i - L_r,i) (L_r the current reference length, k* the stiffness at the linearization
+point, measured lengths clipped to the box), as a constant input offset over the horizon: it acts like a pressure change
 -dF_i / A, i.e. an affine term d = Bd_P (-dF / A) in the prediction (an update of b only).  It is
 second order in the deviation and zero at the reference, so the controller near its reference
 is the paper's linear MPC (``affine_correction=False`` gives the plain linearization; the LQ
@@ -294,10 +295,9 @@ class TwoTimescaleMPC:
                      solver_settings=self.solver_settings,
                      **(self._soft_kwargs() if self.soft_mode == "always" else {}))
         qp.terminal_used = used
-        # for the affine correction: crease force F_c(L*) and stiffness k* = dF_c/dL at L*
+        # for the affine correction: crease stiffness k* = dF_c/dL at the linearization point
         Ls = torch.as_tensor(q_ref[1::2], dtype=torch.float64)
         z0 = torch.zeros_like(Ls)
-        qp.F_star = crease_force(self.p, Ls, z0).numpy()
         qp.k_star = torch.func.jacfwd(lambda v: crease_force(self.p, v, z0))(Ls).diagonal().numpy()
         qp.Bd_P = Bd[:, 1::2]  # SI columns of the pressure inputs
         if self.soft_mode == "fallback":  # the soft twin, set up on its first use
@@ -443,13 +443,21 @@ class TwoTimescaleMPC:
 
     def _affine_term(self, qp: StageQP, x_slow: np.ndarray, dx0: np.ndarray) -> np.ndarray:
         """Discrete affine term d [4N] of the crease-force linearization error at the measured
-        lengths, held over the horizon: dF_i = F_c(L_i) - F_c(L*_i) - k*_i (L_i - L*_i) (eq. 2,
+        lengths, held over the horizon: dF_i = F_c(L_i) - F_c(L_r,i) - k*_i (L_i - L_r,i) (eq. 2,
         ``kresling.crease_force`` at z = 0 as in the linearization) acts on L_i like a pressure
         change -dF_i / A, so d = Bd[:, P columns] (-dF / A)."""
-        L = torch.from_numpy(np.ascontiguousarray(x_slow[2::4], dtype=np.float64))
+        # measured lengths beyond the extension box are evaluated on it (eq. 1 is undefined or
+        # arbitrarily stiff beyond it); a non-finite force leaves the term out
+        # about the current reference length L_r (the feedforward holds F_c(L_r) exactly), with
+        # the stiffness k* of the linearization point (the QP's Jacobians)
+        Lm = np.clip(x_slow[2::4], self.p.L_min, self.p.L_max)
+        Lr = x_slow[2::4] - dx0[2::4]
+        L = torch.from_numpy(np.ascontiguousarray(np.concatenate([Lm, Lr]), dtype=np.float64))
         with torch.no_grad():
             F = crease_force(self.p, L, torch.zeros_like(L)).numpy()
-        dF = F - qp.F_star - qp.k_star * dx0[2::4]
+        n = self.p.n
+        dF = F[:n] - F[n:] - qp.k_star * (Lm - Lr)
+        dF = np.where(np.isfinite(dF), dF, 0.0)
         return qp.Bd_P @ (-dF / self.p.area)
 
     def predicted(self, i: int = 0):
