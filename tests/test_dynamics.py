@@ -200,10 +200,6 @@ def test_adiabatic_invariant_per_bellows():
     assert rel < 1e-12, f"(P + P_atm) V^kappa drifted by {rel:.3e}"
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "multirate step (rigid_every=5) diverges once the yaw joints spin at a few hundred rad/s: "
-    "constant in-range torques [4.28, -0.94, 4.32] N m, valves shut, blow up to inf/NaN at "
-    "~0.42 s; the same run with rigid_every=1 stays bounded near 210-230 rad/s"))
 def test_step_stays_finite_under_constant_in_range_torque():
     p = presets(3)
     g = torch.Generator().manual_seed(50)
@@ -348,9 +344,6 @@ def test_wrong_shapes_raise_value_error_naming_the_shape():
         assert "expected" in str(info.value)
 
 
-@pytest.mark.xfail(strict=True, raises=RuntimeError,
-                   reason="coriolis/coriolis_matrix do not check the shape of q' "
-                          "(torch.einsum raises a RuntimeError instead of a ValueError)")
 def test_wrong_velocity_shape_raises_value_error():
     p = presets(3)
     with pytest.raises(ValueError, match="5"):

@@ -206,3 +206,19 @@ def test_step_rejects_bad_shapes():
         step(p, x, u, substeps=0)
     with pytest.raises(TypeError):
         step(p, x.numpy(), u)
+
+
+def test_incoming_length_beyond_the_box_is_projected_not_exploded():
+    import torch
+
+    from hybridrl.plant import presets, step
+    from hybridrl.plant.linearize import equilibrium_state
+
+    p = presets(3)
+    q = torch.tensor([[0.4, 0.0785, 1.0, 0.077, -2.0, 0.065]], dtype=torch.float64)
+    x, u = equilibrium_state(p, q)
+    x[0, 2] = p.L_max + 5e-4  # a kicked state beyond the stop (eq. 1 near its singularity)
+    for _ in range(50):
+        x = step(p, x, u)
+    assert torch.isfinite(x).all()
+    assert p.L_min <= x[0, 2].item() <= p.L_max

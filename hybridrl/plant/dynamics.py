@@ -117,6 +117,8 @@ def gravity(p: ArmParams, q: torch.Tensor) -> torch.Tensor:
 
 def coriolis_matrix(p: ArmParams, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
     """C(q, q') of eq. (5), the factorisation with M' - 2C skew.  -> [..., 2N, 2N]."""
+    if qd.shape[-1] != p.nq:
+        raise ValueError(f"qd has last dimension {qd.shape[-1]}, expected 2N = {p.nq}")
     return _coriolis_matrix(_kin(p, q), qd)
 
 

@@ -228,6 +228,9 @@ def _step_flat(p: ArmParams, xf: torch.Tensor, uf: torch.Tensor, dt: float, k: i
     n = p.n
     s = xf.t().reshape(n, 6, -1)  # [N, 6, B] view
     th, thd, L, Ld, P, z = (s[:, i].contiguous() for i in range(6))
+    # an incoming length outside the extension box (a state set from outside, e.g. a kick) is
+    # projected onto it before the first substep: beyond it eq. (1) stiffens without bound
+    L = L.clamp(p.L_min, p.L_max)
     ut = uf.t()
     tau = ut[0::2].clamp(-p.tau_max, p.tau_max)
     mdot = ut[1::2].clamp(-p.mdot_max, p.mdot_max)
