@@ -20,7 +20,7 @@ $(STAMP): $(BIN)/python pyproject.toml
 setup: $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/python scripts/rollout_demo.py
+	$(BIN)/python scripts/train.py algo=dagger
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
