@@ -293,3 +293,16 @@ def test_beta_one_executes_the_teacher():
     ro0 = rollout(env, PolicyAdapter(lambda o: torch.zeros(o.shape[0], 4)), teacher=teacher,
                   beta=0.0)
     assert (ro0.data["action"] == 0).all() and not (ro0.data["teacher_action"] == 0).all()
+
+
+def test_checkpoint_selection_by_heldout_success(tmp_path):
+    s, d = run(tmp_path, "sel", ["algo=bc", "algo.demo_keep=all", "budget.epochs=3",
+                                 "fit.select=success", "fit.select_every=1",
+                                 "fit.select_episodes=2", "eval.final=false"])
+    hist = torch.load(d / "fits" / "bc.state", weights_only=False)["st"]["history"]
+    rates = [h["select_success"] for h in hist]
+    assert len(rates) == 3 and all(0 <= r <= 1 for r in rates)
+    assert s["fit"]["select_success"] == max(rates)
+    # among the epochs with the best held-out success, the lowest validation MSE is kept
+    top = [h for h in hist if h["select_success"] == max(rates)]
+    assert s["fit"]["best_epoch"] == min(top, key=lambda h: h["val_mse"])["epoch"]
