@@ -39,7 +39,6 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from ..data import schema as S
-from ..eval.protocol import PolicyAdapter
 from ..policy import StudentActor, save_checkpoint
 from . import common as C
 
