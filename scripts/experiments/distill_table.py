@@ -66,11 +66,26 @@ def main(argv=None):
         res = [_eval(make_teacher_policy(p, {"name": cfg["teacher"]["name"]}, task), p, task,
                      a.episodes, s, {}, f"teacher seed {s}") for s in a.seeds]
         rows.append(("teacher", res))
+    ev = state.get("evaluation", {})
+    teacher_prev = [ev.get(f"teacher_seed{s}") for s in a.seeds]
     names = {"bc": "Behavior cloning only", "teacher": "MPC teacher, same goals"}
     lines = ["| Controller | Success per seed | Pooled (95 % CI) | Coll. | Steps | Paper (success, coll., steps) |",
              "|---|---|---|---|---|---|"]
     out = {"run_dir": str(run), "n": n, "task": task, "episodes": a.episodes, "seeds": a.seeds,
            "bc_heldout_action_rms": state.get("bc_heldout_action_rms"), "rows": {}}
+    if a.no_teacher and all(t is not None for t in teacher_prev):
+        # the run's own final evaluation of the teacher on the same seeds and goals
+        class _R:  # the fields of EvalResult this table reads
+            def __init__(self, d):
+                self.success, self.collision = d["success"], d["collision"]
+                self.divergence = d["divergence"]
+                self.mean_steps_to_settle = d["mean_steps_to_settle"]
+                self._d = d
+
+            def summary(self):
+                return self._d
+        if all(t["episodes"] == a.episodes for t in teacher_prev):
+            rows.append(("teacher", [_R(t) for t in teacher_prev]))
     for name, res in rows:
         pl = pooled(res)
         steps = [r.mean_steps_to_settle for r in res]
