@@ -23,8 +23,11 @@ from hybridrl.teachers.labeller import Labeller
 
 
 def states(p, n_states: int, seed: int):
-    """Visited states and canonical goals of teacher rollouts: (x [M, 6N], q_goal [M, 2N])."""
-    B = 16
+    """Visited states and canonical goals of teacher rollouts: (x [M, 6N], q_goal [M, 2N]).
+
+    Episodes of 250 steps (a DAgger round labels whole episodes, so a goal's QP setup is shared
+    by a few hundred states)."""
+    B = max(1, n_states // 250)
     env = HybridArmEnv(p, batch_size=B, seed=seed)
     pol = make_teacher_policy(p, {"name": "mpc"}, "raw")
     td = env.reset()
