@@ -48,10 +48,12 @@ def _data(M=300, seed=0):
 
 def test_serial_and_local_pool_agree_in_input_order():
     x, qg = _data()
-    with Labeller(GravityPDTeacher, backend="serial", chunk_size=50) as s:
+    # the same chunking on every backend: this teacher evaluates a chunk as one batch, and
+    # batched float arithmetic may differ in the last bit between batch compositions
+    with Labeller(GravityPDTeacher, backend="serial", chunk_size=37) as s:
         ref = s.label(x, qg)
     direct_a, direct_ok = GravityPDTeacher().label(x, qg)
-    np.testing.assert_array_equal(ref.action, direct_a)
+    np.testing.assert_allclose(ref.action, direct_a, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(ref.ok, direct_ok)
     assert 0 < ref.n_failed < len(x)
     with Labeller(GravityPDTeacher, backend="local", workers=2, chunk_size=37) as loc:
@@ -62,7 +64,7 @@ def test_serial_and_local_pool_agree_in_input_order():
 
 def test_local_pool_survives_a_killed_worker(tmp_path):
     x, qg = _data(200, 1)
-    ref = Labeller(GravityPDTeacher, backend="serial").label(x, qg)
+    ref = Labeller(GravityPDTeacher, backend="serial", chunk_size=20).label(x, qg)
     lab = Labeller(GravityPDTeacher, backend="local", workers=2, chunk_size=20)
     lab._kill = (3, str(tmp_path / "died"))
     try:
@@ -78,7 +80,7 @@ def test_local_pool_survives_a_killed_worker(tmp_path):
 def test_ray_backend_agrees_and_survives_a_killed_actor(tmp_path):
     ray = pytest.importorskip("ray")
     x, qg = _data(120, 2)
-    ref = Labeller(GravityPDTeacher, backend="serial").label(x, qg)
+    ref = Labeller(GravityPDTeacher, backend="serial", chunk_size=30).label(x, qg)
     import os
 
     here = os.path.dirname(os.path.abspath(__file__))
