@@ -40,7 +40,10 @@ def main(argv=None):
     ap.add_argument("--run-dir", required=True)
     ap.add_argument("--episodes", type=int, default=500)
     ap.add_argument("--seeds", type=int, nargs="+", default=[1000, 2000])
-    ap.add_argument("--no-teacher", action="store_true")
+    ap.add_argument("--no-teacher", action="store_true",
+                    help="take the teacher row from the run's final evaluation (--summary)")
+    ap.add_argument("--summary", default=None,
+                    help="the run's final JSON summary (train.py's last line) with its evaluation")
     ap.add_argument("--table", default=None)
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -67,6 +70,8 @@ def main(argv=None):
                      a.episodes, s, {}, f"teacher seed {s}") for s in a.seeds]
         rows.append(("teacher", res))
     ev = state.get("evaluation", {})
+    if a.summary:
+        ev = json.loads(Path(a.summary).read_text()).get("evaluation", {})
     teacher_prev = [ev.get(f"teacher_seed{s}") for s in a.seeds]
     names = {"bc": "Behavior cloning only", "teacher": "MPC teacher, same goals"}
     lines = ["| Controller | Success per seed | Pooled (95 % CI) | Coll. | Steps | Paper (success, coll., steps) |",
