@@ -26,6 +26,7 @@ from tensordict import TensorDict
 
 from ..data import schema as S
 from ..envs.goal_env import HybridArmEnv
+from ..eval.diagnostic import goal_features
 from ..eval.protocol import PolicyAdapter, evaluate
 from ..plant.params import ArmParams
 from ..policy import StudentActor, config_hash, export, load_checkpoint, save_checkpoint
@@ -185,18 +186,6 @@ class AdmittedGoalSampler:
         p = torch.cat(ps)[:n].to(dtype)
         q = torch.cat(qs)[:n].to(dtype)
         return p, q
-
-
-def goal_features(params: ArmParams, p_goal: torch.Tensor, q_goal: torch.Tensor) -> dict:
-    """Diagnostic coordinates of goals (paper, "Placed labels close half the gap").
-
-    reach: |p_goal| (m, from the base origin); bend: norm of the pitch-joint angles of q_goal
-    (rad); base_yaw: |theta_1| of q_goal (rad).  p_goal: [G, 3], q_goal: [G, 2N] -> {name: [G]}.
-    """
-    th = q_goal[..., 0::2]
-    pitch = [i for i in range(params.n) if params.is_pitch(i)]
-    bend = th[..., pitch].norm(dim=-1) if pitch else torch.zeros_like(th[..., 0])
-    return {"reach": p_goal.norm(dim=-1), "bend": bend, "base_yaw": th[..., 0].abs()}
 
 
 class RegionGoalSampler:

@@ -12,17 +12,32 @@ success falls clearly below the rest, as thresholds (e.g. ``reach_below``, ``ben
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from .protocol import OUTCOMES, SETTLED
 
 
-def goal_features(p, p_goal: np.ndarray, q_canon: np.ndarray) -> dict:
-    """reach [G] (m), bend [G] (rad), base_yaw [G] (rad) of goals and their canonical postures."""
-    reach = np.linalg.norm(p_goal, axis=-1)
-    pitch = [2 * i for i in range(p.n) if p.is_pitch(i)]
-    bend = np.abs(q_canon[:, pitch]).sum(-1) if pitch else np.zeros(len(p_goal))
-    base_yaw = np.abs(q_canon[:, 0])
-    return {"reach": reach, "bend": bend, "base_yaw": base_yaw}
+def goal_features(p, p_goal, q_goal) -> dict:
+    """Diagnostic coordinates of goals and their canonical postures (the one definition, also
+    used by hard-region DAgger, ``algos.common.RegionGoalSampler``).
+
+    reach: |p_goal| (m, from the base origin); bend: norm of the pitch-joint angles of q_goal
+    (rad); base_yaw: |theta_1| of q_goal (rad).  p_goal: [G, 3], q_goal: [G, 2N], torch or
+    numpy -> {name: [G]} of the same kind.
+    """
+    as_np = isinstance(p_goal, np.ndarray)
+    pg = torch.as_tensor(p_goal, dtype=torch.float64)
+    th = torch.as_tensor(q_goal, dtype=torch.float64)[..., 0::2]
+    pitch = [i for i in range(p.n) if p.is_pitch(i)]
+    bend = th[..., pitch].norm(dim=-1) if pitch else torch.zeros_like(th[..., 0])
+    out = {"reach": pg.norm(dim=-1), "bend": bend, "base_yaw": th[..., 0].abs()}
+    return {k: v.numpy() for k, v in out.items()} if as_np else out
+
+
+# failing-region thresholds in the hard-region config's vocabulary (algo.hard_region)
+_REGION_KEYS = {("reach", "below"): "reach_max", ("reach", "above"): "reach_min",
+                ("bend", "below"): "bend_max", ("bend", "above"): "bend_min",
+                ("base_yaw", "below"): "yaw_max", ("base_yaw", "above"): "yaw_min"}
 
 
 def _quartile_table(values: np.ndarray, success: np.ndarray) -> list:
@@ -53,9 +68,9 @@ def diagnose(p, records: dict, q_canon: np.ndarray, margin: float = 0.05) -> dic
         rest_lo = success[v >= first["hi"]].mean() if (v >= first["hi"]).any() else np.nan
         rest_hi = success[v < last["lo"]].mean() if (v < last["lo"]).any() else np.nan
         if first["success"] < rest_lo - margin:
-            region[f"{name}_below"] = first["hi"]
+            region[_REGION_KEYS[(name, "below")]] = first["hi"]
         if last["success"] < rest_hi - margin:
-            region[f"{name}_above"] = last["lo"]
+            region[_REGION_KEYS[(name, "above")]] = last["lo"]
     fd = 1e3 * records["final_dist"]
     gap = records.get("action_gap")
     fail = ~success
@@ -79,10 +94,14 @@ def diagnose(p, records: dict, q_canon: np.ndarray, margin: float = 0.05) -> dic
 
 
 def in_region(features: dict, region: dict) -> np.ndarray:
-    """Goals inside a failing region (union of its thresholds).  features from ``goal_features``."""
+    """Goals inside a failing region (the union of its thresholds, ``combine: any``), with the
+    region in the hard-region config's keys.  features from ``goal_features`` (numpy)."""
+    inverse = {v: k for k, v in _REGION_KEYS.items()}
     n = len(next(iter(features.values())))
     m = np.zeros(n, dtype=bool)
     for key, thr in region.items():
-        name, side = key.rsplit("_", 1)
+        if key == "combine":
+            continue
+        name, side = inverse[key]
         m |= features[name] < thr if side == "below" else features[name] > thr
     return m
