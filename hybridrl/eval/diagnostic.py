@@ -1,12 +1,13 @@
 """Failure diagnostics (paper, "Placed labels close half the gap").
 
 Buckets rollouts of a policy by outcome and by three goal features — goal *reach* (distance of
-p_goal from the base, m), canonical *bend* (|theta| summed over the pitch joints of the goal's
+p_goal from the base, m), canonical *bend* (norm of the pitch-joint angles of the goal's
 canonical posture, rad) and canonical *base yaw* (|theta_1|, rad) — and reports settled success
 per quartile of each feature, the *action gap* (mean |a_policy - a_teacher| along the policy's
 own trajectory) on failures vs successes, and the final-distance distribution.  From the
 buckets it proposes the *failing region* for hard-region DAgger: the quartile tails whose
-success falls clearly below the rest, as thresholds (e.g. ``reach_below``, ``bend_above``).
+success falls clearly below the rest, as thresholds in ``algo.hard_region``'s keys
+(``reach_max``, ``bend_min``, ``yaw_min``, ...; a goal inside any of them counts).
 """
 
 from __future__ import annotations
