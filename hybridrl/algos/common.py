@@ -26,6 +26,7 @@ from tensordict import TensorDict
 
 from ..data import schema as S
 from ..envs.goal_env import HybridArmEnv
+from ..envs.goals import rejection_sample
 from ..eval.diagnostic import goal_features
 from ..eval.protocol import PolicyAdapter, evaluate
 from ..plant.params import ArmParams
@@ -166,26 +167,17 @@ class AdmittedGoalSampler:
         self.n_drawn = self.n_rejected = 0
 
     def sample(self, n: int, generator=None, dtype=torch.float32, device=None):
-        ps, qs, count = [], [], 0
-        for _ in range(self.max_rounds):
-            if count >= n:
-                break
-            m = max(n - count, 4) + (n - count) // 8
+        def draw(m):
             p, _ = self.base.sample(m, generator, dtype=torch.float64, device=device)
             q, ok = self.canonicalize(p.double().cpu().numpy())
             ok = torch.as_tensor(np.asarray(ok), dtype=torch.bool)
-            q = torch.as_tensor(np.asarray(q), dtype=torch.float64)
             self.n_drawn += m
             self.n_rejected += int((~ok).sum())
-            ps.append(p[ok])
-            qs.append(q[ok])
-            count += int(ok.sum())
-        if count < n:
-            raise RuntimeError(f"the teacher admitted {count} of {self.n_drawn} goals drawn, "
-                               f"fewer than the n={n} requested")
-        p = torch.cat(ps)[:n].to(dtype)
-        q = torch.cat(qs)[:n].to(dtype)
-        return p, q
+            return p, torch.as_tensor(np.asarray(q), dtype=torch.float64), ok
+
+        p, q, _ = rejection_sample(draw, n, lambda r: max(r, 4) + r // 8, self.max_rounds,
+                                   lambda k, d: f"the teacher admitted {k} of {d} goals drawn")
+        return p.to(dtype), q.to(dtype)
 
 
 class RegionGoalSampler:
@@ -227,21 +219,13 @@ class RegionGoalSampler:
         return t.any(0) if self.combine == "any" else t.all(0)
 
     def sample(self, n: int, generator=None, dtype=torch.float32, device=None):
-        ps, qs, count, drawn = [], [], 0, 0
-        for _ in range(self.max_rounds):
-            if count >= n:
-                break
-            m = max(2 * (n - count), 8)
+        def draw(m):
             p, q = self.base.sample(m, generator, dtype=torch.float64, device=device)
-            keep = self.inside(p, q)
-            drawn += m
-            ps.append(p[keep])
-            qs.append(q[keep])
-            count += int(keep.sum())
-        if count < n:
-            raise RuntimeError(f"hard region {self.region} accepted {count} of {drawn} goals, "
-                               f"fewer than n={n}")
-        return torch.cat(ps)[:n].to(dtype), torch.cat(qs)[:n].to(dtype)
+            return p, q, self.inside(p, q)
+
+        p, q, _ = rejection_sample(draw, n, lambda r: max(2 * r, 8), self.max_rounds,
+                                   lambda k, d: f"hard region {self.region} accepted {k} of {d} goals")
+        return p.to(dtype), q.to(dtype)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -83,6 +83,30 @@ class UniformGoalSampler:
         return forward_kinematics(self.p, q).to(dtype), q.to(dtype)
 
 
+def rejection_sample(draw, n: int, batch, max_rounds: int, describe):
+    """Accumulate accepted goals until ``n``: the one rejection loop of every goal sampler.
+
+    draw(m) -> (p_goal [m, 3], q_goal [m, 2N], keep [m] bool) draws m candidates and says which
+    are accepted; batch(remaining) -> m sets the draw size.  Returns (p_goal [n, 3],
+    q_goal [n, 2N], drawn) in float64.  After ``max_rounds`` draws without reaching n a
+    RuntimeError says ``describe(count, drawn)``.
+    """
+    ps, qs, count, drawn = [], [], 0, 0
+    for _ in range(max_rounds):
+        if count >= n:
+            break
+        m = batch(n - count)
+        p, q, keep = draw(m)
+        drawn += m
+        ps.append(p[keep])
+        qs.append(q[keep])
+        count += int(keep.sum())
+    if count < n:
+        raise RuntimeError(f"{describe(count, drawn)}, fewer than the n={n} requested after "
+                           f"{max_rounds} rounds")
+    return torch.cat(ps)[:n], torch.cat(qs)[:n], drawn
+
+
 class CanonicalGoalSampler:
     """Goals of the N = 3 tasks of "The Teacher's Ceiling at Three Segments".
 
@@ -131,24 +155,19 @@ class CanonicalGoalSampler:
         """Draw ``n`` admitted goals.  -> (p_goal [n, 3] m, q_goal [n, 2N] canonical postures)."""
         if not isinstance(n, int) or n < 0:
             raise ValueError(f"n={n!r} must be a non-negative integer")
-        got_p, got_q, count = [], [], 0
-        for _ in range(self.max_rounds):
-            if count >= n:
-                break
-            m = max(int(1.5 * (n - count)) + 4, 8)
+        def draw(m):
             g, _ = self.raw.sample(m, generator, dtype=torch.float64, device=device)
             q, ok, hold = self.canonicalize(g)
             self.stats["drawn"] += m
             self.stats["ik_rejected"] += int((~ok).sum())
             self.stats["not_holdable"] += int((ok & ~hold).sum())
             self.stats["admitted"] += int(hold.sum())
-            got_p.append(g[hold])
-            got_q.append(q[hold])
-            count += int(hold.sum())
-        if count < n:
-            raise RuntimeError(f"{self.rule} canonicalization admitted {count} goals, fewer than "
-                               f"n={n}, after {self.max_rounds} rounds ({self.stats})")
-        return torch.cat(got_p)[:n].to(dtype), torch.cat(got_q)[:n].to(dtype)
+            return g, q, hold
+
+        p, q, _ = rejection_sample(
+            draw, n, lambda r: max(int(1.5 * r) + 4, 8), self.max_rounds,
+            lambda c, d: f"{self.rule} canonicalization admitted {c} of {d} goals ({self.stats})")
+        return p.to(dtype), q.to(dtype)
 
 
 class NarrowGoalSampler(CanonicalGoalSampler):
