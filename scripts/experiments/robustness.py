@@ -1,0 +1,408 @@
+"""Robustness of the frozen student and the nominal teacher (paper, "The student is no more
+robust than its teacher", Fig. "robustness").
+
+The *plant* is perturbed (``hybridrl.teachers.perturb.perturbed``): every mass and inertia
+scaled by 1.2 and 1.4, or a point payload of 0.10 and 0.25 kg at the end-effector point.  The
+student is an exported file (``hybridrl.policy.load_policy``), frozen; the teacher is the MPC
+teacher built on the *nominal* ``presets(n)`` (its model, feedforward, canonicalization and
+estimator stay nominal: only the plant changes).  Goals are the nominal task's (the goal sampler
+is built on the nominal model) and identical for every policy at a seed: the protocol's goal
+draw depends only on the seed and the batch, and both are shared.
+
+Per policy, condition and seed: settled success, collisions and divergence with Wilson 95 %
+intervals, steps to settle and the final distance; pooled over the seeds; plus the final
+distance of the misses (paper: every teacher miss ends 10 to 32 mm from the goal).
+
+    python scripts/experiments/robustness.py --policy models/n2_dagger_student.pt --n 2 \\
+        --episodes 200 --seeds 1000 2000 --teacher-cfg ik_starts=yaw \\
+        --estimator-conditions payload0.25,mass1.4 --out docs/robustness_n2.json --plot
+
+Conditions are ``nominal``, ``massX`` (plant masses and inertias times X) and ``payloadX``
+(X kg at the end effector).  ``--teacher-cfg key=value`` overrides the teacher config read
+from ``conf/teacher/<name>.yaml`` (keys: hybridrl/teachers/goal_teacher.py); the
+estimator-gated teacher (``estimator=true`` on top of that config) runs at
+``--estimator-conditions`` ("none" to skip).  ``--plot`` writes
+``docs/figures/robustness.{png,pdf}`` (``--plot-only JSON...`` redraws from saved results;
+``plot_robustness`` is callable by other scripts).  Prints one JSON object last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+from tqdm import tqdm
+
+from hybridrl.envs.goals import GOAL_SAMPLERS
+from hybridrl.eval.metrics import rate
+from hybridrl.eval.protocol import (COLLISION, DIVERGED, EVAL_SEEDS, SETTLED, TIMEOUT,
+                                    PolicyAdapter, evaluate)
+from hybridrl.plant import presets
+from hybridrl.teachers import goal_teacher
+from hybridrl.teachers.goal_teacher import make_teacher_policy
+from hybridrl.teachers.perturb import perturbed
+
+ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_CONDITIONS = "nominal,mass1.2,mass1.4,payload0.10,payload0.25"
+TASKS = ("raw", "narrow", "widened")
+
+# The figures the paper's text states (success, %); the figure itself is not in the source.
+# N = 2 nominal: "MPC teacher / student, identical goals 95.0 / 92.4 %" (Table "Two-segment arm").
+# Mass mismatch at N = 2: "the student follows the teacher's curve" (no numbers).
+PAPER = {
+    2: {"teacher": {"nominal": 95.0, "payload0.25": 95.0},
+        "student": {"nominal": 92.4, "payload0.25": 83.0}},
+    3: {"teacher": {"nominal": 99.7, "payload0.10": 100.0, "payload0.25": 5.3},
+        "student": {"nominal": 94.2, "payload0.10": 42.4}},
+}
+PAPER_TEXT = ("At 0.25 kg the teacher holds at N=2 (95.0 %) and collapses at N=3 (5.3 %), while the "
+              "student reaches 83.0 % at N=2 and at N=3 drops to 42.4 % already at 0.10 kg, where "
+              "the teacher holds 100 %. Mass +20/+40 %: at N=2 the student follows the teacher's "
+              "curve without collisions; at N=3 both degrade, the student more, two collisions at "
+              "+40 %. Every teacher miss ends 10 to 32 mm from the goal.")
+
+
+def parse_condition(name: str):
+    """``nominal`` | ``massX`` | ``payloadX`` -> (perturb kind, level)."""
+    if name == "nominal":
+        return "nominal", None
+    m = re.fullmatch(r"(mass|payload)(\d+(?:\.\d*)?)", name)
+    if m is None:
+        raise ValueError(f"condition {name!r}; allowed: nominal, massX (mass and inertia scale X "
+                         f"> 0, e.g. mass1.2), payloadX (X kg >= 0, e.g. payload0.25)")
+    kind = "mass_scale" if m.group(1) == "mass" else "payload"
+    level = float(m.group(2))
+    if kind == "mass_scale" and not level > 0:
+        raise ValueError(f"condition {name!r}: mass scale {level} must be > 0")
+    return kind, level
+
+
+def plant_for(p_nominal, name: str):
+    """The perturbed plant of condition ``name`` (the controllers keep ``p_nominal``)."""
+    kind, level = parse_condition(name)
+    return perturbed(p_nominal, kind, level)
+
+
+def parse_conditions(s: str) -> list:
+    if s.strip().lower() in ("", "none"):
+        return []
+    out = [c.strip() for c in s.split(",") if c.strip()]
+    for c in out:
+        parse_condition(c)
+    return out
+
+
+def _value(v: str):
+    return yaml.safe_load(v)
+
+
+def teacher_config(overrides, name: str = "mpc") -> dict:
+    """conf/teacher/<name>.yaml (less ``supported_n``) with ``key=value`` overrides applied."""
+    cfg = {}
+    over = {}
+    for kv in overrides or []:
+        if "=" not in kv:
+            raise ValueError(f"--teacher-cfg entries must be key=value, got {kv!r}")
+        k, v = kv.split("=", 1)
+        over[k.strip()] = _value(v)
+    name = over.get("name", name)
+    f = ROOT / "conf" / "teacher" / f"{name}.yaml"
+    if f.exists():
+        cfg = yaml.safe_load(f.read_text()) or {}
+    cfg.pop("supported_n", None)
+    known = set(cfg) | {"name", "canon", "ik_starts", "estimator", "gate_radius",
+                        "hysteresis_comp", "horizon"}
+    unknown = set(over) - known
+    if unknown:
+        raise ValueError(f"unknown teacher key(s) {sorted(unknown)}; allowed: {sorted(known)}")
+    cfg.update(over)
+    return cfg
+
+
+def _pool(results):
+    """Pooled figures over seeds (EvalResults)."""
+    o = np.concatenate([r.records["outcome"] for r in results])
+    fd = 1e3 * np.concatenate([r.records["final_dist"] for r in results])
+    steps = np.concatenate([r.records["settle_step"] for r in results])
+    n = len(o)
+    miss = fd[o != SETTLED]
+    out = {"success": rate(int((o == SETTLED).sum()), n),
+           "collision": rate(int((o == COLLISION).sum()), n),
+           "divergence": rate(int((o == DIVERGED).sum()), n),
+           "timeouts": int((o == TIMEOUT).sum()),
+           "episodes": n,
+           "mean_steps_to_settle": float(steps[o == SETTLED].mean()) if (o == SETTLED).any()
+           else None,
+           "final_distance_mm": {"median": float(np.median(fd)), "mean": float(fd.mean()),
+                                 "p90": float(np.percentile(fd, 90))},
+           "miss_final_distance_mm": ({"min": float(miss.min()), "median": float(np.median(miss)),
+                                       "max": float(miss.max()),
+                                       "within_10_32": int(((miss >= 10) & (miss <= 32)).sum()),
+                                       "n": int(len(miss))} if len(miss) else None)}
+    return out
+
+
+def _finite(obj):
+    """JSON-safe copy: non-finite floats as null."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+def run(policy_path, n: int, episodes: int, seeds, task: str = "raw", teacher_overrides=(),
+        conditions=None, estimator_conditions=None, batch=None, max_steps: int = 500,
+        progress: bool = True, threads: int | None = None, partial_out=None) -> dict:
+    """The sweep; returns the result dict (see the module docstring).  partial_out: a JSON
+    path rewritten after every condition (a cut-off run keeps what finished)."""
+    from hybridrl.policy import load_policy
+
+    if task not in TASKS:
+        raise ValueError(f"task={task!r}; allowed: {TASKS}")
+    if episodes < 1:
+        raise ValueError(f"episodes={episodes!r} must be >= 1")
+    conditions = parse_conditions(DEFAULT_CONDITIONS) if conditions is None else list(conditions)
+    estimator_conditions = list(estimator_conditions or [])
+    p = presets(n)
+    lp = load_policy(policy_path, threads=threads)
+    meta = dict(lp.metadata)
+    if int(meta.get("N", n)) != n:
+        raise ValueError(f"--n {n} but the export {policy_path} is for N={meta.get('N')}")
+    student_kw = dict(meta.get("obs_options", {}))
+    tcfg = teacher_config(teacher_overrides)
+    tcfg_est = {**tcfg, "estimator": True}
+    policies = [("student", None, conditions), ("teacher", tcfg, conditions)]
+    if estimator_conditions and not tcfg.get("estimator", False):
+        policies.append(("teacher_estimator", tcfg_est, estimator_conditions))
+    sampler = GOAL_SAMPLERS[task](p)  # the nominal task's goals for every condition
+    out = {"n": n, "task": task, "policy_file": str(policy_path),
+           "student_meta": {k: meta.get(k) for k in ("N", "task", "algo", "config_hash",
+                                                     "network")},
+           "episodes_per_seed": episodes, "seeds": list(seeds), "max_steps": max_steps,
+           "conditions": conditions, "estimator_conditions": estimator_conditions,
+           "teacher_cfg": tcfg, "teacher_estimator_cfg": tcfg_est,
+           "teacher_ik_starts_supported": hasattr(goal_teacher, "IK_STARTS"),
+           "results": {}, "paper": {k: v for k, v in PAPER.get(n, {}).items()},
+           "paper_text": PAPER_TEXT}
+    chunks = -(-episodes // min(int(batch or episodes), episodes))  # env batches per evaluation
+    per_eval = chunks * max_steps  # progress ticks: one per batched env step
+    total = sum(len(c) for _, _, c in policies) * len(seeds) * per_eval
+    bar = tqdm(total=total, desc="robustness", unit="step", mininterval=5.0, file=sys.stderr,
+               disable=not progress)
+    goals = {}
+    t0 = time.perf_counter()
+    for name, cfg, conds in policies:
+        out["results"][name] = {}
+        for cond in conds:
+            plant = plant_for(p, cond)
+            per_seed, rs = {}, []
+            t_c = time.perf_counter()
+            for seed in seeds:
+                if cfg is None:
+                    pol, kw = PolicyAdapter(lp), student_kw
+                else:
+                    pol, kw = make_teacher_policy(p, cfg, task), {}
+                bar.set_postfix_str(f"{name} {cond} seed {seed}")
+                before = bar.n
+                r = evaluate(pol, plant, episodes=episodes, seed=int(seed), goal_sampler=sampler,
+                             max_steps=max_steps, batch=batch, env_kwargs=kw,
+                             progress=bar.update)
+                bar.update(per_eval - (bar.n - before))  # batches that ended early
+                g = r.records["p_goal"]
+                key = (cond, int(seed))
+                if key in goals and not np.array_equal(goals[key], g):
+                    raise RuntimeError(f"goals differ between policies at {cond} seed {seed}")
+                goals.setdefault(key, g)
+                s = r.summary()
+                if cfg is not None:
+                    s["ik_rejected"] = int((~pol.goal_ok).sum())
+                    s["qp_failures"] = int(getattr(pol.controller, "n_failures", 0))
+                per_seed[str(seed)] = s
+                rs.append(r)
+            out["results"][name][cond] = {"per_seed": per_seed, "pooled": _pool(rs),
+                                          "wall_s": time.perf_counter() - t_c}
+            if partial_out:
+                Path(partial_out).write_text(json.dumps(_finite({**out, "partial": True}),
+                                                        indent=1))
+    bar.close()
+    out["same_goals_across_policies"] = True  # checked above (raises otherwise)
+    out["wall_s"] = time.perf_counter() - t0
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# plot
+# ----------------------------------------------------------------------------------------------
+STYLE = {"student": ("C0", "o", "student (frozen)"), "teacher": ("C1", "s", "MPC teacher (nominal model)"),
+         "teacher_estimator": ("C2", "^", "MPC teacher + gated estimator")}
+
+
+def _axis_of(cond: str):
+    kind, level = parse_condition(cond)
+    if kind == "nominal":
+        return None, None
+    return kind, level
+
+
+def plot_robustness(results, stem="docs/figures/robustness", paper: bool = True) -> list:
+    """Settled success vs plant perturbation: one panel for the mass scale and one for the
+    payload (nominal at 1.0 / 0 kg in both), a line per policy (and per N when several result
+    dicts are given) with Wilson 95 % bars, and the paper's stated points as open markers.
+    results: one result dict of ``run`` or a list of them.  Writes ``stem``.png and .pdf."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if isinstance(results, dict):
+        results = [results]
+    fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6), sharey=True)
+    panels = {"mass_scale": (axes[0], "plant mass and inertia scale", 1.0),
+              "payload": (axes[1], "end-effector payload (kg)", 0.0)}
+    line_styles = ["-", "--", ":"]
+    for ri, res in enumerate(results):
+        n = res["n"]
+        ls = line_styles[ri % len(line_styles)]
+        for name, by_cond in res["results"].items():
+            color, marker, label = STYLE.get(name, ("k", "x", name))
+            if len(results) > 1:
+                label = f"N={n} {label}"
+            for kind, (ax, _, x0) in panels.items():
+                xs, ys, lo, hi = [], [], [], []
+                for cond, v in by_cond.items():
+                    k, level = _axis_of(cond)
+                    if k is None:
+                        x = x0
+                    elif k == kind:
+                        x = level
+                    else:
+                        continue
+                    s = v["pooled"]["success"]
+                    xs.append(x)
+                    ys.append(100 * s["rate"])
+                    lo.append(100 * (s["rate"] - s["low"]))
+                    hi.append(100 * (s["high"] - s["rate"]))
+                if not xs:
+                    continue
+                order = np.argsort(xs)
+                xs, ys = np.asarray(xs)[order], np.asarray(ys)[order]
+                err = np.vstack([np.asarray(lo)[order], np.asarray(hi)[order]])
+                ax.errorbar(xs, ys, yerr=err, color=color, marker=marker, ls=ls, capsize=3,
+                            label=label if kind == "payload" or len(xs) > 1 else None)
+        if paper:
+            for name, pts in res.get("paper", {}).items():
+                color, marker, label = STYLE.get(name, ("k", "x", name))
+                for kind, (ax, _, x0) in panels.items():
+                    xs, ys = [], []
+                    for cond, val in pts.items():
+                        k, level = _axis_of(cond)
+                        if k is None or k == kind:
+                            xs.append(x0 if k is None else level)
+                            ys.append(val)
+                    if xs:
+                        ax.plot(xs, ys, ls="none", marker=marker, mfc="none", mec=color, ms=9,
+                                mew=1.5, label=(f"paper N={n} {name}" if kind == "payload" else None))
+    for kind, (ax, xlabel, _) in panels.items():
+        ax.set_xlabel(xlabel)
+        ax.grid(alpha=0.3)
+        ax.set_ylim(-2, 102)
+    axes[0].set_ylabel("settled success (%)")
+    axes[1].legend(fontsize=7, loc="lower left")
+    ns = sorted({r["n"] for r in results})
+    fig.suptitle(f"Robustness, N = {', '.join(map(str, ns))}: frozen student, nominal teacher "
+                 f"(Wilson 95 % bars; open markers: paper)", fontsize=9)
+    fig.tight_layout()
+    stem = Path(stem)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for ext in ("png", "pdf"):
+        f = stem.with_suffix(f".{ext}")
+        fig.savefig(f, dpi=150)
+        paths.append(str(f))
+    plt.close(fig)
+    return paths
+
+
+def table(res: dict) -> str:
+    """Markdown table of pooled results beside the paper's stated points."""
+    lines = ["| Condition | Policy | Success (pooled) | 95 % CI | Coll. | Median final dist. (mm) "
+             "| Misses' final dist. (mm) | Paper |", "|---|---|---|---|---|---|---|---|"]
+    conds = list(dict.fromkeys(c for v in res["results"].values() for c in v))
+    for cond in conds:
+        for name, by_cond in res["results"].items():
+            if cond not in by_cond:
+                continue
+            v = by_cond[cond]["pooled"]
+            s, c, m = v["success"], v["collision"], v["miss_final_distance_mm"]
+            pap = res.get("paper", {}).get(name, {}).get(cond)
+            miss = f"{m['min']:.1f}-{m['max']:.1f} (median {m['median']:.1f}, {m['n']})" if m \
+                else "-"
+            lines.append(f"| {cond} | {name} | {100 * s['rate']:.1f} % | [{100 * s['low']:.1f}, "
+                         f"{100 * s['high']:.1f}] | {100 * c['rate']:.1f} % | "
+                         f"{v['final_distance_mm']['median']:.2f} | {miss} | "
+                         f"{'-' if pap is None else f'{pap:.1f} %'} |")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", default=None, help="exported student (.pt / .onnx / .json)")
+    ap.add_argument("--n", type=int, default=2)
+    ap.add_argument("--episodes", type=int, default=200, help="episodes per seed")
+    ap.add_argument("--seeds", type=int, nargs="+", default=list(EVAL_SEEDS))
+    ap.add_argument("--task", default="raw", choices=TASKS)
+    ap.add_argument("--teacher-cfg", nargs="*", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--conditions", default=DEFAULT_CONDITIONS)
+    ap.add_argument("--estimator-conditions", default="payload0.25,mass1.4",
+                    help="conditions for the estimator-gated teacher ('none' to skip)")
+    ap.add_argument("--batch", type=int, default=None, help="envs stepped at once")
+    ap.add_argument("--max-steps", type=int, default=500, help="episode length (protocol: 500)")
+    ap.add_argument("--out", default=None, help="JSON file for the result")
+    ap.add_argument("--plot", action="store_true", help="write docs/figures/robustness.{png,pdf}")
+    ap.add_argument("--plot-stem", default=str(ROOT / "docs" / "figures" / "robustness"))
+    ap.add_argument("--plot-only", nargs="+", default=None, metavar="JSON",
+                    help="redraw the plot from saved result files and exit")
+    ap.add_argument("--note", default=None, help="free text stored in the JSON (e.g. scale)")
+    a = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    if a.plot_only:
+        res = [json.loads(Path(f).read_text()) for f in a.plot_only]
+        paths = plot_robustness(res, a.plot_stem)
+        print(json.dumps({"figures": paths}))
+        return {"figures": paths}
+    if a.policy is None:
+        ap.error("--policy is required (unless --plot-only)")
+    res = run(a.policy, a.n, a.episodes, a.seeds, a.task, a.teacher_cfg,
+              parse_conditions(a.conditions), parse_conditions(a.estimator_conditions),
+              batch=a.batch, max_steps=a.max_steps, partial_out=a.out)
+    res["command"] = "python scripts/experiments/robustness.py " + " ".join(
+        sys.argv[1:] if argv is None else argv)
+    if a.note:
+        res["note"] = a.note
+    res["table_md"] = table(res)
+    res = _finite(res)
+    if a.plot:
+        res["figures"] = plot_robustness(res, a.plot_stem)
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(json.dumps(res, indent=1))
+    print(res["table_md"], file=sys.stderr)
+    print(json.dumps(res))
+    return res
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,109 @@
+"""The robustness sweep (scripts/experiments/robustness.py): the plant is perturbed, the
+teacher's model is not, goals are shared, and a tiny run returns well-formed intervals."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from hybridrl.plant import presets
+from hybridrl.plant.dynamics import gravity, mass_matrix
+from hybridrl.plant.integrate import step
+from hybridrl.plant.linearize import equilibrium_state
+from hybridrl.teachers.goal_teacher import make_teacher_policy
+
+ROOT = Path(__file__).resolve().parents[1]
+STUDENT = ROOT / "models" / "n2_dagger_student.pt"
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location(
+        "robustness", ROOT / "scripts" / "experiments" / "robustness.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+rob = _load()
+
+
+def _q(p):
+    q = torch.tensor([0.3, 0.085, -0.4, 0.09], dtype=torch.float64)[: p.nq]
+    q[1::2] = q[1::2].clamp(p.L_min + 1e-3, p.L_max - 1e-3)
+    return q
+
+
+def test_conditions_parse_and_reject():
+    assert rob.parse_condition("nominal") == ("nominal", None)
+    assert rob.parse_condition("mass1.4") == ("mass_scale", 1.4)
+    assert rob.parse_condition("payload0.25") == ("payload", 0.25)
+    assert rob.parse_conditions("none") == []
+    for bad in ("mass", "heavy1.2", "payload-0.1", "mass0"):
+        with pytest.raises(ValueError):
+            rob.parse_condition(bad)
+
+
+def test_mass_condition_scales_the_plant_only():
+    p = presets(2)
+    q = _q(p)
+    plant = rob.plant_for(p, "mass1.2")
+    assert plant.mass_scale == pytest.approx(1.2) and p.mass_scale == 1.0
+    # every mass and inertia x 1.2 -> M(q) and G(q) x 1.2 exactly
+    assert torch.allclose(mass_matrix(plant, q), 1.2 * mass_matrix(p, q), rtol=1e-10, atol=1e-12)
+    assert torch.allclose(gravity(plant, q), 1.2 * gravity(p, q), rtol=1e-10, atol=1e-12)
+    teacher = make_teacher_policy(p, rob.teacher_config(["estimator=true"]), "raw")
+    assert teacher.p.mass_scale == 1.0 and teacher.controller.p.mass_scale == 1.0
+    assert teacher.p.payload == 0.0 and teacher.controller.p.payload == 0.0
+
+
+def test_payload_increases_gravity_load_and_the_nominal_hold_sags():
+    p = presets(2)
+    q = _q(p)
+    plant = rob.plant_for(p, "payload0.25")
+    assert plant.payload == pytest.approx(0.25) and p.payload == 0.0
+    G0, G1 = gravity(p, q), gravity(plant, q)
+    dG = G1 - G0
+    assert dG.abs().max() > 0.01  # N m / N: 0.25 kg is felt
+    assert (G1.abs() >= G0.abs() - 1e-12).all() and (G1.abs() > G0.abs() + 1e-3).any()
+    # the nominal holding input holds the nominal plant but not the loaded one
+    x0, u0 = equilibrium_state(p, q)
+    x_nom, x_pay = x0.clone(), x0.clone()
+    for _ in range(20):
+        x_nom, x_pay = step(p, x_nom, u0), step(plant, x_pay, u0)
+    drift_nom = (x_nom - x0)[0::6].abs().max()
+    drift_pay = (x_pay - x0).unflatten(-1, (p.n, 6))[:, [0, 2]].abs().max()
+    assert drift_nom < 1e-6 and drift_pay > 1e-4
+
+
+def test_teacher_config_reads_yaml_and_checks_keys():
+    cfg = rob.teacher_config(["ik_starts=yaw", "estimator=true", "gate_radius=0.02"])
+    assert cfg["name"] == "mpc" and cfg["estimator"] is True and cfg["gate_radius"] == 0.02
+    assert "supported_n" not in cfg and cfg["ik_starts"] == "yaw"
+    with pytest.raises(ValueError, match="unknown teacher key"):
+        rob.teacher_config(["horizn=10"])
+
+
+@pytest.mark.skipif(not STUDENT.exists(), reason="no exported N=2 student")
+def test_tiny_sweep_well_formed(tmp_path):
+    out = tmp_path / "rob.json"
+    res = rob.main(["--policy", str(STUDENT), "--n", "2", "--episodes", "4", "--seeds", "1000",
+                    "--conditions", "nominal,payload0.25", "--estimator-conditions", "payload0.25",
+                    "--max-steps", "40", "--out", str(out), "--plot",
+                    "--plot-stem", str(tmp_path / "fig")])
+    saved = json.loads(out.read_text())
+    assert saved["results"].keys() == {"student", "teacher", "teacher_estimator"}
+    assert set(saved["results"]["teacher_estimator"]) == {"payload0.25"}
+    assert saved["same_goals_across_policies"] is True
+    for name, by_cond in res["results"].items():
+        for cond, v in by_cond.items():
+            for key in ("success", "collision", "divergence"):
+                r = v["pooled"][key]
+                assert r["n"] == 4 and 0 <= r["k"] <= 4
+                assert r["rate"] == pytest.approx(r["k"] / 4)
+                assert 0.0 <= r["low"] <= r["rate"] <= r["high"] <= 1.0
+                assert r["high"] - r["low"] > 0.3  # 4 episodes: a wide interval
+            assert v["pooled"]["final_distance_mm"]["median"] >= 0
+    assert (tmp_path / "fig.png").stat().st_size > 1000
+    assert (tmp_path / "fig.pdf").stat().st_size > 1000
