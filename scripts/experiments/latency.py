@@ -1,0 +1,306 @@
+"""Per-decision cost of every controller and of the students (paper, Fig. "progression" (c)).
+
+One thread throughout (``torch.set_num_threads(1)``, PIQP ``num_threads=1``, ONNX Runtime with
+one intra-op thread, sequential).  Per N in ``--n`` (default 2 and 3):
+
+* **PID** (``DecoupledPID``) and **LQR** (``LQR``, coupled gain): wall and thread-CPU time of
+  ``act(x, target)`` for a batch of one, in closed loop with the plant (``hybridrl.plant.step``,
+  5 ms) from home toward the random feasible targets of ``scripts/bench_mpc.py``
+  (``sample_targets``).  The first call of each run (LQR: the Riccati gain of a new reference)
+  is reported separately as ``first_call``.
+* **MPC** (``TwoTimescaleMPC``): ``scripts/bench_mpc.py`` itself, imported and run with
+  ``--n N --solves S`` (one decision = one outer solve, every 20 ms): *cached* is the QP solve
+  through PIQP's ``update()`` on a set-up solver, *cached, whole outer step* adds the
+  feedforward, deviation coordinates and bounds, *rebuilt* solves the very same problems with
+  the sparse matrices assembled and ``qpsolvers.solve_qp`` set up from scratch every call.
+* **Students** (``StudentActor``), one observation [1, D]: torch eager (``inference_mode``),
+  TorchScript and ONNX Runtime, ``--repeats`` calls after ``--warmup``.  N = 2: the committed
+  export ``models/n2_dagger_student.pt`` / ``.onnx`` (eager: a ``StudentActor`` of the export's
+  config with the ONNX file's weights loaded, checked equal to the TorchScript file); N = 3: a
+  fresh ``[1024]*3`` student with the ``(sin, cos)`` encoding (D = 4N + 6 = 18) exported to a
+  temporary folder.  A dense MLP's cost does not depend on its weights, so the untrained N = 3
+  network times the same as a trained one of the same shape.
+
+Every row gives the median and the 95th percentile, wall clock and thread CPU time (the latter
+robust to preemption on a shared machine); the machine's load average is recorded before and
+after.  Reference lines: the 5 ms control step and the MPC's 20 ms outer cadence.
+
+    python scripts/experiments/latency.py                       # writes docs/latency.json
+    python scripts/experiments/latency.py --n 2 --repeats 2000 --mpc-solves 100 --out /tmp/l.json
+
+Prints one JSON object last (the file's content).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "scripts"))
+
+import bench_mpc  # noqa: E402  (scripts/bench_mpc.py: sample_targets and the MPC benchmark)
+import bench_policy  # noqa: E402  (scripts/bench_policy.py: the students' latency targets)
+
+from hybridrl.plant import presets, step  # noqa: E402
+from hybridrl.plant.linearize import equilibrium_state  # noqa: E402
+from hybridrl.policy import StudentActor, export, load_policy  # noqa: E402
+from hybridrl.teachers.lqr import LQR  # noqa: E402
+from hybridrl.teachers.pid import DecoupledPID  # noqa: E402
+
+CONTROL_STEP_MS = 5.0
+MPC_CADENCE_MS = 20.0
+N2_EXPORT = ROOT / "models" / "n2_dagger_student.pt"
+PAPER = {
+    "machine": "one pinned thread of an Intel i7-12700K",
+    "student_ms": {"2": 0.18, "3": 0.32},
+    "mpc_outer_solve_ms_n2": [34.0, 118.0],
+    "pid_lqr_ms": "below 0.1 at every N",
+    "text": "the student's forward pass costs 0.18 ms at N = 2 ([256, 256]) and 0.32 ms at "
+            "N = 3 ([1024x3], 2.13M parameters); MPC needs 34-118 ms per outer solve at N = 2; "
+            "the cached MPC exceeds the 5 ms step at both N and its 20 ms cadence at N = 3; "
+            "rebuilding the QP every solve costs 5-15x more",
+}
+
+
+def stats(wall_ns, cpu_ns=None) -> dict:
+    """{"n", "median_ms", "p95_ms"[, "cpu_median_ms", "cpu_p95_ms"]} of samples in ns."""
+    w = np.asarray(wall_ns, dtype=float) / 1e6
+    out = {"samples": int(w.size), "median_ms": float(np.median(w)),
+           "p95_ms": float(np.percentile(w, 95))}
+    if cpu_ns is not None:
+        c = np.asarray(cpu_ns, dtype=float) / 1e6
+        out.update(cpu_median_ms=float(np.median(c)), cpu_p95_ms=float(np.percentile(c, 95)))
+    return out
+
+
+def time_calls(fn, x, repeats: int, warmup: int):
+    """Wall and thread-CPU ns of ``repeats`` calls fn(x) after ``warmup`` calls: ([R], [R])."""
+    for _ in range(warmup):
+        fn(x)
+    wall, cpu = np.empty(repeats), np.empty(repeats)
+    for i in range(repeats):
+        c0, t0 = time.thread_time_ns(), time.perf_counter_ns()
+        fn(x)
+        t1, c1 = time.perf_counter_ns(), time.thread_time_ns()
+        wall[i], cpu[i] = t1 - t0, c1 - c0
+    return wall, cpu
+
+
+def controller_latency(ctrl, p, targets, steps: int, bar=None) -> dict:
+    """Closed-loop per-call cost of ``ctrl.act(x [1, 6N], target [1, 2N])`` over the runs to
+    ``targets`` [R, 2N] (``steps`` 5 ms steps each); the first call of each run separately."""
+    q_home = torch.tensor([[0.0, p.L_rest] * p.n], dtype=torch.float64)
+    x_home, _ = equilibrium_state(p, q_home)
+    wall, cpu, first_w, first_c = [], [], [], []
+    for tgt in targets:
+        ctrl.reset(1)
+        x, tgt = x_home.clone(), tgt.unsqueeze(0)
+        for k in range(steps):
+            c0, t0 = time.thread_time_ns(), time.perf_counter_ns()
+            u = ctrl.act(x, tgt)
+            t1, c1 = time.perf_counter_ns(), time.thread_time_ns()
+            (first_w if k == 0 else wall).append(t1 - t0)
+            (first_c if k == 0 else cpu).append(c1 - c0)
+            x = step(p, x, u)
+            if bar is not None:
+                bar.update(1)
+    out = stats(wall, cpu)
+    out["first_call"] = stats(first_w, first_c)
+    out["finite"] = bool(torch.isfinite(x).all())
+    return out
+
+
+def mpc_latency(n: int, solves: int, steps: int, seed: int) -> dict:
+    """``scripts/bench_mpc.py --n n --solves solves`` run in-process; its JSON result."""
+    with tempfile.TemporaryDirectory() as tmp:
+        argv = ["bench_mpc.py", "--n", str(n), "--solves", str(solves), "--episode-steps",
+                str(steps), "--seed", str(seed), "--out", tmp]
+        old, sys.argv = sys.argv, argv
+        buf = io.StringIO()
+        try:
+            with contextlib.redirect_stdout(buf):
+                bench_mpc.main()
+        finally:
+            sys.argv = old
+        return json.loads((Path(tmp) / f"bench_mpc_n{n}.json").read_text())
+
+
+def _onnx_session(path):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    return ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
+
+
+def eager_from_onnx(pt_path: Path) -> StudentActor:
+    """A ``StudentActor`` of the export's network config with the ONNX file's weights."""
+    import onnx
+    from onnx import numpy_helper
+
+    meta = load_policy(pt_path).metadata
+    actor = StudentActor.from_config(meta["network"])
+    model = onnx.load(str(pt_path.with_suffix(".onnx")))
+    sd = {i.name.removeprefix("actor."): torch.from_numpy(numpy_helper.to_array(i).copy())
+          for i in model.graph.initializer}
+    missing, unexpected = actor.load_state_dict(sd, strict=False)
+    learned = [k for k in missing if k not in ("theta_idx", "rest_idx")]
+    if learned or unexpected:
+        raise RuntimeError(f"ONNX weights of {pt_path} do not fit the actor: missing {learned}, "
+                           f"unexpected {unexpected}")
+    return actor.eval()
+
+
+def student_latency(actor: StudentActor, pt: Path, onnx_path: Path, repeats: int, warmup: int,
+                    seed: int) -> dict:
+    """Eager / TorchScript / ONNX Runtime per-call cost on one observation [1, D]."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(1, actor.obs_dim, generator=g)
+    ts = torch.jit.load(str(pt), map_location="cpu")
+    sess = _onnx_session(onnx_path)
+    xb = torch.randn(64, actor.obs_dim, generator=g)
+    with torch.inference_mode():
+        a_e, a_t = actor(xb), ts(xb)
+    a_o = torch.from_numpy(sess.run(None, {"observation": xb.numpy()})[0])
+    agree = {"eager_vs_torchscript": float((a_e - a_t).abs().max()),
+             "eager_vs_onnx": float((a_e - a_o).abs().max())}
+
+    def eager(o):
+        with torch.inference_mode():
+            return actor(o)
+
+    def script(o):
+        with torch.inference_mode():
+            return ts(o)
+
+    xn = x.numpy()
+    out = {}
+    for name, fn, arg in (("eager", eager, x), ("torchscript", script, x),
+                          ("onnx", lambda o: sess.run(None, {"observation": o})[0], xn)):
+        out[name] = stats(*time_calls(fn, arg, repeats, warmup))
+    out["max_action_diff"] = agree
+    out["params"] = int(sum(p.numel() for p in actor.parameters()))
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, nargs="+", default=[2, 3], choices=[2, 3])
+    ap.add_argument("--repeats", type=int, default=5000, help="timed calls per student backend")
+    ap.add_argument("--warmup", type=int, default=300)
+    ap.add_argument("--ctrl-runs", type=int, default=8, help="closed-loop runs for PID and LQR")
+    ap.add_argument("--ctrl-steps", type=int, default=200, help="5 ms steps per run")
+    ap.add_argument("--mpc-solves", type=int, default=300, help="outer solves per N (bench_mpc)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(ROOT / "docs" / "latency.json"))
+    a = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    t_start = time.perf_counter()
+    load0 = os.getloadavg()
+    import onnxruntime
+    import piqp
+
+    res = {
+        "command": "python scripts/experiments/latency.py " + " ".join(argv if argv is not None
+                                                                      else sys.argv[1:]),
+        "machine": {"processor": platform.processor() or platform.machine(),
+                    "cpus": os.cpu_count(), "python": platform.python_version(),
+                    "torch": torch.__version__, "onnxruntime": onnxruntime.__version__,
+                    "piqp": getattr(piqp, "__version__", "?"),
+                    "note": "shared machine, 2 cores used by several engineers at once; "
+                            "medians are robust, p95 and wall times include preemption"},
+        "threads": 1, "load_avg_start": list(load0),
+        "control_step_ms": CONTROL_STEP_MS, "mpc_cadence_ms": MPC_CADENCE_MS,
+        "student_targets_us": {str(k): v for k, v in bench_policy.TARGET_US.items()},
+        "weights_note": "N = 2 students are the committed export; the N = 3 student is a fresh, "
+                        "untrained [1024]*3 StudentActor: a dense MLP's latency does not depend "
+                        "on its weights",
+        "paper": PAPER, "rows": [], "detail": {},
+    }
+    gen = torch.Generator().manual_seed(a.seed)
+    for n in a.n:
+        p = presets(n)
+        det = res["detail"][str(n)] = {}
+        targets = bench_mpc.sample_targets(p, a.ctrl_runs, gen)
+        with tqdm(total=2 * a.ctrl_runs * a.ctrl_steps, desc=f"PID, LQR N={n}", unit="step",
+                  file=sys.stderr) as bar:
+            det["pid"] = controller_latency(DecoupledPID(p), p, targets, a.ctrl_steps, bar)
+            det["lqr"] = controller_latency(LQR(p), p, targets, a.ctrl_steps, bar)
+        mpc = mpc_latency(n, a.mpc_solves, 200, a.seed)
+        c, r = mpc["cached"], mpc["rebuilt"]
+        det["mpc"] = {k: mpc[k] for k in ("horizon", "episodes", "solves_total", "failures",
+                                          "colliding_steps", "speedup_median",
+                                          "cached_rebuilt_max_rel_diff_du0", "load_avg_1min")}
+        det["mpc"].update(cached=c, rebuilt=r)
+        if n == 2:
+            actor, pt, ox, origin = eager_from_onnx(N2_EXPORT), N2_EXPORT, \
+                N2_EXPORT.with_suffix(".onnx"), str(N2_EXPORT.relative_to(ROOT))
+            tmp = None
+        else:
+            tmp = tempfile.TemporaryDirectory()
+            actor = StudentActor(4 * n + 6, n, [1024] * 3, "sincos").eval()
+            paths = export(actor, Path(tmp.name) / "n3_student", {"N": n})
+            pt, ox, origin = Path(paths["pt"]), Path(paths["onnx"]), \
+                "fresh StudentActor(18, 3, [1024]*3, 'sincos'), exported to a temp dir"
+        st = student_latency(actor, pt, ox, a.repeats, a.warmup, a.seed)
+        if tmp is not None:
+            tmp.cleanup()
+        det["student"] = {"source": origin, "widths": actor.widths, "encode": actor.encode,
+                          "obs_dim": actor.obs_dim, **st}
+
+        def row(key, label, s, what, cpu=True):
+            r_ = {"n": n, "key": key, "label": label, "median_ms": s["median_ms"],
+                  "p95_ms": s["p95_ms"], "samples": s.get("samples", s.get("n")), "what": what}
+            if cpu and "cpu_median_ms" in s:
+                r_.update(cpu_median_ms=s["cpu_median_ms"], cpu_p95_ms=s["cpu_p95_ms"])
+            res["rows"].append(r_)
+
+        row("pid", "PID", det["pid"], "DecoupledPID.act, batch 1, per 5 ms step")
+        row("lqr", "LQR", det["lqr"], "LQR.act (cached gain), batch 1, per 5 ms step")
+        row("mpc_cached", "MPC cached", {**c, "cpu_median_ms": c["cpu"]["median_ms"],
+                                         "cpu_p95_ms": c["cpu"]["p95_ms"]},
+            "outer QP solve, PIQP update() on a set-up solver (bench_mpc 'cached')")
+        row("mpc_cached_outer", "MPC cached, whole outer step", c["outer_step"],
+            "feedforward, deviation coordinates, bounds and the cached QP (bench_mpc "
+            "'outer_step')", cpu=False)
+        row("mpc_rebuilt", "MPC rebuilt", {**r, "cpu_median_ms": r["cpu"]["median_ms"],
+                                           "cpu_p95_ms": r["cpu"]["p95_ms"]},
+            "the same outer QPs, assembled and set up through qpsolvers every call "
+            "(bench_mpc 'rebuilt')")
+        for k, lab in (("eager", "student, torch eager"), ("torchscript", "student, TorchScript"),
+                       ("onnx", "student, ONNX Runtime")):
+            row(f"student_{k}", lab, st[k], f"{actor.widths} forward pass, one observation [1, "
+                f"{actor.obs_dim}]")
+    best = {str(n): min(r_["median_ms"] for r_ in res["rows"]
+                        if r_["n"] == n and r_["key"].startswith("student"))
+            for n in a.n}
+    res["student_best_median_ms"] = best
+    res["student_meets_target"] = {k: v * 1e3 < bench_policy.TARGET_US[int(k)]
+                                   for k, v in best.items()}
+    res["load_avg_end"] = list(os.getloadavg())
+    res["wall_seconds"] = time.perf_counter() - t_start
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=1) + "\n")
+    print(json.dumps(res))
+    return res
+
+
+if __name__ == "__main__":
+    main()
