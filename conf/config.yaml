@@ -18,9 +18,12 @@ student:               # the SAC-style actor (hybridrl.policy.StudentActor)
   widths: [256, 256]   # hidden widths, one per layer (paper: [256, 256] at N=2, [1024]*3 at N=3)
   encode: none         # none | sincos: (sin theta, cos theta) of the joint angles inside the network
   activation: relu     # relu | tanh | elu
+  goal_error: false    # append p_goal - p_ee and tanh((p_goal - p_ee) / 20 mm) to the input
 
 fit:                   # supervised fitting (BC, every DAgger round)
   lr: 1.0e-3           # Adam learning rate (paper 1e-3)
+  lr_schedule: constant  # constant (paper) | cosine (decay to lr_min over the fit, per step)
+  lr_min: 1.0e-5       # final rate of the cosine schedule
   batch_size: 2048     # paper 2048
   epochs: ${budget.epochs}   # paper: up to 100
   target_clip: 0.999   # targets clipped to +-0.999 (pressure labels at the vent rail)

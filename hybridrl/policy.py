@@ -34,6 +34,7 @@ from torch import nn
 
 ENCODINGS = ("none", "sincos")
 LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
+GOAL_ERROR_SCALE = 0.02  # m, saturation scale of the goal-error feature (2x the 10 mm tolerance)
 
 
 def config_hash(cfg) -> str:
@@ -47,11 +48,16 @@ class StudentActor(nn.Module):
     obs_dim: D of the env's observation.  n: segments N (action [2N]).  widths: hidden widths.
     encode: ``"none"`` or ``"sincos"`` (encode the N joint angles at obs[..., 0:4N:4], the
     x_slow layout [theta, theta_dot, L, L_dot] per segment).  activation: ``"relu"`` | ``"tanh"``
-    | ``"elu"``.
+    | ``"elu"``.  goal_error: append the goal error e = p_goal - p_ee [3] (obs[..., 4N+3:4N+6]
+    minus obs[..., 4N:4N+3]) and its saturated form tanh(e / GOAL_ERROR_SCALE) [3] to the
+    network's input.  Both are linear/elementwise functions of the observation, but the
+    normalized observation carries a 10 mm error as a difference of two inputs of ~0.1 m spread;
+    the explicit, saturated error gives the first layer millimetre resolution near the goal,
+    where the settled criterion is decided (measured at N = 2: see docs/results.md).
     """
 
     def __init__(self, obs_dim: int, n: int, widths=(256, 256), encode: str = "none",
-                 activation: str = "relu"):
+                 activation: str = "relu", goal_error: bool = False):
         super().__init__()
         widths = [int(w) for w in widths]
         if not widths or any(w < 1 for w in widths):
@@ -63,9 +69,13 @@ class StudentActor(nn.Module):
             raise ValueError(f"activation={activation!r}; allowed: {sorted(acts)}")
         if encode == "sincos" and obs_dim < 4 * n:
             raise ValueError(f"obs_dim={obs_dim} is too small for a 4N = {4 * n} x_slow block")
+        if goal_error and obs_dim < 4 * n + 6:
+            raise ValueError(f"goal_error needs the [x_slow (4N), p_ee, p_goal] layout: obs_dim="
+                             f"{obs_dim} < 4N + 6 = {4 * n + 6}")
         self.obs_dim, self.n, self.act_dim = int(obs_dim), int(n), 2 * int(n)
         self.widths, self.encode, self.activation = widths, encode, activation
-        self.enc_dim = obs_dim + (n if encode == "sincos" else 0)
+        self.goal_error = bool(goal_error)
+        self.enc_dim = obs_dim + (n if encode == "sincos" else 0) + (6 if goal_error else 0)
         layers, d = [], self.enc_dim
         for w in widths:
             layers += [nn.Linear(d, w), acts[activation]()]
@@ -82,11 +92,17 @@ class StudentActor(nn.Module):
 
     # ------------------------------------------------------------------------------------------
     def encode_obs(self, obs: torch.Tensor) -> torch.Tensor:
-        """obs [..., D] -> encoded [..., D'] (sin, cos of the angles first when encoding)."""
+        """obs [..., D] -> encoded [..., D'] (sin, cos of the angles first when encoding; the
+        goal error and its saturated form last with ``goal_error``)."""
+        out = obs
         if self.encode == "sincos":
             th = obs.index_select(-1, self.theta_idx)
-            return torch.cat([th.sin(), th.cos(), obs.index_select(-1, self.rest_idx)], -1)
-        return obs
+            out = torch.cat([th.sin(), th.cos(), obs.index_select(-1, self.rest_idx)], -1)
+        if self.goal_error:
+            k = 4 * self.n
+            e = obs[..., k + 3:k + 6] - obs[..., k:k + 3]
+            out = torch.cat([out, e, torch.tanh(e / GOAL_ERROR_SCALE)], -1)
+        return out
 
     def set_normalization(self, obs: torch.Tensor, min_std: float = 1e-3) -> None:
         """Store mean/std of ``obs`` [M, D] (after encoding) as the input normalization."""
@@ -107,12 +123,13 @@ class StudentActor(nn.Module):
 
     def config(self) -> dict:
         return {"obs_dim": self.obs_dim, "n": self.n, "widths": self.widths,
-                "encode": self.encode, "activation": self.activation}
+                "encode": self.encode, "activation": self.activation,
+                "goal_error": self.goal_error}
 
     @classmethod
     def from_config(cls, cfg: dict) -> "StudentActor":
         return cls(cfg["obs_dim"], cfg["n"], cfg["widths"], cfg.get("encode", "none"),
-                   cfg.get("activation", "relu"))
+                   cfg.get("activation", "relu"), bool(cfg.get("goal_error", False)))
 
 
 class _Deterministic(nn.Module):

@@ -56,6 +56,9 @@ def validate(cfg: dict) -> None:
         raise ConfigError(f"student.encode={s.get('encode')!r}; allowed: {ENCODINGS}")
     if s.get("encode") == "sincos" and cfg.get("env", {}).get("obs_sincos"):
         raise ConfigError("student.encode=sincos with env.obs_sincos=true would encode twice")
+    if s.get("goal_error") and cfg.get("env", {}).get("obs_sincos"):
+        raise ConfigError("student.goal_error=true needs the [x_slow, p_ee, p_goal] layout; "
+                          "env.obs_sincos=true changes it (use student.encode=sincos)")
     sampler = cfg.get("task", {}).get("sampler")
     if sampler not in GOAL_SAMPLERS:
         raise ConfigError(f"task.sampler={sampler!r} is not a goal sampler; allowed: "
@@ -63,6 +66,11 @@ def validate(cfg: dict) -> None:
     f = cfg.get("fit", {})
     if f.get("select") not in ("val_mse", "success", "last"):
         raise ConfigError(f"fit.select={f.get('select')!r}; allowed: val_mse, success, last")
+    if f.get("lr_schedule", "constant") not in ("constant", "cosine"):
+        raise ConfigError(f"fit.lr_schedule={f.get('lr_schedule')!r}; allowed: constant, cosine")
+    ik = t.get("ik_starts")
+    if ik is not None and ik not in ("home", "yaw"):
+        raise ConfigError(f"teacher.ik_starts={ik!r}; allowed: home, yaw, null")
     if not 0 <= float(f.get("val_frac", 0)) < 1:
         raise ConfigError(f"fit.val_frac={f.get('val_frac')!r} must be in [0, 1)")
     for k in ("epochs", "batch_size"):

@@ -306,3 +306,18 @@ def test_checkpoint_selection_by_heldout_success(tmp_path):
     # among the epochs with the best held-out success, the lowest validation MSE is kept
     top = [h for h in hist if h["select_success"] == max(rates)]
     assert s["fit"]["best_epoch"] == min(top, key=lambda h: h["val_mse"])["epoch"]
+
+
+def test_cosine_schedule_decays_to_lr_min_and_last_keeps_the_final_epoch(tmp_path):
+    s, d = run(tmp_path, "cos", ["algo=bc", "algo.demo_keep=all", "budget.epochs=3",
+                                 "fit.lr_schedule=cosine", "fit.lr_min=1e-5", "fit.select=last",
+                                 "eval.final=false", "eval.export=false"])
+    hist = torch.load(d / "fits" / "bc.state", weights_only=False)["st"]["history"]
+    lrs = [h["lr"] for h in hist]
+    assert lrs[0] < 1e-3 and lrs == sorted(lrs, reverse=True) and len(set(lrs)) == 3
+    assert abs(lrs[-1] - 1e-5) < 1e-9
+    assert s["fit"]["best_epoch"] == 3
+    with pytest.raises(train.ConfigError, match="fit.lr_schedule"):
+        train.validate(config(TINY + ["fit.lr_schedule=step"]))
+    with pytest.raises(train.ConfigError, match="teacher.ik_starts"):
+        train.validate(config(TINY + ["teacher.ik_starts=random"]))

@@ -67,3 +67,28 @@ def test_solve_ik_respects_box_under_projection():
     goal = forward_kinematics(p, hi.unsqueeze(0)) * 1.5  # beyond reach: pushes every bound
     q, err, conv = solve_ik(p, goal, torch.tensor([0.0, p.L_rest] * 2, dtype=torch.float64), lo, hi)
     assert ((q >= lo) & (q <= hi)).all() and not conv.any()
+
+
+def test_yaw_starts_at_n2_extend_the_home_rule_without_changing_it():
+    """teacher.ik_starts=yaw at N = 2: the first start is home, so every goal home admits keeps
+    its posture, and goals home rejects can still be admitted from the other base-yaw starts."""
+    from hybridrl.teachers.goal_teacher import canonicalize
+    from hybridrl.teachers.ik import yaw_start_configs
+
+    p = presets(2)
+    assert torch.equal(yaw_start_configs(p)[0], torch.tensor([0.0, p.L_rest] * 2,
+                                                             dtype=torch.float64))
+    # goals behind the base (yaw near pi): out of reach of the projected solver from home
+    lo, hi = feasibility_box(p)
+    g = torch.Generator().manual_seed(3)
+    q = lo + (hi - lo) * torch.rand(64, p.nq, generator=g, dtype=torch.float64)
+    q[:32, 0] = torch.pi * (0.85 + 0.1 * torch.rand(32, generator=g, dtype=torch.float64))
+    goals = forward_kinematics(p, q)
+    qh, okh = canonicalize(p, goals, "first", starts="home")
+    qy, oky = canonicalize(p, goals, "first", starts="yaw")
+    q0, ok0 = canonicalize(p, goals, "first")  # None: the paper's rule, home at N = 2
+    assert torch.equal(okh, ok0) and torch.equal(qh[okh], q0[ok0])
+    assert (oky | ~okh).all() and torch.equal(qy[okh], qh[okh])
+    assert oky.sum() > okh.sum()
+    err = (forward_kinematics(p, qy[oky]) - goals[oky]).norm(dim=-1)
+    assert (err < IKConfig().tol).all()

@@ -15,16 +15,17 @@ from hybridrl.policy import (StudentActor, config_hash, export, load_checkpoint,
 torch.set_num_threads(1)
 
 
-def _actor(encode="none", widths=(64, 64), D=14, n=2, seed=0):
+def _actor(encode="none", widths=(64, 64), D=14, n=2, seed=0, goal_error=False):
     torch.manual_seed(seed)
-    a = StudentActor(D, n, list(widths), encode)
+    a = StudentActor(D, n, list(widths), encode, goal_error=goal_error)
     a.set_normalization(torch.randn(256, D) * torch.linspace(0.1, 3, D) + 0.5)
     return a.eval()
 
 
-@pytest.mark.parametrize("encode", ["none", "sincos"])
-def test_exports_agree_with_the_module(tmp_path, encode):
-    a = _actor(encode)
+@pytest.mark.parametrize("encode,goal_error", [("none", False), ("sincos", False),
+                                               ("sincos", True)])
+def test_exports_agree_with_the_module(tmp_path, encode, goal_error):
+    a = _actor(encode, goal_error=goal_error)
     meta = {"N": 2, "task": "raw", "config_hash": config_hash({"x": 1})}
     paths = export(a, tmp_path / "student", meta)
     obs = torch.randn(64, 14) * 2
@@ -108,3 +109,17 @@ def test_int8_export_is_close_and_carries_metadata(tmp_path):
     obs = torch.randn(128, 14)
     gap = (q(obs) - a(obs)).abs().max().item()
     assert 0 < gap < 0.05  # quantized, so not bit-equal, but close
+
+
+def test_goal_error_feature_is_the_goal_minus_the_end_effector():
+    a = _actor(goal_error=True)
+    obs = torch.randn(5, 14)
+    e = a.encode_obs(obs)
+    assert e.shape == (5, 20)
+    torch.testing.assert_close(e[:, :14], obs)
+    err = obs[:, 11:14] - obs[:, 8:11]
+    torch.testing.assert_close(e[:, 14:17], err)
+    torch.testing.assert_close(e[:, 17:20], torch.tanh(err / 0.02))
+    with pytest.raises(ValueError, match="obs_dim=9"):
+        StudentActor(9, 2, [8], goal_error=True)
+    assert StudentActor.from_config(a.config()).goal_error

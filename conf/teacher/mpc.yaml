@@ -2,6 +2,7 @@
 name: mpc
 supported_n: [1, 2, 3] # arms this teacher is set up for
 canon: null            # first | pressure_aware (null: by task, pressure_aware on widened)
+ik_starts: yaw         # home | yaw | null (paper: home at N<=2, yaw at N>=3); at N=2 yaw admits 98 % of raw goals, home 89 %
 estimator: false       # integral action (gated disturbance estimator)
 gate_radius: 0.03      # m, estimator integrates only within this distance of the goal
 hysteresis_comp: false

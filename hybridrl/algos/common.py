@@ -380,7 +380,7 @@ def hold_weights(data: TensorDict, w_h: float, tol: float = 0.010) -> torch.Tens
 def new_student(cfg: dict, obs_dim: int, n: int) -> StudentActor:
     s = cfg["student"]
     return StudentActor(obs_dim, n, list(s["widths"]), s.get("encode", "none"),
-                        s.get("activation", "relu"))
+                        s.get("activation", "relu"), bool(s.get("goal_error", False)))
 
 
 def fit_student(ctx: Context, cfg: dict, data: TensorDict, tag: str, seed: int,
@@ -390,7 +390,9 @@ def fit_student(ctx: Context, cfg: dict, data: TensorDict, tag: str, seed: int,
     Loss: weighted MSE of tanh(mu) against targets clipped to +-``fit.target_clip`` (0.999),
     weights ``hold_weights`` (1 + w_h inside 10 mm).  Adam at ``fit.lr``, batches of
     ``fit.batch_size``, ``fit.epochs`` epochs, ``fit.val_frac`` of the episodes held out.
-    Checkpoint selection ``fit.select``: ``"val_mse"`` (best validation MSE) or ``"success"``
+    ``fit.lr_schedule``: ``"constant"`` (the paper) or ``"cosine"`` (Adam's rate decayed to
+    ``fit.lr_min`` over the epochs, per step: the fine last epochs fit the hold-phase actions
+    that a constant 1e-3 leaves noisy).  Checkpoint selection ``fit.select``: ``"val_mse"`` (best validation MSE) or ``"success"``
     (settled success of ``select_fn(actor) -> rate`` every ``fit.select_every`` epochs, ties to
     the lower validation MSE), or ``"last"``.  Resumable per epoch: the fit's state is written
     atomically to ``run_dir/fits/<tag>.state`` after every epoch.
@@ -401,6 +403,9 @@ def fit_student(ctx: Context, cfg: dict, data: TensorDict, tag: str, seed: int,
     clip, w_h, select = float(f["target_clip"]), float(f["w_h"]), f["select"]
     if select not in ("val_mse", "success", "last"):
         raise ValueError(f"fit.select={select!r}; allowed: 'val_mse', 'success', 'last'")
+    sched_kind = f.get("lr_schedule", "constant")
+    if sched_kind not in ("constant", "cosine"):
+        raise ValueError(f"fit.lr_schedule={sched_kind!r}; allowed: 'constant', 'cosine'")
     if select == "success" and select_fn is None:
         raise ValueError("fit.select='success' needs held-out rollouts (select_fn)")
     obs = data.get(S.OBS).float()
@@ -414,11 +419,18 @@ def fit_student(ctx: Context, cfg: dict, data: TensorDict, tag: str, seed: int,
     actor = new_student(cfg, obs.shape[-1], ctx.params.n)
     actor.set_normalization(obs[tr])
     opt = torch.optim.Adam(actor.parameters(), lr=lr)
+    steps_per_epoch = max(1, math.ceil(len(tr) / bs))
+    sched = None
+    if sched_kind == "cosine":
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(
+            opt, T_max=epochs * steps_per_epoch, eta_min=float(f.get("lr_min", 1e-5)))
     st = {"epoch": 0, "best": None, "best_score": None, "history": []}
     if ctx.resume and state_path.exists():
         saved = torch.load(state_path, map_location="cpu", weights_only=False)
         actor.load_state_dict(saved["actor"])
         opt.load_state_dict(saved["opt"])
+        if sched is not None and saved.get("sched") is not None:
+            sched.load_state_dict(saved["sched"])
         st = saved["st"]
 
     def val_metrics(model):
@@ -447,11 +459,14 @@ def fit_student(ctx: Context, cfg: dict, data: TensorDict, tag: str, seed: int,
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if sched is not None:
+                sched.step()
             tot += float(loss.detach()) * len(idx)
             cnt += len(idx)
         actor.eval()
         mse, rms = val_metrics(actor)
-        rec = {"epoch": ep + 1, "train_loss": tot / max(cnt, 1), "val_mse": mse, "action_rms": rms}
+        rec = {"epoch": ep + 1, "train_loss": tot / max(cnt, 1), "val_mse": mse, "action_rms": rms,
+               "lr": float(opt.param_groups[0]["lr"])}
         score = None
         if select == "val_mse":
             score = -mse if math.isfinite(mse) else -rec["train_loss"]
@@ -473,7 +488,8 @@ def fit_student(ctx: Context, cfg: dict, data: TensorDict, tag: str, seed: int,
         for k, v in rec.items():
             if k != "epoch":
                 ctx.log(f"{tag}/{k}", v, ep + 1)
-        torch_save_atomic({"actor": actor.state_dict(), "opt": opt.state_dict(), "st": st},
+        torch_save_atomic({"actor": actor.state_dict(), "opt": opt.state_dict(), "st": st,
+                           "sched": sched.state_dict() if sched is not None else None},
                           state_path)
         bar.update(1)
         bar.set_postfix(val_mse=f"{mse:.4f}")

@@ -13,7 +13,8 @@ function"):  pi*(o) = u_MPC(x, q_goal = Canon(p_goal)).
 
 ``teacher_cfg`` keys (all optional): ``name`` ("mpc" | "lqr"), ``canon`` ("first" |
 ``"pressure_aware"``; default by task: pressure_aware on the widened task, first otherwise),
-``estimator`` (bool), ``gate_radius`` (m, default 0.03), ``hysteresis_comp`` (bool),
+``ik_starts`` ("home" | "yaw" | None: the first rule's IK starts; None is the paper's, home only
+at N <= 2 and the base-yaw starts at N >= 3), ``estimator`` (bool), ``gate_radius`` (m, default 0.03), ``hysteresis_comp`` (bool),
 ``horizon`` (MPC stages).
 """
 
@@ -26,9 +27,11 @@ from ..actions import commands_to_action
 from ..plant.kinematics import forward_kinematics
 from ..plant.params import ArmParams
 from .estimator import DisturbanceEstimator
-from .ik import IKConfig, canonicalize_first, canonicalize_pressure_aware, home
+from .ik import (IKConfig, canonicalize_first, canonicalize_pressure_aware, home,
+                 yaw_start_configs)
 
 TEACHERS = ("mpc", "lqr")
+IK_STARTS = ("home", "yaw")
 
 
 def default_canon(task: str) -> str:
@@ -43,6 +46,9 @@ def _check_cfg(cfg: dict) -> dict:
     canon = cfg.get("canon")
     if canon is not None and canon not in ("first", "pressure_aware"):
         raise ValueError(f"teacher.canon={canon!r}; allowed: 'first', 'pressure_aware'")
+    starts = cfg.get("ik_starts")
+    if starts is not None and starts not in IK_STARTS:
+        raise ValueError(f"teacher.ik_starts={starts!r}; allowed: {IK_STARTS} or null")
     return cfg
 
 
@@ -62,10 +68,23 @@ def make_controller(p: ArmParams, cfg: dict, estimator=None):
     return LQR(p, estimator=estimator, hysteresis_comp=bool(cfg.get("hysteresis_comp", False)))
 
 
-def canonicalize(p: ArmParams, p_goal: torch.Tensor, rule: str, cfg: IKConfig = IKConfig()):
-    """Canon(p_goal): (q_goal [G, 2N] float64, ok [G] bool) under ``rule``."""
-    fn = canonicalize_pressure_aware if rule == "pressure_aware" else canonicalize_first
-    c = fn(p, p_goal.to(torch.float64), cfg)
+def canonicalize(p: ArmParams, p_goal: torch.Tensor, rule: str, cfg: IKConfig = IKConfig(),
+                 starts: str | None = None):
+    """Canon(p_goal): (q_goal [G, 2N] float64, ok [G] bool) under ``rule``.
+
+    starts: the first rule's IK starts, "home", "yaw" (the ordered base-yaw starts) or None
+    (home at N <= 2, yaw at N >= 3: the paper).  The pressure-aware rule always uses the yaw
+    starts.  At N = 2 the yaw starts admit 98 % of raw goals against 89 % from home alone.
+    """
+    if rule == "pressure_aware":
+        c = canonicalize_pressure_aware(p, p_goal.to(torch.float64), cfg)
+    else:
+        st = None
+        if starts == "home":
+            st = home(p).unsqueeze(0)
+        elif starts == "yaw":
+            st = yaw_start_configs(p, cfg)
+        c = canonicalize_first(p, p_goal.to(torch.float64), cfg, starts=st)
     return c.q, c.ok
 
 
@@ -114,7 +133,7 @@ class TeacherPolicy:
 
     def reset(self, td) -> None:
         goal = td.get("desired_goal")
-        q, ok = canonicalize(self.p, goal, self.rule)
+        q, ok = canonicalize(self.p, goal, self.rule, starts=self.cfg.get("ik_starts"))
         # rejected goals (no IK candidate converged) are regulated to home: they count as
         # teacher failures in the protocol, never silently dropped
         q = torch.where(ok.unsqueeze(-1), q, home(self.p).expand_as(q))
@@ -148,7 +167,7 @@ class GoalLabeller:
 
     def canonicalize(self, p_goal, rule: str | None = None):
         q, ok = canonicalize(self.p, torch.as_tensor(p_goal), rule or self.cfg.get("canon")
-                             or "first")
+                             or "first", starts=self.cfg.get("ik_starts"))
         return q.numpy(), ok.numpy()
 
     @torch.no_grad()
