@@ -1,7 +1,7 @@
 """The report's figures (matplotlib, Agg backend), each written as PNG and PDF.
 
     python scripts/experiments/figures.py latency                # docs/latency.json -> docs/figures/latency
-    python scripts/experiments/figures.py hold --json H.json      # a hold_test.py JSON (its last stdout line)
+    python scripts/experiments/figures.py hold --json H.json      # hold_test.py's JSON (last stdout line)
     python scripts/experiments/figures.py hold --run              # run hold_test.py at its default scale first
     python scripts/experiments/figures.py distill --summary models/n2_dagger_student.run.json
     python scripts/experiments/figures.py distill --stages stages.json --teacher-k 434 --teacher-n 500
@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -104,7 +103,7 @@ def plot_latency(data: dict, stem, metric: str = "cpu") -> dict:
     ns = sorted({int(r["n"]) for r in rows})
     by = {(r["key"], int(r["n"])): r for r in rows}
     width = 0.8 / len(ns)
-    fig, ax = plt.subplots(figsize=(1.0 + 0.95 * len(methods), 4.2))
+    fig, ax = plt.subplots(figsize=(1.0 + 1.05 * len(methods), 4.2))
     x0 = np.arange(len(methods))
     for j, n in enumerate(ns):
         xs, med, err = [], [], []
@@ -127,7 +126,8 @@ def plot_latency(data: dict, stem, metric: str = "cpu") -> dict:
     top = max([cad or 0.0, step] + [v[1] for d in plotted.values() for v in d.values()])
     ax.set_ylim(top=4 * top)
     ax.set_xticks(x0)
-    ax.set_xticklabels([labels[m].replace(", ", ",\n") for m in methods], fontsize=8)
+    ax.set_xticklabels([labels[m].replace("ONNX Runtime", "ONNX RT").replace(", ", ",\n")
+                        for m in methods], fontsize=8)
     ax.set_ylabel("per-decision cost (ms, one thread)")
     load = data.get("load_avg_start")
     ttl = (f"Per-decision cost ({'thread CPU' if metric == 'cpu' else 'wall-clock'} time): "

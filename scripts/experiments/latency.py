@@ -18,8 +18,11 @@ one intra-op thread, sequential).  Per N in ``--n`` (default 2 and 3):
   export ``models/n2_dagger_student.pt`` / ``.onnx`` (eager: a ``StudentActor`` of the export's
   config with the ONNX file's weights loaded, checked equal to the TorchScript file); N = 3: a
   fresh ``[1024]*3`` student with the ``(sin, cos)`` encoding (D = 4N + 6 = 18) exported to a
-  temporary folder.  A dense MLP's cost does not depend on its weights, so the untrained N = 3
-  network times the same as a trained one of the same shape.
+  temporary folder.  Also ONNX Runtime's dynamic int8 quantization of the same ONNX file
+  (``student_onnx_int8``; its largest action difference from the float model on 64 random
+  observations is recorded: score it with the protocol before using it).  A dense MLP's cost
+  does not depend on its weights, so the untrained N = 3 network times the same as a trained
+  one of the same shape.
 
 Every row gives the median and the 95th percentile, wall clock and thread CPU time (the latter
 robust to preemption on a shared machine); the machine's load average is recorded before and
@@ -188,10 +191,26 @@ def student_latency(actor: StudentActor, pt: Path, onnx_path: Path, repeats: int
         with torch.inference_mode():
             return ts(o)
 
+    import logging
+
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    with tempfile.TemporaryDirectory() as tmp:  # ONNX Runtime's dynamic int8 weights
+        q8 = Path(tmp) / "int8.onnx"
+        level = logging.getLogger().level
+        logging.getLogger().setLevel(logging.ERROR)
+        try:
+            quantize_dynamic(str(onnx_path), str(q8), weight_type=QuantType.QInt8)
+        finally:
+            logging.getLogger().setLevel(level)
+        sq = _onnx_session(q8)
+    agree["onnx_int8_vs_onnx"] = float(np.abs(sq.run(None, {"observation": xb.numpy()})[0]
+                                              - a_o.numpy()).max())
     xn = x.numpy()
     out = {}
     for name, fn, arg in (("eager", eager, x), ("torchscript", script, x),
-                          ("onnx", lambda o: sess.run(None, {"observation": o})[0], xn)):
+                          ("onnx", lambda o: sess.run(None, {"observation": o})[0], xn),
+                          ("onnx_int8", lambda o: sq.run(None, {"observation": o})[0], xn)):
         out[name] = stats(*time_calls(fn, arg, repeats, warmup))
     out["max_action_diff"] = agree
     out["params"] = int(sum(p.numel() for p in actor.parameters()))
@@ -284,15 +303,21 @@ def main(argv=None):
             "the same outer QPs, assembled and set up through qpsolvers every call "
             "(bench_mpc 'rebuilt')")
         for k, lab in (("eager", "student, torch eager"), ("torchscript", "student, TorchScript"),
-                       ("onnx", "student, ONNX Runtime")):
+                       ("onnx", "student, ONNX Runtime"),
+                       ("onnx_int8", "student, ONNX Runtime int8")):
             row(f"student_{k}", lab, st[k], f"{actor.widths} forward pass, one observation [1, "
                 f"{actor.obs_dim}]")
-    best = {str(n): min(r_["median_ms"] for r_ in res["rows"]
-                        if r_["n"] == n and r_["key"].startswith("student"))
+    best = {str(n): min(r_["median_ms"] for r_ in res["rows"]  # float models (int8 aside)
+                        if r_["n"] == n and r_["key"] in ("student_eager", "student_torchscript",
+                                                          "student_onnx"))
             for n in a.n}
-    res["student_best_median_ms"] = best
+    res["student_best_float_median_ms"] = best
     res["student_meets_target"] = {k: v * 1e3 < bench_policy.TARGET_US[int(k)]
                                    for k, v in best.items()}
+    res["student_best_float_cpu_median_ms"] = {
+        str(n): min(r_["cpu_median_ms"] for r_ in res["rows"]
+                    if r_["n"] == n and r_["key"] in ("student_eager", "student_torchscript",
+                                                      "student_onnx")) for n in a.n}
     res["load_avg_end"] = list(os.getloadavg())
     res["wall_seconds"] = time.perf_counter() - t_start
     out = Path(a.out)
