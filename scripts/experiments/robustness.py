@@ -21,7 +21,9 @@ Conditions are ``nominal``, ``massX`` (plant masses and inertias times X) and ``
 (X kg at the end effector).  ``--teacher-cfg key=value`` overrides the teacher config read
 from ``conf/teacher/<name>.yaml`` (keys: hybridrl/teachers/goal_teacher.py); the
 estimator-gated teacher (``estimator=true`` on top of that config) runs at
-``--estimator-conditions`` ("none" to skip).  ``--plot`` writes
+``--estimator-conditions`` ("none" to skip; ``--estimator-cfg key=value`` for it alone, e.g.
+``gate_radius=0.06``).  ``--append-to JSON`` stores a run in that file's ``supplementary``
+list (the figure and table then show it beside the main run).  ``--plot`` writes
 ``docs/figures/robustness.{png,pdf}`` (``--plot-only JSON...`` redraws from saved results;
 ``plot_robustness`` is callable by other scripts).  Prints one JSON object last.
 """
@@ -31,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -164,9 +167,12 @@ def _finite(obj):
 
 def run(policy_path, n: int, episodes: int, seeds, task: str = "raw", teacher_overrides=(),
         conditions=None, estimator_conditions=None, batch=None, max_steps: int = 500,
-        progress: bool = True, threads: int | None = None, partial_out=None) -> dict:
+        progress: bool = True, threads: int | None = None, partial_out=None,
+        estimator_overrides=()) -> dict:
     """The sweep; returns the result dict (see the module docstring).  partial_out: a JSON
-    path rewritten after every condition (a cut-off run keeps what finished)."""
+    path rewritten after every condition (a cut-off run keeps what finished).
+    estimator_overrides: ``key=value`` for the estimator-gated teacher only (on top of
+    ``teacher_overrides`` and ``estimator=true``), e.g. ``gate_radius=0.06``."""
     from hybridrl.policy import load_policy
 
     if task not in TASKS:
@@ -182,7 +188,7 @@ def run(policy_path, n: int, episodes: int, seeds, task: str = "raw", teacher_ov
         raise ValueError(f"--n {n} but the export {policy_path} is for N={meta.get('N')}")
     student_kw = dict(meta.get("obs_options", {}))
     tcfg = teacher_config(teacher_overrides)
-    tcfg_est = {**tcfg, "estimator": True}
+    tcfg_est = teacher_config([*teacher_overrides, "estimator=true", *estimator_overrides])
     policies = [("student", None, conditions), ("teacher", tcfg, conditions)]
     if estimator_conditions and not tcfg.get("estimator", False):
         policies.append(("teacher_estimator", tcfg_est, estimator_conditions))
@@ -268,15 +274,22 @@ def plot_robustness(results, stem="docs/figures/robustness", paper: bool = True)
 
     if isinstance(results, dict):
         results = [results]
+    extra = []  # supplementary runs stored inside a result (e.g. another estimator gate)
+    for res in results:
+        for k, sup in enumerate(res.get("supplementary", [])):
+            extra.append({**sup, "n": res["n"], "paper": {}, "_label": sup.get("label", ""),
+                          "_color": f"C{3 + k}"})
     fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6), sharey=True)
     panels = {"mass_scale": (axes[0], "plant mass and inertia scale", 1.0),
               "payload": (axes[1], "end-effector payload (kg)", 0.0)}
     line_styles = ["-", "--", ":"]
-    for ri, res in enumerate(results):
+    for ri, res in enumerate(results + extra):
         n = res["n"]
-        ls = line_styles[ri % len(line_styles)]
+        ls = "--" if "_label" in res else line_styles[ri % len(line_styles)]
         for name, by_cond in res["results"].items():
             color, marker, label = STYLE.get(name, ("k", "x", name))
+            if "_label" in res:
+                color, label = res["_color"], f"{label}, {res['_label']}"
             if len(results) > 1:
                 label = f"N={n} {label}"
             for kind, (ax, _, x0) in panels.items():
@@ -292,8 +305,8 @@ def plot_robustness(results, stem="docs/figures/robustness", paper: bool = True)
                     s = v["pooled"]["success"]
                     xs.append(x)
                     ys.append(100 * s["rate"])
-                    lo.append(100 * (s["rate"] - s["low"]))
-                    hi.append(100 * (s["high"] - s["rate"]))
+                    lo.append(max(0.0, 100 * (s["rate"] - s["low"])))  # rounding at 0 / 1
+                    hi.append(max(0.0, 100 * (s["high"] - s["rate"])))
                 if not xs:
                     continue
                 order = np.argsort(xs)
@@ -353,6 +366,17 @@ def table(res: dict) -> str:
                          f"{100 * s['high']:.1f}] | {100 * c['rate']:.1f} % | "
                          f"{v['final_distance_mm']['median']:.2f} | {miss} | "
                          f"{'-' if pap is None else f'{pap:.1f} %'} |")
+    for sup in res.get("supplementary", []):
+        for name, by_cond in sup["results"].items():
+            for cond, v in by_cond.items():
+                s_, c_ = v["pooled"]["success"], v["pooled"]["collision"]
+                m = v["pooled"]["miss_final_distance_mm"]
+                miss = f"{m['min']:.1f}-{m['max']:.1f} (median {m['median']:.1f}, {m['n']})" \
+                    if m else "-"
+                lines.append(f"| {cond} | {name}, {sup.get('label', '')} | {100 * s_['rate']:.1f} % "
+                             f"| [{100 * s_['low']:.1f}, {100 * s_['high']:.1f}] | "
+                             f"{100 * c_['rate']:.1f} % | "
+                             f"{v['pooled']['final_distance_mm']['median']:.2f} | {miss} | - |")
     return "\n".join(lines)
 
 
@@ -368,6 +392,11 @@ def main(argv=None):
     ap.add_argument("--conditions", default=DEFAULT_CONDITIONS)
     ap.add_argument("--estimator-conditions", default="payload0.25,mass1.4",
                     help="conditions for the estimator-gated teacher ('none' to skip)")
+    ap.add_argument("--estimator-cfg", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="overrides for the estimator-gated teacher only (e.g. gate_radius=0.06)")
+    ap.add_argument("--append-to", default=None, metavar="JSON",
+                    help="store this run in JSON's 'supplementary' list (labelled by --note) "
+                         "instead of writing --out; --plot then redraws from that file")
     ap.add_argument("--batch", type=int, default=None, help="envs stepped at once")
     ap.add_argument("--max-steps", type=int, default=500, help="episode length (protocol: 500)")
     ap.add_argument("--out", default=None, help="JSON file for the result")
@@ -387,13 +416,22 @@ def main(argv=None):
         ap.error("--policy is required (unless --plot-only)")
     res = run(a.policy, a.n, a.episodes, a.seeds, a.task, a.teacher_cfg,
               parse_conditions(a.conditions), parse_conditions(a.estimator_conditions),
-              batch=a.batch, max_steps=a.max_steps, partial_out=a.out)
-    res["command"] = "python scripts/experiments/robustness.py " + " ".join(
+              batch=a.batch, max_steps=a.max_steps,
+              partial_out=None if a.append_to else a.out, estimator_overrides=a.estimator_cfg)
+    res["command"] = "python scripts/experiments/robustness.py " + shlex.join(
         sys.argv[1:] if argv is None else argv)
     if a.note:
         res["note"] = a.note
+    if a.append_to:
+        main_res = json.loads(Path(a.append_to).read_text())
+        sup = _finite({k: v for k, v in res.items() if k not in ("paper", "paper_text")})
+        sup["label"] = a.note or " ".join(a.estimator_cfg) or "supplementary"
+        main_res.setdefault("supplementary", []).append(sup)
+        res = main_res
     res["table_md"] = table(res)
     res = _finite(res)
+    if a.append_to:
+        a.out = a.append_to
     if a.plot:
         res["figures"] = plot_robustness(res, a.plot_stem)
     if a.out:
