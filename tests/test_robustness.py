@@ -107,3 +107,15 @@ def test_tiny_sweep_well_formed(tmp_path):
             assert v["pooled"]["final_distance_mm"]["median"] >= 0
     assert (tmp_path / "fig.png").stat().st_size > 1000
     assert (tmp_path / "fig.pdf").stat().st_size > 1000
+    # a supplementary run (another estimator gate) is stored inside the main file
+    rob.main(["--policy", str(STUDENT), "--n", "2", "--episodes", "2", "--seeds", "1000",
+              "--conditions", "none", "--estimator-conditions", "payload0.25",
+              "--estimator-cfg", "gate_radius=0.06", "--max-steps", "20",
+              "--append-to", str(out), "--note", "gate 0.06 m"])
+    saved2 = json.loads(out.read_text())
+    assert saved2["results"] == saved["results"]
+    sup = saved2["supplementary"][0]
+    assert sup["label"] == "gate 0.06 m" and sup["teacher_estimator_cfg"]["gate_radius"] == 0.06
+    assert sup["teacher_estimator_cfg"]["estimator"] is True
+    assert sup["results"]["teacher_estimator"]["payload0.25"]["pooled"]["episodes"] == 2
+    assert "gate 0.06 m" in saved2["table_md"]
