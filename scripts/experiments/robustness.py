@@ -58,16 +58,17 @@ TASKS = ("raw", "narrow", "widened")
 
 # The figures the paper's text states (success, %); the figure itself is not in the source.
 # N = 2 nominal: "MPC teacher / student, identical goals 95.0 / 92.4 %" (Table "Two-segment arm").
-# Mass mismatch at N = 2: "the student follows the teacher's curve" (no numbers).
+# N = 3 nominal: the widened task's table (teacher 99.7 % on 300 goals, student 94.2 % pooled).
+# Mass mismatch: "the student follows the teacher's curve" at N = 2 (no numbers are given).
 PAPER = {
     2: {"teacher": {"nominal": 95.0, "payload0.25": 95.0},
         "student": {"nominal": 92.4, "payload0.25": 83.0}},
     3: {"teacher": {"nominal": 99.7, "payload0.10": 100.0, "payload0.25": 5.3},
         "student": {"nominal": 94.2, "payload0.10": 42.4}},
 }
-PAPER_TEXT = ("At 0.25 kg the teacher holds at N=2 (95.0 %) and collapses at N=3 (5.3 %), while the "
-              "student reaches 83.0 % at N=2 and at N=3 drops to 42.4 % already at 0.10 kg, where "
-              "the teacher holds 100 %. Mass +20/+40 %: at N=2 the student follows the teacher's "
+PAPER_TEXT = ("At 0.25 kg the teacher holds at N=2 (95.0 %) and collapses at N=3 (5.3 %), "
+              "while the student reaches 83.0 % at N=2 and at N=3 drops to 42.4 % already at "
+              "0.10 kg, where the teacher holds 100 %. Mass +20/+40 %: at N=2 the student follows the teacher's "
               "curve without collisions; at N=3 both degrade, the student more, two collisions at "
               "+40 %. Every teacher miss ends 10 to 32 mm from the goal.")
 
@@ -251,7 +252,8 @@ def run(policy_path, n: int, episodes: int, seeds, task: str = "raw", teacher_ov
 # ----------------------------------------------------------------------------------------------
 # plot
 # ----------------------------------------------------------------------------------------------
-STYLE = {"student": ("C0", "o", "student (frozen)"), "teacher": ("C1", "s", "MPC teacher (nominal model)"),
+STYLE = {"student": ("C0", "o", "student (frozen)"),
+         "teacher": ("C1", "s", "MPC teacher (nominal model)"),
          "teacher_estimator": ("C2", "^", "MPC teacher + gated estimator")}
 
 
@@ -274,22 +276,40 @@ def plot_robustness(results, stem="docs/figures/robustness", paper: bool = True)
 
     if isinstance(results, dict):
         results = [results]
-    extra = []  # supplementary runs stored inside a result (e.g. another estimator gate)
+    # supplementary runs stored inside a result: a run of the main estimator config adds its
+    # points to the main estimator line; another config (e.g. another gate) gets its own line
+    merged, extra = [], []
     for res in results:
-        for k, sup in enumerate(res.get("supplementary", [])):
-            extra.append({**sup, "n": res["n"], "paper": {}, "_label": sup.get("label", ""),
-                          "_color": f"C{3 + k}"})
+        res = {**res, "results": {k: dict(v) for k, v in res["results"].items()}}
+        for sup in res.get("supplementary", []):
+            est = sup["results"].get("teacher_estimator", {})
+            if est and sup.get("teacher_estimator_cfg") == res.get("teacher_estimator_cfg"):
+                res["results"].setdefault("teacher_estimator", {}).update(est)
+            elif est:
+                extra.append({"n": res["n"], "paper": {}, "results": {"teacher_estimator": est},
+                              "_label": sup.get("label", ""), "_color": f"C{3 + len(extra)}"})
+        merged.append(res)
+    results = merged
+    lines_all = results + extra
+    # small horizontal offsets so that coinciding points and bars stay visible
+    offsets = {}
+    for ri, res in enumerate(lines_all):
+        for name in res["results"]:
+            offsets[(ri, name)] = len(offsets)
+    n_lines = max(len(offsets), 1)
     fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6), sharey=True)
     panels = {"mass_scale": (axes[0], "plant mass and inertia scale", 1.0),
               "payload": (axes[1], "end-effector payload (kg)", 0.0)}
     line_styles = ["-", "--", ":"]
-    for ri, res in enumerate(results + extra):
+    for ri, res in enumerate(lines_all):
         n = res["n"]
         ls = "--" if "_label" in res else line_styles[ri % len(line_styles)]
         for name, by_cond in res["results"].items():
             color, marker, label = STYLE.get(name, ("k", "x", name))
             if "_label" in res:
                 color, label = res["_color"], f"{label}, {res['_label']}"
+            elif name == "teacher_estimator" and "teacher_estimator_cfg" in res:
+                label = f"{label}, gate {res['teacher_estimator_cfg'].get('gate_radius')} m"
             if len(results) > 1:
                 label = f"N={n} {label}"
             for kind, (ax, _, x0) in panels.items():
@@ -310,10 +330,12 @@ def plot_robustness(results, stem="docs/figures/robustness", paper: bool = True)
                 if not xs:
                     continue
                 order = np.argsort(xs)
-                xs, ys = np.asarray(xs)[order], np.asarray(ys)[order]
+                step = 0.006 if kind == "mass_scale" else 0.004
+                dx = (offsets[(ri, name)] - (n_lines - 1) / 2) * step
+                xs, ys = np.asarray(xs)[order] + dx, np.asarray(ys)[order]
                 err = np.vstack([np.asarray(lo)[order], np.asarray(hi)[order]])
                 ax.errorbar(xs, ys, yerr=err, color=color, marker=marker, ls=ls, capsize=3,
-                            label=label if kind == "payload" or len(xs) > 1 else None)
+                            label=label)
         if paper:
             for name, pts in res.get("paper", {}).items():
                 color, marker, label = STYLE.get(name, ("k", "x", name))
@@ -326,13 +348,17 @@ def plot_robustness(results, stem="docs/figures/robustness", paper: bool = True)
                             ys.append(val)
                     if xs:
                         ax.plot(xs, ys, ls="none", marker=marker, mfc="none", mec=color, ms=9,
-                                mew=1.5, label=(f"paper N={n} {name}" if kind == "payload" else None))
+                                mew=1.5, label=f"paper N={n} {name}")
     for kind, (ax, xlabel, _) in panels.items():
         ax.set_xlabel(xlabel)
         ax.grid(alpha=0.3)
         ax.set_ylim(-2, 102)
     axes[0].set_ylabel("settled success (%)")
-    axes[1].legend(fontsize=7, loc="lower left")
+    handles = {}
+    for ax in axes:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(lab, h)
+    axes[0].legend(handles.values(), handles.keys(), fontsize=7, loc="lower left")
     ns = sorted({r["n"] for r in results})
     fig.suptitle(f"Robustness, N = {', '.join(map(str, ns))}: frozen student, nominal teacher "
                  f"(Wilson 95 % bars; open markers: paper)", fontsize=9)
@@ -343,7 +369,8 @@ def plot_robustness(results, stem="docs/figures/robustness", paper: bool = True)
     for ext in ("png", "pdf"):
         f = stem.with_suffix(f".{ext}")
         fig.savefig(f, dpi=150)
-        paths.append(str(f))
+        rf = f.resolve()
+        paths.append(str(rf.relative_to(ROOT)) if rf.is_relative_to(ROOT) else str(f))
     plt.close(fig)
     return paths
 
@@ -373,7 +400,8 @@ def table(res: dict) -> str:
                 m = v["pooled"]["miss_final_distance_mm"]
                 miss = f"{m['min']:.1f}-{m['max']:.1f} (median {m['median']:.1f}, {m['n']})" \
                     if m else "-"
-                lines.append(f"| {cond} | {name}, {sup.get('label', '')} | {100 * s_['rate']:.1f} % "
+                lines.append(f"| {cond} | {name}, {sup.get('label', '')} | "
+                             f"{100 * s_['rate']:.1f} % "
                              f"| [{100 * s_['low']:.1f}, {100 * s_['high']:.1f}] | "
                              f"{100 * c_['rate']:.1f} % | "
                              f"{v['pooled']['final_distance_mm']['median']:.2f} | {miss} | - |")
