@@ -68,9 +68,9 @@ PAPER = {
 }
 PAPER_TEXT = ("At 0.25 kg the teacher holds at N=2 (95.0 %) and collapses at N=3 (5.3 %), "
               "while the student reaches 83.0 % at N=2 and at N=3 drops to 42.4 % already at "
-              "0.10 kg, where the teacher holds 100 %. Mass +20/+40 %: at N=2 the student follows the teacher's "
-              "curve without collisions; at N=3 both degrade, the student more, two collisions at "
-              "+40 %. Every teacher miss ends 10 to 32 mm from the goal.")
+              "0.10 kg, where the teacher holds 100 %. Mass +20/+40 %: at N=2 the student "
+              "follows the teacher's curve without collisions; at N=3 both degrade, the student "
+              "more, two collisions at +40 %. Every teacher miss ends 10 to 32 mm from the goal.")
 
 
 def parse_condition(name: str):
