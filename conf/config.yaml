@@ -36,6 +36,7 @@ fit:                   # supervised fitting (BC, every DAgger round)
 env:                   # observation options of the goal env (HybridArmEnv)
   obs_pressure: false  # append P / P_max (the paper's model-free variant)
   obs_sincos: false    # the env encodes (sin, cos) itself (else use student.encode)
+  pressure_model: dynamic  # dynamic | ideal (RQ6 rigid-plant ablation: P = P_cmd, no pressure dynamics)
   max_steps: 500       # episode budget of training rollouts and evaluation (protocol: 500; smaller only for smoke tests)
 
 labeller:              # hybridrl.teachers.labeller.Labeller

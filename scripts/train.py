@@ -59,6 +59,9 @@ def validate(cfg: dict) -> None:
     if s.get("goal_error") and cfg.get("env", {}).get("obs_sincos"):
         raise ConfigError("student.goal_error=true needs the [x_slow, p_ee, p_goal] layout; "
                           "env.obs_sincos=true changes it (use student.encode=sincos)")
+    pm = cfg.get("env", {}).get("pressure_model", "dynamic")
+    if pm not in ("dynamic", "ideal"):
+        raise ConfigError(f"env.pressure_model={pm!r}; allowed: dynamic, ideal")
     sampler = cfg.get("task", {}).get("sampler")
     if sampler not in GOAL_SAMPLERS:
         raise ConfigError(f"task.sampler={sampler!r} is not a goal sampler; allowed: "
@@ -127,7 +130,8 @@ def build_context(cfg: dict, run_dir: Path, teacher_api=None):
         goal_sampler=GOAL_SAMPLERS[cfg["task"]["sampler"]](params),
         writer=SummaryWriter(str(run_dir / "tb")),
         env_kwargs={"obs_pressure": bool(cfg["env"]["obs_pressure"]),
-                    "obs_sincos": bool(cfg["env"]["obs_sincos"])},
+                    "obs_sincos": bool(cfg["env"]["obs_sincos"]),
+                    "pressure_model": cfg["env"].get("pressure_model", "dynamic")},
         max_steps=int(cfg["env"].get("max_steps", 500)),
         resume=bool(cfg.get("resume", False)), progress=_progress(bool(cfg.get("progress", True))),
         seed=int(cfg["seed"]))

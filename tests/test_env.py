@@ -326,3 +326,29 @@ def test_float64_matches_float32():
         a = torch.rand(2, 4, generator=g, dtype=torch.float64) * 2 - 1
         t32, t64 = _step(e32, t32, a.float()), _step(e64, t64, a)
     assert torch.allclose(t32["achieved_goal"].double(), t64["achieved_goal"], atol=1e-4)
+
+
+def test_ideal_pressure_model_sets_pressure_to_its_command():
+    """RQ6's rigid-plant ablation: P is the command at the end of the step, the valve flow is
+    zero and the bellows respond at once; the dynamic model lags behind the same command."""
+    p = presets(2)
+    envs = {m: HybridArmEnv(p, batch_size=4, seed=0, pressure_model=m) for m in ("dynamic", "ideal")}
+    out = {}
+    for m, env in envs.items():
+        td = env.reset()
+        a = torch.zeros(4, 4)
+        a[:, 1::2] = torch.tensor([-0.5, 0.2])  # P_cmd = 12.5 and 30 kPa
+        td.set("action", a)
+        out[m] = env.step(td).get("next")
+    P_cmd = torch.tensor([12.5e3, 30e3])
+    P_ideal = out["ideal"].get("state")[:, 4::6]
+    P_dyn = out["dynamic"].get("state")[:, 4::6]
+    assert (out["ideal"].get("u")[:, 1::2] == 0).all()
+    torch.testing.assert_close(P_ideal, P_cmd.expand(4, 2))
+    assert ((P_dyn - P_cmd).abs() > 2000.0).any()  # lambda_P = 50 1/s: far from it after 5 ms
+    L_dot = {m: o.get("state")[:, 3::6] for m, o in out.items()}
+    assert (L_dot["ideal"].abs() > L_dot["dynamic"].abs()).all()  # the step input acts at once
+    with pytest.raises(ValueError, match="pressure_model='bogus'"):
+        HybridArmEnv(p, pressure_model="bogus")
+    with pytest.raises(ValueError, match="needs action_mode='normalized'"):
+        HybridArmEnv(p, action_mode="raw", pressure_model="ideal")

@@ -25,6 +25,7 @@ from ..plant.params import ArmParams, presets
 from .goals import UniformGoalSampler
 
 ACTION_MODES = ("normalized", "raw")
+PRESSURE_MODELS = ("dynamic", "ideal")
 
 # Keys of the tensordicts the env reads and writes (flags and counters are [B, 1]).
 OBS, ACHIEVED, DESIRED, STATE, GOAL_Q = "observation", "achieved_goal", "desired_goal", "state", "goal_q"
@@ -137,6 +138,9 @@ class HybridArmEnv(EnvBase):
         obs_sincos: encode joint angles as (sin theta, cos theta).
         strict_actions: raise on out-of-range actions instead of clamping.
         lambda_P: inner pressure-loop rate (1/s).
+        pressure_model: ``"dynamic"`` (eq. 4 with the inner loop) or ``"ideal"``: the rigid-plant
+          ablation of RQ6, pressure dynamics removed (P := P_cmd at the start and the end of
+          every step, zero valve flow; normalized actions only).
         tol: settle tolerance (m); settle_steps: consecutive steps inside it.
         collision_margin: margin (rad) of the collision potential Phi.
         state_bounds: overrides of ``default_state_bounds`` (dict, same keys).
@@ -150,7 +154,7 @@ class HybridArmEnv(EnvBase):
                  goal_sampler=None, seed: int | None = None, obs_pressure: bool = False,
                  obs_sincos: bool = False, strict_actions: bool = False, lambda_P: float = 50.0,
                  tol: float = 0.010, settle_steps: int = 20, collision_margin: float = 0.15,
-                 state_bounds: dict | None = None):
+                 state_bounds: dict | None = None, pressure_model: str = "dynamic"):
         if isinstance(params, bool) or not isinstance(params, (int, ArmParams)):
             raise TypeError(f"params must be an ArmParams or an int N, got {type(params).__name__}")
         p = presets(params) if isinstance(params, int) else params
@@ -170,7 +174,13 @@ class HybridArmEnv(EnvBase):
                 raise ValueError(f"{name}={v!r} must be a finite positive number")
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"dtype={dtype}; allowed: torch.float32, torch.float64")
+        if pressure_model not in PRESSURE_MODELS:
+            raise ValueError(f"pressure_model={pressure_model!r}; allowed: {PRESSURE_MODELS}")
+        if pressure_model == "ideal" and action_mode != "normalized":
+            raise ValueError("pressure_model='ideal' commands pressure directly and needs "
+                             f"action_mode='normalized' (got {action_mode!r})")
         super().__init__(device=device, batch_size=batch_size)
+        self.pressure_model = pressure_model
         self.params = p
         self.action_mode = action_mode
         self.dtype = dtype
@@ -383,7 +393,21 @@ class HybridArmEnv(EnvBase):
         bad_in = ~torch.isfinite(x).all(-1)
         x_safe = torch.where(bad_in.unsqueeze(-1), self.x_home, x)
         u = self._plant_input(x_safe, a)
+        P_cmd = None
+        if self.pressure_model == "ideal":
+            # rigid-plant ablation (paper RQ6): pressure is an input.  P := P_cmd at the start of
+            # the step with zero valve flow (as hybridrl.teachers.pressure.IdealLoop), and again
+            # at its end, so that the adiabatic volume term within the step does not carry over
+            _, P_cmd = action_to_commands(p, a)
+            P_cmd = P_cmd.to(x_safe.dtype)
+            x_safe = x_safe.clone()
+            x_safe[..., 4::6] = P_cmd
+            u = u.clone()
+            u[..., 1::2] = 0.0
         x_new = plant_step(p, x_safe, u)
+        if P_cmd is not None:
+            x_new = x_new.clone()
+            x_new[..., 4::6] = P_cmd
         diverged = bad_in | ~self._in_bounds(x_new)
         x_new = torch.where(diverged.unsqueeze(-1), x_safe, x_new)
         diverged = diverged.unsqueeze(-1)
