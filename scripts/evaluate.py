@@ -12,6 +12,7 @@ Keys (Hydra-style ``key=value`` overrides):
   seed       goal seed (evaluation seeds are 1000 and 2000)
   mass_scale, payload   plant perturbation (the policy's model stays nominal)
   estimator, gate_radius   teacher integral action and its gate (m)
+  ik_starts  teacher IK starts: yaw (default, as conf/teacher/mpc.yaml) | home | null (paper)
   diagnose   true: also print the failure diagnostic (needs the goals' canonical postures)
   out        optional path of a JSON file for the result
 Prints a short table and, last, one JSON object.
@@ -36,7 +37,7 @@ from hybridrl.teachers.goal_teacher import canonicalize, default_canon, make_tea
 
 DEFAULTS = dict(policy="teacher", arm=None, task=None, episodes=500, seed=1000, batch=None,
                 mass_scale=1.0, payload=0.0, teacher_name="mpc", estimator=False,
-                gate_radius=0.03, diagnose=False, out=None, threads=1)
+                gate_radius=0.03, ik_starts="yaw", diagnose=False, out=None, threads=1)
 ARMS = {"n1": 1, "n2": 2, "n3": 3}
 
 
@@ -65,7 +66,8 @@ def build(cfg: dict):
         task = cfg["task"] or "raw"
         p = presets(n)
         pol = make_teacher_policy(p, {"name": cfg["teacher_name"], "estimator": cfg["estimator"],
-                                      "gate_radius": cfg["gate_radius"]}, task)
+                                      "gate_radius": cfg["gate_radius"],
+                                      "ik_starts": cfg["ik_starts"]}, task)
         meta = {"policy": "teacher", "teacher": cfg["teacher_name"]}
     else:
         from hybridrl.policy import load_policy
@@ -98,7 +100,8 @@ def main(argv=None):
                      batch=cfg["batch"], env_kwargs=env_kwargs, progress=bar.update)
     out = {"config": cfg, "meta": meta, "arm": f"n{p.n}", "task": task, **r.summary()}
     if cfg["diagnose"]:
-        q, _ = canonicalize(p, torch.as_tensor(r.records["p_goal"]), default_canon(task))
+        q, _ = canonicalize(p, torch.as_tensor(r.records["p_goal"]), default_canon(task),
+                            starts=cfg["ik_starts"])
         out["diagnostic"] = diagnose(p, r.records, q.numpy())
     s, c = r.success, r.collision
     print(f"{'metric':<24}{'rate':>8}{'95% CI':>20}", file=sys.stderr)
