@@ -79,6 +79,9 @@ def validate(cfg: dict) -> None:
     for k in ("epochs", "batch_size"):
         if not isinstance(f.get(k), int) or f[k] < 1:
             raise ConfigError(f"fit.{k}={f.get(k)!r} must be a positive integer")
+    dl = cfg.get("algo", {}).get("demo_labels", "relabel")
+    if dl not in ("executed", "relabel"):
+        raise ConfigError(f"algo.demo_labels={dl!r}; allowed: executed, relabel")
     lb = cfg.get("labeller", {}).get("backend")
     if lb not in ("serial", "local", "ray"):
         raise ConfigError(f"labeller.backend={lb!r}; allowed: serial, local, ray")

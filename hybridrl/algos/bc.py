@@ -2,7 +2,9 @@
 Algorithm 1, lines 1-3).
 
 Collects ``budget.demo_episodes`` teacher episodes on teacher-admitted goals (or reads a schema
-dataset from ``algo.dataset_in``), keeps the settled ones, fits a fresh student
+dataset from ``algo.dataset_in``), keeps the settled ones, relabels their states with fresh
+teacher solves (``algo.demo_labels``: ``relabel``, the default, or ``executed``: the held
+closed-loop commands; see ``relabel``), fits a fresh student
 (``common.fit_student``: MSE on tanh(mu), hold-phase weight) and reports the action error on the
 held-out teacher states (the validation episodes) beside the held-out settled success.
 
@@ -37,11 +39,43 @@ def demonstrations(cfg: dict, ctx: C.Context) -> tuple:
         data, stats = C.teacher_demos(ctx, int(b["demo_episodes"]), int(cfg["seed"]),
                                       int(b.get("rollout_batch", 256)),
                                       keep=cfg["algo"].get("demo_keep", "settled"))
+    mode = cfg["algo"].get("demo_labels", "relabel")
+    if mode not in ("executed", "relabel"):
+        raise ValueError(f"algo.demo_labels={mode!r}; allowed: 'executed', 'relabel'")
+    if mode == "relabel" and int(data.batch_size[0]) > 0:
+        data, rel = relabel(ctx, data)
+        stats.update(rel)
     S.save_dataset(data, path)
     C.write_json(stats_path, stats)
     for k in ("settled", "collision", "transitions"):
         if k in stats:
             ctx.log(f"demos/{k}", stats[k], 0)
+    return data, stats
+
+
+def relabel(ctx: C.Context, data) -> tuple:
+    """Replace the demonstrations' teacher actions by the labeller's fresh solves at the same
+    states, so that round 0 carries the same function as every DAgger round.
+
+    The closed-loop teacher holds its outer command for Ts = 20 ms (4 env steps), so an executed
+    demo action is the solve of up to 3 steps earlier: a function of the state *and* the hold
+    phase, which the student does not observe.  The fresh solve is a function of (x, q_goal)
+    alone (and, run every step, settles 100 of 100 admitted N = 2 goals against 95 for the held
+    teacher: docs/results.md).  The executed action stays in ``action``.  -> (data, stats).
+    """
+    missing = [k for k in (S.STATE, S.GOAL_Q) if k not in data.keys()]
+    if missing:
+        raise ValueError(f"algo.demo_labels='relabel' needs the dataset keys {missing} (the "
+                         "plant state and the canonical goal); use demo_labels=executed")
+    old = data.get(S.TEACHER_ACTION).clone()
+    action, ok, secs, restarts = C.label_states(ctx, data, "demo labels")
+    gap = (action - old.float())[ok]
+    data = data.clone()
+    data.set(S.TEACHER_ACTION, action)
+    data = data[ok]
+    stats = {"demo_labels": "relabel", "relabel_failed_solves": int((~ok).sum()),
+             "relabel_rms_vs_executed": float(gap.pow(2).mean().sqrt()) if len(gap) else None,
+             "relabel_seconds": secs, "transitions": int(data.batch_size[0])}
     return data, stats
 
 

@@ -354,6 +354,30 @@ def teacher_demos(ctx: Context, episodes: int, seed: int, batch: int, progress_d
     return data, stats
 
 
+def label_states(ctx: Context, data, desc: str):
+    """Label every state of ``data`` toward its ``goal_q`` through the labeller pool, in
+    slices (for the progress bar).  -> (action [M, 2N] float32, ok [M] bool, seconds,
+    worker restarts)."""
+    x, qg = data.get(S.STATE).double(), data.get(S.GOAL_Q).double()
+    M = x.shape[0]
+    lab = ctx.labeller
+    step = max(1, int(getattr(lab, "chunk_size", 256)) * int(getattr(lab, "workers", 1)) * 4)
+    acts, oks, secs, restarts = [], [], 0.0, 0
+    bar = ctx.progress(desc, M)
+    for i in range(0, M, step):
+        res = lab.label(x[i:i + step], qg[i:i + step])
+        acts.append(torch.as_tensor(res.action, dtype=torch.float32))
+        oks.append(torch.as_tensor(res.ok, dtype=torch.bool))
+        secs += res.seconds
+        restarts += res.restarts
+        bar.update(len(res.ok))
+        bar.set_postfix(labels_per_s=f"{len(res.ok) / max(res.seconds, 1e-9):.0f}")
+    bar.close()
+    if not acts:
+        return torch.zeros(0, ctx.params.nq), torch.zeros(0, dtype=torch.bool), 0.0, 0
+    return torch.cat(acts), torch.cat(oks), secs, restarts
+
+
 # ----------------------------------------------------------------------------------------------
 # supervised fit
 # ----------------------------------------------------------------------------------------------
