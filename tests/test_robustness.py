@@ -119,3 +119,15 @@ def test_tiny_sweep_well_formed(tmp_path):
     assert sup["teacher_estimator_cfg"]["estimator"] is True
     assert sup["results"]["teacher_estimator"]["payload0.25"]["pooled"]["episodes"] == 2
     assert "gate 0.06 m" in saved2["table_md"]
+    # --teacher-from: only the student is re-run, the teacher rows are carried over verbatim
+    out3 = tmp_path / "rob3.json"
+    rob.main(["--policy", str(STUDENT), "--n", "2", "--episodes", "4", "--seeds", "1000",
+              "--conditions", "nominal,payload0.25", "--max-steps", "40",
+              "--teacher-from", str(out), "--out", str(out3)])
+    saved3 = json.loads(out3.read_text())
+    assert saved3["results"]["teacher"] == saved2["results"]["teacher"]
+    assert saved3["results"]["student"]["nominal"]["pooled"]["success"] == \
+        saved["results"]["student"]["nominal"]["pooled"]["success"]
+    with pytest.raises(ValueError, match="does not match"):
+        rob.main(["--policy", str(STUDENT), "--n", "2", "--episodes", "3", "--seeds", "1000",
+                  "--conditions", "nominal", "--max-steps", "40", "--teacher-from", str(out)])

@@ -169,11 +169,14 @@ def _finite(obj):
 def run(policy_path, n: int, episodes: int, seeds, task: str = "raw", teacher_overrides=(),
         conditions=None, estimator_conditions=None, batch=None, max_steps: int = 500,
         progress: bool = True, threads: int | None = None, partial_out=None,
-        estimator_overrides=()) -> dict:
+        estimator_overrides=(), teacher_from: dict | None = None) -> dict:
     """The sweep; returns the result dict (see the module docstring).  partial_out: a JSON
     path rewritten after every condition (a cut-off run keeps what finished).
     estimator_overrides: ``key=value`` for the estimator-gated teacher only (on top of
-    ``teacher_overrides`` and ``estimator=true``), e.g. ``gate_radius=0.06``."""
+    ``teacher_overrides`` and ``estimator=true``), e.g. ``gate_radius=0.06``.
+    teacher_from: an earlier result dict whose teacher rows (and supplementary runs) are reused
+    instead of re-run: only the student is evaluated.  It must match n, task, seeds, episodes,
+    batch and max_steps, which fix the goals (the protocol's draw depends on nothing else)."""
     from hybridrl.policy import load_policy
 
     if task not in TASKS:
@@ -193,11 +196,19 @@ def run(policy_path, n: int, episodes: int, seeds, task: str = "raw", teacher_ov
     policies = [("student", None, conditions), ("teacher", tcfg, conditions)]
     if estimator_conditions and not tcfg.get("estimator", False):
         policies.append(("teacher_estimator", tcfg_est, estimator_conditions))
+    if teacher_from is not None:
+        want = {"n": n, "task": task, "seeds": list(seeds), "episodes_per_seed": episodes,
+                "max_steps": max_steps, "batch": batch}
+        have = {k: teacher_from.get(k) for k in want}
+        if have != want:
+            raise ValueError(f"--teacher-from does not match this run's goals: {have} vs {want}")
+        policies = [("student", None, conditions)]
     sampler = GOAL_SAMPLERS[task](p)  # the nominal task's goals for every condition
     out = {"n": n, "task": task, "policy_file": str(policy_path),
            "student_meta": {k: meta.get(k) for k in ("N", "task", "algo", "config_hash",
                                                      "network")},
            "episodes_per_seed": episodes, "seeds": list(seeds), "max_steps": max_steps,
+           "batch": batch,
            "conditions": conditions, "estimator_conditions": estimator_conditions,
            "teacher_cfg": tcfg, "teacher_estimator_cfg": tcfg_est,
            "teacher_ik_starts_supported": hasattr(goal_teacher, "IK_STARTS"),
@@ -244,6 +255,17 @@ def run(policy_path, n: int, episodes: int, seeds, task: str = "raw", teacher_ov
                 Path(partial_out).write_text(json.dumps(_finite({**out, "partial": True}),
                                                         indent=1))
     bar.close()
+    if teacher_from is not None:
+        for k in ("teacher_cfg", "teacher_estimator_cfg", "estimator_conditions"):
+            out[k] = teacher_from.get(k)
+        for name, res in teacher_from["results"].items():
+            if name != "student":
+                out["results"][name] = res
+        if teacher_from.get("supplementary"):
+            out["supplementary"] = [{**sup, "results": {k: v for k, v in sup["results"].items()
+                                                        if k != "student"}}
+                                    for sup in teacher_from["supplementary"]]
+        out["teacher_rows_from"] = teacher_from.get("command")
     out["same_goals_across_policies"] = True  # checked above (raises otherwise)
     out["wall_s"] = time.perf_counter() - t0
     return out
@@ -433,6 +455,9 @@ def main(argv=None):
     ap.add_argument("--plot-only", nargs="+", default=None, metavar="JSON",
                     help="redraw the plot from saved result files and exit")
     ap.add_argument("--note", default=None, help="free text stored in the JSON (e.g. scale)")
+    ap.add_argument("--teacher-from", default=None, metavar="JSON",
+                    help="reuse the teacher rows of an earlier run on the same goals "
+                         "(same n, task, seeds, episodes, batch, max steps): student only")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     if a.plot_only:
@@ -445,7 +470,9 @@ def main(argv=None):
     res = run(a.policy, a.n, a.episodes, a.seeds, a.task, a.teacher_cfg,
               parse_conditions(a.conditions), parse_conditions(a.estimator_conditions),
               batch=a.batch, max_steps=a.max_steps,
-              partial_out=None if a.append_to else a.out, estimator_overrides=a.estimator_cfg)
+              partial_out=None if a.append_to else a.out, estimator_overrides=a.estimator_cfg,
+              teacher_from=json.loads(Path(a.teacher_from).read_text()) if a.teacher_from
+              else None)
     res["command"] = "python scripts/experiments/robustness.py " + shlex.join(
         sys.argv[1:] if argv is None else argv)
     if a.note:
