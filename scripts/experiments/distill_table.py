@@ -45,6 +45,7 @@ def main(argv=None):
     ap.add_argument("--summary", default=None,
                     help="the run's final JSON summary (train.py's last line) with its evaluation")
     ap.add_argument("--table", default=None)
+    ap.add_argument("--json", default=None, help="also write the JSON result to this file")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     run = Path(a.run_dir)
@@ -52,7 +53,9 @@ def main(argv=None):
     n = int(cfg["arm"]["n"]) if "n" in cfg.get("arm", {}) else 2
     task = cfg["task"]["name"]
     p = presets(n)
-    env_kwargs = {k: cfg["env"][k] for k in ("obs_pressure", "obs_sincos")}
+    env_kwargs = {k: cfg["env"][k] for k in ("obs_pressure", "obs_sincos", "pressure_model")
+                  if k in cfg["env"]}
+    tcfg = {k: v for k, v in cfg["teacher"].items() if k != "supported_n" and v is not None}
     state = json.loads((run / "dagger_state.json").read_text())
     rows = []
     for ck in sorted((run / "checkpoints").glob("round_*.pt"), key=lambda f: int(f.stem.split("_")[1])):
@@ -66,7 +69,7 @@ def main(argv=None):
                for s in a.seeds]
         rows.append(("bc" if k == 0 else f"dagger_{k}", res))
     if not a.no_teacher:
-        res = [_eval(make_teacher_policy(p, {"name": cfg["teacher"]["name"]}, task), p, task,
+        res = [_eval(make_teacher_policy(p, tcfg, task), p, task,
                      a.episodes, s, {}, f"teacher seed {s}") for s in a.seeds]
         rows.append(("teacher", res))
     ev = state.get("evaluation", {})
@@ -106,6 +109,10 @@ def main(argv=None):
     print(table, file=sys.stderr)
     if a.table:
         Path(a.table).write_text(table + "\n")
+    out["command"] = "python scripts/experiments/distill_table.py " + " ".join(
+        sys.argv[1:] if argv is None else argv)
+    if a.json:
+        Path(a.json).write_text(json.dumps(out, indent=1, default=float))
     print(json.dumps(out, default=float))
     return out
 
