@@ -321,3 +321,25 @@ def test_cosine_schedule_decays_to_lr_min_and_last_keeps_the_final_epoch(tmp_pat
         train.validate(config(TINY + ["fit.lr_schedule=step"]))
     with pytest.raises(train.ConfigError, match="teacher.ik_starts"):
         train.validate(config(TINY + ["teacher.ik_starts=random"]))
+
+
+def test_demo_relabelling_replaces_the_held_commands_by_fresh_solves(tmp_path):
+    from hybridrl.data import load_dataset
+    from hybridrl.plant.params import presets
+
+    common = ["algo=bc", "algo.demo_keep=all", "eval.final=false", "eval.export=false"]
+    s_ex, d_ex = run(tmp_path, "ex", common + ["algo.demo_labels=executed"])
+    s_re, d_re = run(tmp_path, "re", common)  # default: relabel
+    ex, re = load_dataset(d_ex / "data" / "round_0"), load_dataset(d_re / "data" / "round_0")
+    st = s_re["demos"]
+    assert st["demo_labels"] == "relabel" and st["relabel_failed_solves"] > 0
+    # the same rollouts; the failed (saturated) fresh solves are dropped and counted
+    assert re.batch_size[0] == ex.batch_size[0] - st["relabel_failed_solves"]
+    lab = StandInLabeller(presets(2).to_dict())
+    a, ok = lab.label(re["state"].double().numpy(), re["goal_q"].double().numpy())
+    assert ok.all()
+    np.testing.assert_allclose(a, re["teacher_action"].numpy(), atol=1e-5)
+    keep = torch.as_tensor(lab.label(ex["state"].double().numpy(), ex["goal_q"].double().numpy())[1])
+    assert torch.equal(re["action"], ex["action"][keep])  # executed commands stay in "action"
+    with pytest.raises(train.ConfigError, match="algo.demo_labels"):
+        train.validate(config(TINY + ["algo=bc", "algo.demo_labels=fresh"]))
