@@ -1,27 +1,31 @@
 seed: 0
-run_dir: /tmp/runs/n2_medium
+run_dir: /tmp/runs/n2_relabel
 resume: false
 progress: true
 threads: 1
 student:
   widths:
-  - 256
-  - 256
+  - 512
+  - 512
   encode: none
   activation: relu
+  goal_error: false
 fit:
   lr: 0.001
+  lr_schedule: cosine
+  lr_min: 1.0e-05
   batch_size: 2048
-  epochs: 60
+  epochs: 25
   target_clip: 0.999
-  w_h: 0.0
+  w_h: 6.0
   val_frac: 0.1
-  select: val_mse
+  select: last
   select_every: 5
   select_episodes: 100
 env:
   obs_pressure: false
   obs_sincos: false
+  pressure_model: dynamic
   max_steps: 500
 labeller:
   backend: local
@@ -33,14 +37,15 @@ eval:
   export: true
 algo:
   name: dagger
-  rounds: 3
+  rounds: 2
   label_stride: 1
   beta: 0.0
   stop_on_plateau: true
   hard_region: null
   hard_region_rounds: null
-  dataset_in: null
+  dataset_in: /tmp/runs/n2_paper/data/round_0
   demo_keep: settled
+  demo_labels: relabel
 arm:
   'n': 2
 task:
@@ -53,23 +58,24 @@ teacher:
   - 2
   - 3
   canon: null
+  ik_starts: yaw
   estimator: false
   gate_radius: 0.03
   hysteresis_comp: false
   horizon: 25
 budget:
-  name: default
-  demo_episodes: 1500
-  dagger_rounds: 3
-  dagger_episodes: 500
+  name: paper
+  demo_episodes: 3400
+  dagger_rounds: 2
+  dagger_episodes: 1000
   label_stride: 1
-  epochs: 60
-  round_eval_episodes: 200
+  epochs: 25
+  round_eval_episodes: 500
   eval_episodes: 500
   eval_seeds:
   - 1000
   - 2000
-  eval_batch: null
-  rollout_batch: 256
-  sac_frames: 20000
-  td3bc_updates: 2000
+  eval_batch: 500
+  rollout_batch: 500
+  sac_frames: 2000000
+  td3bc_updates: 200000
