@@ -22,14 +22,14 @@ student:               # the SAC-style actor (hybridrl.policy.StudentActor)
 
 fit:                   # supervised fitting (BC, every DAgger round)
   lr: 1.0e-3           # Adam learning rate (paper 1e-3)
-  lr_schedule: constant  # constant (paper) | cosine (decay to lr_min over the fit, per step)
+  lr_schedule: cosine  # cosine (decay to lr_min over the fit, per step) | constant (the paper)
   lr_min: 1.0e-5       # final rate of the cosine schedule
   batch_size: 2048     # paper 2048
   epochs: ${budget.epochs}   # paper: up to 100
   target_clip: 0.999   # targets clipped to +-0.999 (pressure labels at the vent rail)
-  w_h: 0.0             # hold-phase weight: samples within 10 mm weigh 1 + w_h (paper N=3: 6)
+  w_h: 6.0             # hold-phase weight: samples within 10 mm weigh 1 + w_h (paper: 6 at N=3)
   val_frac: 0.1        # fraction of episodes held out for validation MSE
-  select: val_mse      # checkpoint selection: val_mse | success (held-out rollouts) | last
+  select: last         # checkpoint selection: last | val_mse (the paper) | success (held-out rollouts)
   select_every: 5      # epochs between held-out rollouts when select=success
   select_episodes: 100 # held-out rollouts per selection (paper: 100)
 
