@@ -1,0 +1,113 @@
+"""The depth ladder (paper, Table "Three-segment arm": [1024] x 2..5 on one aggregate).
+
+Refits a DAgger run's final aggregate (``RUN/data/aggregate``) with the run's own fit config
+and student encoding, changing only the number of hidden layers of ``--width`` units, and scores
+each refit with the protocol on the run's task at the evaluation seeds:
+
+    python scripts/experiments/depth_ladder.py --run-dir RUN --depths 2 3 4 5 --epochs 20 \
+        --episodes 500 --seeds 1000 2000 --json docs/depth_ladder_n3.json
+
+Every refit is a fresh network with the same training seed; the fit state of each depth is kept
+under ``--work-dir`` (default ``RUN/ladder``), so an interrupted ladder resumes per epoch.
+Prints a markdown table and, last, one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "scripts"))
+
+from train import build_context  # noqa: E402
+
+from hybridrl.algos.common import eval_student, fit_student  # noqa: E402
+from hybridrl.data import schema as S  # noqa: E402
+from hybridrl.eval.protocol import pooled  # noqa: E402
+from hybridrl.policy import save_checkpoint  # noqa: E402
+
+# paper, Table "Three-segment arm" (widened task, pooled over seeds 1000 / 2000)
+PAPER_N3 = {2: "within the seed spread", 3: "94.2 % (final)", 4: "within the seed spread",
+            5: "seed-sensitive"}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run-dir", required=True, help="a scripts/train.py algo=dagger run")
+    ap.add_argument("--depths", type=int, nargs="+", default=[2, 3, 4, 5])
+    ap.add_argument("--width", type=int, default=1024)
+    ap.add_argument("--epochs", type=int, default=None, help="default: the run's fit.epochs")
+    ap.add_argument("--episodes", type=int, default=500, help="evaluation episodes per seed")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1000, 2000])
+    ap.add_argument("--work-dir", default=None)
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args(argv)
+    if any(d < 1 for d in a.depths) or a.width < 1:
+        ap.error(f"--depths {a.depths} and --width {a.width} must be positive")
+    torch.set_num_threads(a.threads)
+    run = Path(a.run_dir)
+    base = OmegaConf.to_container(OmegaConf.load(run / "config.yaml"))
+    base["labeller"]["backend"] = "serial"  # only canonicalization is needed here
+    base["resume"] = True  # per-epoch resume of every refit
+    if a.epochs is not None:
+        base["fit"]["epochs"] = int(a.epochs)
+    work = Path(a.work_dir) if a.work_dir else run / "ladder"
+    work.mkdir(parents=True, exist_ok=True)
+    data = S.load_dataset(run / "data" / "aggregate")
+    rows, out = [], {"run_dir": str(run), "aggregate": int(data.batch_size[0]),
+                     "width": a.width, "epochs": base["fit"]["epochs"], "seeds": a.seeds,
+                     "episodes": a.episodes, "encode": base["student"].get("encode"),
+                     "training_seed": base["seed"], "depths": {}}
+    for depth in a.depths:
+        cfg = copy.deepcopy(base)
+        cfg["student"]["widths"] = [a.width] * depth
+        ctx = build_context(cfg, work)
+        t0 = time.perf_counter()
+        actor, info = fit_student(ctx, cfg, data, f"depth{depth}", int(cfg["seed"]))
+        t_fit = time.perf_counter() - t0
+        save_checkpoint(actor, work / f"depth{depth}.pt", {"info": info})
+        res = [eval_student(ctx, actor, a.episodes, s) for s in a.seeds]
+        ctx.writer.close()
+        pl = pooled_summaries(res)
+        out["depths"][str(depth)] = {"fit": info, "fit_seconds": t_fit, "per_seed": res,
+                                     "pooled": pl,
+                                     "parameters": sum(p.numel() for p in actor.parameters())}
+        per_seed = " / ".join(f"{100 * r['success']['rate']:.1f}" for r in res)
+        rows.append(f"| [{a.width}] x {depth} | {per_seed} % | {100 * pl['success']['rate']:.1f} % "
+                    f"[{100 * pl['success']['low']:.1f}, {100 * pl['success']['high']:.1f}] | "
+                    f"{100 * pl['collision']['rate']:.1f} % | {info['val_mse']:.4f} | "
+                    f"{PAPER_N3.get(depth, '')} |")
+        print(rows[-1], file=sys.stderr, flush=True)
+    table = "\n".join(["| hidden layers | success per seed | pooled (95 % CI) | coll. | val MSE "
+                       "| paper |", "|---|---|---|---|---|---|", *rows])
+    out["table_md"] = table
+    out["command"] = "python scripts/experiments/depth_ladder.py " + " ".join(
+        sys.argv[1:] if argv is None else argv)
+    print(table, file=sys.stderr)
+    if a.json:
+        Path(a.json).write_text(json.dumps(out, indent=1, default=float))
+    print(json.dumps(out, default=float))
+    return out
+
+
+def pooled_summaries(summaries):
+    """Pool protocol summaries (dicts with success/collision {k, n}) over seeds."""
+    class _R:
+        def __init__(self, d):
+            self.success, self.collision, self.divergence = (d["success"], d["collision"],
+                                                             d["divergence"])
+    return pooled([_R(d) for d in summaries])
+
+
+if __name__ == "__main__":
+    main()
