@@ -123,3 +123,15 @@ def test_goal_error_feature_is_the_goal_minus_the_end_effector():
     with pytest.raises(ValueError, match="obs_dim=9"):
         StudentActor(9, 2, [8], goal_error=True)
     assert StudentActor.from_config(a.config()).goal_error
+
+
+def test_finetune_log_std_reset_keeps_the_cloned_mean():
+    from hybridrl.algos.sac_finetune import set_log_std
+
+    a = _actor()
+    obs = torch.randn(16, 14)
+    mu0, _ = a.dist_params(obs)
+    set_log_std(a, -3.0)
+    mu1, log_std = a.dist_params(obs)
+    torch.testing.assert_close(mu1, mu0)
+    torch.testing.assert_close(log_std, torch.full_like(log_std, -3.0))

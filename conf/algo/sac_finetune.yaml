@@ -2,6 +2,7 @@
 name: sac_finetune
 actor_in: null          # checkpoint of the cloned actor (null: fit BC on dataset_in or fresh demos first)
 dataset_in: null        # schema dataset to seed the replay buffer (e.g. a DAgger aggregate)
+init_log_std: -3.0      # log sigma of the cloned actor's exploration noise (null: keep the head as cloned)
 warmup_updates: 500     # critic-only updates with the actor frozen
 frames: ${budget.sac_frames}
 envs: 16

@@ -6,7 +6,8 @@ The actor starts from ``algo.actor_in`` (a student checkpoint, e.g. a DAgger run
 demonstrations).  The replay buffer is seeded with ``algo.dataset_in`` (any schema dataset, e.g.
 a DAgger aggregate) when given.  The fresh critics are warmed up for ``algo.warmup_updates``
 gradient steps with the actor frozen, then the actor is unfrozen (TorchRL ``SACLoss``, same
-machinery as ``sac_her``).  ``algo.dwell_bonus`` adds a training-only reward per step inside
+machinery as ``sac_her``).  ``algo.init_log_std`` (default -3) resets the cloned actor's
+exploration noise (``set_log_std``).  ``algo.dwell_bonus`` adds a training-only reward per step inside
 10 mm (the protocol's evaluation never sees it).
 """
 
@@ -33,11 +34,27 @@ def cloned_actor(cfg: dict, ctx: C.Context):
     return out["actor"], out["checkpoint"]
 
 
+def set_log_std(actor, value: float) -> None:
+    """Make the cloned actor's exploration noise state-independent, log sigma = ``value``.
+
+    Cloning fits tanh(mu) only, so the log-sigma half of the head is whatever its
+    initialization gives (sigma ~ 1 in pre-tanh units): sampled actions are then near-random and
+    the first collection rounds collide (81 % of the episodes at N = 2) before the critic has
+    seen the cloned policy at all.  Zeroing that half's weights and setting its bias starts SAC
+    from the cloned policy plus small noise; SAC then learns log sigma as usual."""
+    k = actor.act_dim
+    with torch.no_grad():
+        actor.head.weight[k:].zero_()
+        actor.head.bias[k:].fill_(float(value))
+
+
 def run(cfg: dict, ctx: C.Context) -> dict:
     a = cfg["algo"]
     env = ctx.make_env(1, 0)
     gi = GoalInput(env, "task")
     actor, source = cloned_actor(cfg, ctx)
+    if a.get("init_log_std") is not None:
+        set_log_std(actor, float(a["init_log_std"]))
     if actor.obs_dim != env.obs_dim:
         raise ValueError(f"algo.actor_in: actor takes observations of width {actor.obs_dim}, "
                          f"the env gives {env.obs_dim}")
