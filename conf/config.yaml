@@ -30,6 +30,7 @@ fit:                   # supervised fitting (BC, every DAgger round)
   w_h: 6.0             # hold-phase weight: samples within 10 mm weigh 1 + w_h (paper: 6 at N=3)
   val_frac: 0.1        # fraction of episodes held out for validation MSE
   select: last         # checkpoint selection: last | val_mse (the paper) | success (held-out rollouts)
+  device: auto         # auto (CUDA when present) | cpu | cuda
   select_every: 5      # epochs between held-out rollouts when select=success
   select_episodes: 100 # held-out rollouts per selection (paper: 100)
 

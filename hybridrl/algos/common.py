@@ -420,6 +420,8 @@ def fit_student(ctx: Context, cfg: dict, data: TensorDict, tag: str, seed: int,
     (settled success of ``select_fn(actor) -> rate`` every ``fit.select_every`` epochs, ties to
     the lower validation MSE), or ``"last"``.  Resumable per epoch: the fit's state is written
     atomically to ``run_dir/fits/<tag>.state`` after every epoch.
+    ``fit.device``: ``auto`` (a CUDA GPU when present, else the CPU), ``cpu`` or ``cuda``; the
+    returned actor is on the CPU.
     Returns (best actor, info with val_mse, action_rms, epochs, best_epoch).
     """
     f = cfg["fit"]
@@ -432,15 +434,23 @@ def fit_student(ctx: Context, cfg: dict, data: TensorDict, tag: str, seed: int,
         raise ValueError(f"fit.lr_schedule={sched_kind!r}; allowed: 'constant', 'cosine'")
     if select == "success" and select_fn is None:
         raise ValueError("fit.select='success' needs held-out rollouts (select_fn)")
-    obs = data.get(S.OBS).float()
-    target = data.get(S.TEACHER_ACTION).float().clamp(-clip, clip)
-    weight = hold_weights(data, w_h)
+    dev = f.get("device", "auto")
+    if dev not in ("auto", "cpu", "cuda"):
+        raise ValueError(f"fit.device={dev!r}; allowed: 'auto', 'cpu', 'cuda'")
+    if dev == "cuda" and not torch.cuda.is_available():
+        raise ValueError("fit.device='cuda' but no CUDA device is available (use 'auto' or 'cpu')")
+    device = torch.device("cuda" if dev == "cuda" or (dev == "auto" and torch.cuda.is_available())
+                          else "cpu")
+    obs = data.get(S.OBS).float().to(device)
+    target = data.get(S.TEACHER_ACTION).float().clamp(-clip, clip).to(device)
+    weight = hold_weights(data, w_h).to(device)
     tr, va = split_by_episode(data, float(f["val_frac"]), seed)
     if len(tr) == 0:
         raise ValueError(f"fit {tag}: no training samples (dataset of {len(obs)} transitions)")
     state_path = Path(ctx.run_dir) / "fits" / f"{tag}.state"
     torch.manual_seed(int(seed))
-    actor = new_student(cfg, obs.shape[-1], ctx.params.n)
+    actor = new_student(cfg, obs.shape[-1], ctx.params.n).to(device)
+    tr, va = tr.to(device), va.to(device)
     actor.set_normalization(obs[tr])
     opt = torch.optim.Adam(actor.parameters(), lr=lr)
     steps_per_epoch = max(1, math.ceil(len(tr) / bs))
@@ -472,7 +482,7 @@ def fit_student(ctx: Context, cfg: dict, data: TensorDict, tag: str, seed: int,
     bar.update(st["epoch"])
     for ep in range(st["epoch"], epochs):
         g = torch.Generator().manual_seed(int(seed) * 100_003 + ep)
-        perm = tr[torch.randperm(len(tr), generator=g)]
+        perm = tr[torch.randperm(len(tr), generator=g).to(device)]
         actor.train()
         tot, cnt = 0.0, 0
         for i in range(0, len(perm), bs):
@@ -497,7 +507,8 @@ def fit_student(ctx: Context, cfg: dict, data: TensorDict, tag: str, seed: int,
         elif select == "success":
             every = int(f.get("select_every", 1))
             if (ep + 1) % every == 0 or ep + 1 == epochs:
-                rate = float(select_fn(actor))
+                rate = float(select_fn(actor.to("cpu")))
+                actor.to(device)
                 rec["select_success"] = rate
                 score = rate - 1e-6 * (mse if math.isfinite(mse) else 0.0)
         else:
@@ -519,7 +530,8 @@ def fit_student(ctx: Context, cfg: dict, data: TensorDict, tag: str, seed: int,
         bar.set_postfix(val_mse=f"{mse:.4f}")
     bar.close()
     best = new_student(cfg, obs.shape[-1], ctx.params.n)
-    best.load_state_dict(st["best"]["state_dict"] if st["best"] else actor.state_dict())
+    sd = st["best"]["state_dict"] if st["best"] else actor.state_dict()
+    best.load_state_dict({k: v.cpu() for k, v in sd.items()})
     best.eval()
     info = {"epochs": st["epoch"], "best_epoch": st["best"]["epoch"] if st["best"] else None,
             "val_mse": st["best"].get("val_mse") if st["best"] else None,
