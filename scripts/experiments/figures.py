@@ -491,13 +491,35 @@ def _cmd_distill(a):
             paper = dict(PAPER_N2)
     else:
         raw = json.loads(Path(a.stages).read_text())
-        stages, teacher = (raw, None) if isinstance(raw, list) else (raw["stages"], raw.get("teacher"))
+        if isinstance(raw, dict) and "rows" in raw:  # a distill_table.py --json result
+            stages, teacher = stages_from_distill_table(raw)
+        else:
+            stages, teacher = (raw, None) if isinstance(raw, list) else (raw["stages"],
+                                                                          raw.get("teacher"))
         title = a.title
+        if a.paper_n2:
+            paper = dict(PAPER_N2)
     if a.teacher_k is not None:
         teacher = {"k": a.teacher_k, "n": a.teacher_n, "label": "MPC teacher"}
     elif a.teacher_rate is not None:
         teacher = {"rate": a.teacher_rate, "label": "MPC teacher"}
     return {**plot_distill(stages, teacher, a.out, title, paper), "stages": stages}
+
+
+def stages_from_distill_table(res: dict):
+    """Stages (pooled counts per round) and teacher of a ``distill_table.py --json`` result."""
+    names = {"bc": "BC"}
+    stages, teacher = [], None
+    for name, row in res["rows"].items():
+        pl = row["pooled"]
+        item = {"label": names.get(name, name.replace("dagger_", "DAgger ")),
+                "k": pl["success"]["k"], "n": pl["success"]["n"],
+                "collision": {"k": pl["collision"]["k"], "n": pl["collision"]["n"]}}
+        if name == "teacher":
+            teacher = {**item, "label": "MPC teacher, same goals"}
+        else:
+            stages.append(item)
+    return stages, teacher
 
 
 def _cmd_rollout3d(a):
