@@ -9,7 +9,6 @@ saturates), so that failed solves occur and the test does not depend on the MPC'
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -18,16 +17,14 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
+from scriptload import load_script
 
 ROOT = Path(__file__).resolve().parent.parent
 torch.set_num_threads(1)
 
 
 def _load_train():
-    spec = importlib.util.spec_from_file_location("train_script", ROOT / "scripts" / "train.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("scripts/train.py", "train_script")
 
 
 train = _load_train()

@@ -1,22 +1,19 @@
 """The depth ladder refits one DAgger aggregate at several depths and scores each refit."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
+from scriptload import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 torch.set_num_threads(1)
 
 
 def _load(name, path):
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script(str(path.relative_to(ROOT)), name)
 
 
 def test_ladder_refits_the_aggregate_at_each_depth(tmp_path):

@@ -1,6 +1,5 @@
 """scripts/evaluate.py end to end on a tiny budget: the teacher and an exported student."""
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -11,15 +10,13 @@ import torch
 
 from hybridrl.envs import HybridArmEnv
 from hybridrl.policy import StudentActor, export
+from scriptload import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _main():
-    spec = importlib.util.spec_from_file_location("evaluate_script", ROOT / "scripts" / "evaluate.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.main
+    return load_script("scripts/evaluate.py", "evaluate_script").main
 
 
 def test_evaluate_teacher_tiny():

@@ -1,8 +1,6 @@
 """Tracking benchmarks, perturbations, the closed-loop runner and the RQ1/RQ3/RQ4 scripts."""
 
-import importlib.util
 import json
-import pathlib
 
 import pytest
 import torch
@@ -14,8 +12,8 @@ from hybridrl.teachers.closedloop import (make_controller, run_closed_loop, trac
                                           write_markdown_section)
 from hybridrl.teachers.perturb import perturbed
 from hybridrl.teachers.references import check_feasible, home, reference, waypoints
+from scriptload import load_script
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 P3 = presets(3)
 
 
@@ -75,10 +73,7 @@ def test_write_markdown_section(tmp_path):
 
 
 def _load(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script(f"scripts/experiments/{name}.py")
 
 
 @pytest.mark.parametrize("script,section", [("rq1_pressure_loop", "rq1"), ("rq3_tracking", "rq3"),

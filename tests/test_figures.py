@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -12,16 +11,12 @@ import torch
 
 from hybridrl.eval.metrics import wilson_interval
 from hybridrl.plant import forward_kinematics, presets
-
-ROOT = Path(__file__).resolve().parents[1]
+from scriptload import load_script
 
 
 @pytest.fixture(scope="module")
 def figures():
-    spec = importlib.util.spec_from_file_location("figures", ROOT / "scripts" / "experiments" / "figures.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("scripts/experiments/figures.py")
 
 
 def _written(files):

@@ -1,13 +1,8 @@
-import importlib.util
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
+from scriptload import load_script
 
 
 def test_hold_test_runs_tiny(tmp_path):
-    spec = importlib.util.spec_from_file_location("hold_test", ROOT / "scripts/experiments/hold_test.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script("scripts/experiments/hold_test.py")
     out = mod.main(["--per-bin", "1", "--steps", "20", "--table", str(tmp_path / "t.md")])
     assert [r["bin_kpa"] for r in out["rows"]] == [30.0, 50.0, 70.0]
     for r in out["rows"]:

@@ -1,19 +1,13 @@
 """The N = 3 campaign driver: its steps, their order, and the hard-region step taking its region
 from the diagnostic (never by hand)."""
 
-import importlib.util
 import json
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from scriptload import load_script
 
 
 def _load():
-    spec = importlib.util.spec_from_file_location(
-        "n3_campaign", ROOT / "scripts" / "experiments" / "n3_campaign.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("scripts/experiments/n3_campaign.py")
 
 
 def test_campaign_steps_and_diagnosed_region(tmp_path):

@@ -1,7 +1,6 @@
 """The robustness sweep (scripts/experiments/robustness.py): the plant is perturbed, the
 teacher's model is not, goals are shared, and a tiny run returns well-formed intervals."""
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -13,17 +12,14 @@ from hybridrl.plant.dynamics import gravity, mass_matrix
 from hybridrl.plant.integrate import step
 from hybridrl.plant.linearize import equilibrium_state
 from hybridrl.teachers.goal_teacher import make_teacher_policy
+from scriptload import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDENT = ROOT / "models" / "n2_dagger_student.pt"
 
 
 def _load():
-    spec = importlib.util.spec_from_file_location(
-        "robustness", ROOT / "scripts" / "experiments" / "robustness.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("scripts/experiments/robustness.py")
 
 
 rob = _load()

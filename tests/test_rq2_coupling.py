@@ -1,9 +1,7 @@
 """RQ2: normalized inertial coupling, the Coriolis share of control authority, and the script."""
 
-import importlib.util
 import json
 import math
-import pathlib
 
 import pytest
 import torch
@@ -13,8 +11,8 @@ from hybridrl.plant import coupling as K
 from hybridrl.plant import presets
 from hybridrl.plant.dynamics import coriolis, mass_matrix
 from hybridrl.plant.kinematics import collision_report, joint_limits
+from scriptload import load_script
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 P3, P2 = presets(3), presets(2)
 
 
@@ -88,9 +86,7 @@ def test_coriolis_share_vanishes_at_rest_and_is_quadratic_in_speed():
 
 
 def test_script_small_run(tmp_path):
-    spec = importlib.util.spec_from_file_location("rq2", ROOT / "scripts/experiments/rq2_coupling.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script("scripts/experiments/rq2_coupling.py", "rq2")
     js, fig = tmp_path / "r.json", tmp_path / "fig"
     out = mod.main(["--n", "3", "2", "--configs", "120", "--json", str(js), "--fig", str(fig)])
     d = json.loads(js.read_text())

@@ -1,0 +1,16 @@
+"""Import a script of the repository (``scripts/...``) as a module, for the tests that call its
+``main`` or its functions directly."""
+
+import importlib.util
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_script(relpath: str, name: str | None = None):
+    """``relpath``: e.g. ``"scripts/experiments/robustness.py"`` -> the executed module."""
+    path = ROOT / relpath
+    spec = importlib.util.spec_from_file_location(name or path.stem, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
