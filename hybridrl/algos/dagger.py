@@ -54,9 +54,6 @@ def round_sampler(cfg: dict, ctx: C.Context, k: int):
     return base, False
 
 
-label_states = C.label_states  # moved to common (BC relabels its demonstrations too)
-
-
 def collect_round(cfg: dict, ctx: C.Context, actor, k: int, episode_offset: int) -> tuple:
     """Roll out ``actor`` and label every visited state.  -> (data, stats)."""
     b = cfg["budget"]
@@ -90,7 +87,7 @@ def collect_round(cfg: dict, ctx: C.Context, actor, k: int, episode_offset: int)
     if stride > 1:  # label every stride-th visited state of each episode (budget option)
         data = data[(data.get(S.STEP).squeeze(-1) % stride) == 0]
     requested = int(data.batch_size[0])
-    action, ok, secs, restarts = label_states(ctx, data, f"round {k} labels")
+    action, ok, secs, restarts = C.label_states(ctx, data, f"round {k} labels")
     data.set(S.TEACHER_ACTION, action)
     data = data[ok]
     stats = {"round": k, "episodes": episodes, "visited": visited, "requested": requested,

@@ -392,18 +392,18 @@ class HybridArmEnv(EnvBase):
         # a non-finite incoming state (corrupted outside the env) is diverged and restarts at home
         bad_in = ~torch.isfinite(x).all(-1)
         x_safe = torch.where(bad_in.unsqueeze(-1), self.x_home, x)
-        u = self._plant_input(x_safe, a)
         P_cmd = None
         if self.pressure_model == "ideal":
             # rigid-plant ablation (paper RQ6): pressure is an input.  P := P_cmd at the start of
             # the step with zero valve flow (as hybridrl.teachers.pressure.IdealLoop), and again
             # at its end, so that the adiabatic volume term within the step does not carry over
-            _, P_cmd = action_to_commands(p, a)
+            tau, P_cmd = action_to_commands(p, a)
             P_cmd = P_cmd.to(x_safe.dtype)
             x_safe = x_safe.clone()
             x_safe[..., 4::6] = P_cmd
-            u = u.clone()
-            u[..., 1::2] = 0.0
+            u = torch.stack([tau, torch.zeros_like(tau)], -1).flatten(-2)
+        else:
+            u = self._plant_input(x_safe, a)
         x_new = plant_step(p, x_safe, u)
         if P_cmd is not None:
             x_new = x_new.clone()
