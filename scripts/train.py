@@ -59,6 +59,24 @@ def validate(cfg: dict) -> None:
     if s.get("goal_error") and cfg.get("env", {}).get("obs_sincos"):
         raise ConfigError("student.goal_error=true needs the [x_slow, p_ee, p_goal] layout; "
                           "env.obs_sincos=true changes it (use student.encode=sincos)")
+    e = cfg.get("env", {})
+    for k in ("history", "history_stride"):
+        v = e.get(k, 1)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(f"env.{k}={v!r} must be an integer >= 1")
+    from hybridrl.teachers.perturb import parse_condition
+
+    plants = e.get("train_plants") or ["nominal"]
+    if not isinstance(plants, list):
+        raise ConfigError(f"env.train_plants={plants!r} must be a list of conditions")
+    for c in plants:
+        try:
+            parse_condition(c)
+        except ValueError as err:
+            raise ConfigError(f"env.train_plants: {err}") from None
+    gr = t.get("gate_radius", 0.03)
+    if t.get("estimator") and not (isinstance(gr, (int, float)) and gr > 0):
+        raise ConfigError(f"teacher.gate_radius={gr!r} must be a positive number (m)")
     pm = cfg.get("env", {}).get("pressure_model", "dynamic")
     if pm not in ("dynamic", "ideal"):
         raise ConfigError(f"env.pressure_model={pm!r}; allowed: dynamic, ideal")
@@ -114,6 +132,7 @@ def build_context(cfg: dict, run_dir: Path, teacher_api=None):
     from hybridrl.envs.goals import GOAL_SAMPLERS
     from hybridrl.plant.params import presets
     from hybridrl.teachers.labeller import Labeller
+    from hybridrl.teachers.perturb import plant_for
 
     if teacher_api is None:
         from hybridrl.teachers import goal_teacher as teacher_api
@@ -134,7 +153,13 @@ def build_context(cfg: dict, run_dir: Path, teacher_api=None):
         writer=SummaryWriter(str(run_dir / "tb")),
         env_kwargs={"obs_pressure": bool(cfg["env"]["obs_pressure"]),
                     "obs_sincos": bool(cfg["env"]["obs_sincos"]),
-                    "pressure_model": cfg["env"].get("pressure_model", "dynamic")},
+                    "pressure_model": cfg["env"].get("pressure_model", "dynamic"),
+                    "history": int(cfg["env"].get("history", 1)),
+                    "history_stride": int(cfg["env"].get("history_stride", 1))},
+        plants=[(c, plant_for(params, c)) for c in (cfg["env"].get("train_plants")
+                                                    or ["nominal"])],
+        estimator=({"gate_radius": float(tcfg.get("gate_radius", 0.03))}
+                   if tcfg.get("estimator") else None),
         max_steps=int(cfg["env"].get("max_steps", 500)),
         resume=bool(cfg.get("resume", False)), progress=_progress(bool(cfg.get("progress", True))),
         seed=int(cfg["seed"]))

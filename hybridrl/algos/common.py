@@ -79,6 +79,12 @@ class Context:
     task's goal sampler (nominal model).  env_kwargs: extra ``HybridArmEnv`` options (obs
     options).  resume: continue from the run directory's last completed round or epoch.
     progress: ``(desc, total) -> bar`` with ``update(n)``/``close()`` (tqdm in scripts).
+    plants: the plants of the training rollouts, ``[(name, ArmParams)]`` (default: the nominal
+    ``params`` alone); rollout batch j runs on plant j mod len(plants), while the teacher keeps
+    the nominal model (``env.train_plants``: training under mass and payload errors).
+    estimator: the teacher's gated estimator (``{"gate_radius", "K_theta", "K_L"}``) when it has
+    integral action, else None; its estimate at each recorded state is then stored as ``d_hat``
+    and passed to the labeller (``attach_d_hat``).
     """
 
     run_dir: Path
@@ -93,12 +99,19 @@ class Context:
     progress: Callable = _NullBar
     seed: int = 0
     max_steps: int = 500
+    plants: list | None = None
+    estimator: dict | None = None
     _teacher_local: Any = None
 
-    def make_env(self, batch: int, seed: int, goal_sampler=None, **kw) -> HybridArmEnv:
-        """A normalized-action env of ``batch`` envs on the plant, goals from ``goal_sampler``
-        (default: the task's)."""
-        return HybridArmEnv(self.params, batch_size=batch, seed=int(seed),
+    def plant(self, j: int):
+        """(name, ArmParams) of training rollout batch ``j``."""
+        plants = self.plants or [("nominal", self.params)]
+        return plants[int(j) % len(plants)]
+
+    def make_env(self, batch: int, seed: int, goal_sampler=None, plant=None, **kw) -> HybridArmEnv:
+        """A normalized-action env of ``batch`` envs on ``plant`` (an ArmParams; default the
+        nominal plant), goals from ``goal_sampler`` (default: the task's)."""
+        return HybridArmEnv(plant or self.params, batch_size=batch, seed=int(seed),
                             goal_sampler=goal_sampler or self.goal_sampler,
                             max_steps=self.max_steps, **{**self.env_kwargs, **kw})
 
@@ -333,13 +346,17 @@ def teacher_demos(ctx: Context, episodes: int, seed: int, batch: int, progress_d
     t0 = time.perf_counter()
     while done < episodes:
         B = min(batch, episodes - done)
-        env = ctx.make_env(B, seed * 7919 + k, goal_sampler=sampler)
+        name, plant = ctx.plant(k)
+        env = ctx.make_env(B, seed * 7919 + k, goal_sampler=sampler, plant=plant)
         ro = rollout(env, ctx.make_teacher(), episodes_offset=episode_offset + done,
                      round_index=0)
         eps = np.arange(done, done + B) + episode_offset
         o = ro.outcome
         sel = eps[o["settled"] & o["goal_ok"]] if keep == "settled" else eps
-        parts.append(keep_episodes(ro.data, sel.tolist()))
+        d = attach_d_hat(ctx, ro.data)
+        parts.append(keep_episodes(d, sel.tolist()))
+        stats.setdefault("plants", {}).setdefault(name, 0)
+        stats["plants"][name] += B
         stats["episodes"] += B
         stats["settled"] += int(o["settled"].sum())
         stats["collision"] += int(o["collision"].sum())
@@ -354,18 +371,48 @@ def teacher_demos(ctx: Context, episodes: int, seed: int, batch: int, progress_d
     return data, stats
 
 
+def attach_d_hat(ctx: Context, data: TensorDict) -> TensorDict:
+    """``data`` (whole episodes in time order, as ``rollout`` returns them) with ``d_hat``
+    [M, 2N]: the gated estimator teacher's disturbance estimate at each state
+    (``goal_teacher.estimator_trace``), when the teacher has one (``ctx.estimator``); else
+    ``data`` unchanged.  Call before any strided subsampling."""
+    if ctx.estimator is None or int(data.batch_size[0]) == 0:
+        return data
+    from ..teachers.goal_teacher import estimator_trace
+
+    x = data.get(S.STATE).double()
+    p = ctx.params
+    q = x.unflatten(-1, (p.n, 6))[..., [0, 2]].flatten(-2)
+    near = (data.get(S.ACHIEVED) - data.get(S.DESIRED)).norm(dim=-1) < ctx.estimator["gate_radius"]
+    start = data.get(S.STEP).squeeze(-1) == 0
+    d = estimator_trace(p, q, data.get(S.GOAL_Q).double(), near, start,
+                        K_theta=ctx.estimator.get("K_theta", 5.0),
+                        K_L=ctx.estimator.get("K_L", 5000.0))
+    data.set(S.D_HAT, d.float())
+    return data
+
+
 def label_states(ctx: Context, data, desc: str):
     """Label every state of ``data`` toward its ``goal_q`` through the labeller pool, in
-    slices (for the progress bar).  -> (action [M, 2N] float32, ok [M] bool, seconds,
-    worker restarts)."""
+    slices (for the progress bar); with the estimator teacher (``ctx.estimator``) each state's
+    ``d_hat`` goes with it.  -> (action [M, 2N] float32, ok [M] bool, seconds, worker
+    restarts)."""
     x, qg = data.get(S.STATE).double(), data.get(S.GOAL_Q).double()
+    dh = None
+    if ctx.estimator is not None:
+        if S.D_HAT not in data.keys():
+            raise ValueError("the teacher has integral action (teacher.estimator=true) but the "
+                             "dataset has no 'd_hat' (its estimate at each state): collect it "
+                             "with this config, or label it without the estimator")
+        dh = data.get(S.D_HAT).double()
     M = x.shape[0]
     lab = ctx.labeller
     step = max(1, int(getattr(lab, "chunk_size", 256)) * int(getattr(lab, "workers", 1)) * 4)
     acts, oks, secs, restarts = [], [], 0.0, 0
     bar = ctx.progress(desc, M)
     for i in range(0, M, step):
-        res = lab.label(x[i:i + step], qg[i:i + step])
+        res = lab.label(x[i:i + step], qg[i:i + step],
+                        None if dh is None else dh[i:i + step])
         acts.append(torch.as_tensor(res.action, dtype=torch.float32))
         oks.append(torch.as_tensor(res.ok, dtype=torch.bool))
         secs += res.seconds
@@ -599,7 +646,8 @@ def export_metadata(ctx: Context, cfg: dict, extra: dict | None = None) -> dict:
     return {
         "N": p.n, "obs_dim": env.obs_dim, "obs_layout": layout,
         "obs_options": {"obs_pressure": env.obs_pressure, "obs_sincos": env.obs_sincos,
-                        "pressure_model": env.pressure_model},
+                        "pressure_model": env.pressure_model, "history": env.history,
+                        "history_stride": env.history_stride},
         "encoding": cfg["student"].get("encode", "none"),
         "action_map": "tau_i = a[2i] * tau_max; P_cmd_i = (a[2i+1] + 1) / 2 * P_max "
                       "(hybridrl.actions.action_to_commands); inner feedback-linearizing "

@@ -67,11 +67,13 @@ def collect_round(cfg: dict, ctx: C.Context, actor, k: int, episode_offset: int)
     t0 = time.perf_counter()
     while done < episodes:
         B = min(batch, episodes - done)
-        env = ctx.make_env(B, int(cfg["seed"]) * 104_729 + 1000 * k + j, goal_sampler=sampler)
+        _, plant = ctx.plant(j)
+        env = ctx.make_env(B, int(cfg["seed"]) * 104_729 + 1000 * k + j, goal_sampler=sampler,
+                           plant=plant)
         teacher = ctx.make_teacher() if beta > 0 else None
         ro = C.rollout(env, C.student_policy(actor), episodes_offset=episode_offset + done,
                        round_index=k, teacher=teacher, beta=beta, rng=rng)
-        parts.append(ro.data)
+        parts.append(C.attach_d_hat(ctx, ro.data))
         out["settled"] += int(ro.outcome["settled"].sum())
         out["collision"] += int(ro.outcome["collision"].sum())
         done += B

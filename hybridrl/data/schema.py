@@ -31,6 +31,10 @@ key                                    shape     meaning
 ``next/settled``                       [1] bool  settled at t+1
 =====================================  ========  =============================================
 
+Optional (present only where it applies, kept by ``conform``): ``d_hat`` [2N], the estimator
+teacher's disturbance estimate at x_t (N m, N; ``teachers.goal_teacher.estimator_trace``),
+which its labels were solved with.
+
 Storage: ``make_buffer`` (TorchRL ``ReplayBuffer`` on ``LazyTensorStorage`` or
 ``LazyMemmapStorage``); on disk, ``save_dataset``/``load_dataset`` (a tensordict memmap
 directory, written to a temporary sibling and renamed into place, so a crash never leaves a
@@ -53,6 +57,8 @@ ACHIEVED, DESIRED, GOAL_Q, STATE = "achieved_goal", "desired_goal", "goal_q", "s
 EPISODE, STEP, ROUND = "episode", "step", "round"
 REWARD, DONE, TERMINATED, TRUNCATED = "reward", "done", "terminated", "truncated"
 NEXT = "next"
+D_HAT = "d_hat"
+OPTIONAL_KEYS = {D_HAT: (lambda D, N: 2 * N, torch.float32)}
 
 # key -> (width as a function of (D, N), dtype) ; width None means [1]
 _FLOAT, _LONG, _BOOL = torch.float32, torch.int64, torch.bool
@@ -141,6 +147,9 @@ def conform(td: TensorDictBase, D: int, N: int) -> TensorDict:
     for k in ALL_KEYS:
         if k in have:
             out.set(k, td.get(k).to(out.get(k).dtype).reshape(out.get(k).shape))
+    for k, (w, dt) in OPTIONAL_KEYS.items():
+        if k in have:
+            out.set(k, td.get(k).to(dt).reshape(M, w(D, N)))
     if WEIGHT not in have:
         out.set(WEIGHT, torch.ones(M, 1))
     if ACTION not in have and TEACHER_ACTION in have:

@@ -30,6 +30,7 @@ PRESSURE_MODELS = ("dynamic", "ideal")
 # Keys of the tensordicts the env reads and writes (flags and counters are [B, 1]).
 OBS, ACHIEVED, DESIRED, STATE, GOAL_Q = "observation", "achieved_goal", "desired_goal", "state", "goal_q"
 EPISODE_STEP, IN_TOL, U = "episode_step", "in_tol_steps", "u"
+HISTORY = "obs_history"  # [B, (H - 1) s, F]: past frames, newest first (only when history > 1)
 INFO_FLAGS = ("settled", "collision", "collision_adjacent", "collision_non_adjacent", "diverged")
 DIST = "dist"
 
@@ -75,6 +76,17 @@ class HybridArmEnv(EnvBase):
     ``obs_pressure``), x_slow per segment [theta, theta_dot, L, L_dot] (4N), or
     [sin theta, cos theta, theta_dot, L, L_dot] (5N) with ``obs_sincos``.  ``env.obs_layout``
     maps each block's name to its slice.  D = 4N + 6 (+N with sincos, +N with pressure).
+
+    **History** (``history`` H > 1, ``history_stride`` s): the observation is followed by the
+    block ``history`` of H - 1 past *frames*, newest first, at lags s, 2s, .., (H - 1)s steps.
+    The frame of step k is [x_slow_k (encoded as above), a_k (the clamped action applied at step
+    k, normalized; raw actions divided by their limits)], F = 4N + 2N wide (5N + 2N with
+    sincos), so the lag-s frame of the first step holds the state the current one came from and
+    the action that moved it.  Before an episode's first step the past frames are its start state
+    with the home action (the arm at rest, holding).  A policy with a history can infer an
+    unmodelled load from how the arm answered its last commands (the estimator teacher's
+    integral action, distilled).  The frames travel in the tensordict as ``obs_history`` [B,
+    (H - 1) s, F] (every step is kept, the observation takes every s-th).  D grows by (H - 1) F.
 
     **Reward** (paper, "Goal-conditioned MDP"), with s = ``max_reach(p)`` and Phi the collision
     potential with its 0.15 rad margin (``kinematics.collision_potential``)::
@@ -144,6 +156,7 @@ class HybridArmEnv(EnvBase):
         tol: settle tolerance (m); settle_steps: consecutive steps inside it.
         collision_margin: margin (rad) of the collision potential Phi.
         state_bounds: overrides of ``default_state_bounds`` (dict, same keys).
+        history, history_stride: past frames in the observation (see **History**; 1 = none).
     """
 
     batch_locked = True
@@ -154,7 +167,8 @@ class HybridArmEnv(EnvBase):
                  goal_sampler=None, seed: int | None = None, obs_pressure: bool = False,
                  obs_sincos: bool = False, strict_actions: bool = False, lambda_P: float = 50.0,
                  tol: float = 0.010, settle_steps: int = 20, collision_margin: float = 0.15,
-                 state_bounds: dict | None = None, pressure_model: str = "dynamic"):
+                 state_bounds: dict | None = None, pressure_model: str = "dynamic",
+                 history: int = 1, history_stride: int = 1):
         if isinstance(params, bool) or not isinstance(params, (int, ArmParams)):
             raise TypeError(f"params must be an ArmParams or an int N, got {type(params).__name__}")
         p = presets(params) if isinstance(params, int) else params
@@ -176,6 +190,9 @@ class HybridArmEnv(EnvBase):
             raise ValueError(f"dtype={dtype}; allowed: torch.float32, torch.float64")
         if pressure_model not in PRESSURE_MODELS:
             raise ValueError(f"pressure_model={pressure_model!r}; allowed: {PRESSURE_MODELS}")
+        for name, v in (("history", history), ("history_stride", history_stride)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}={v!r} must be an integer >= 1")
         if pressure_model == "ideal" and action_mode != "normalized":
             raise ValueError("pressure_model='ideal' commands pressure directly and needs "
                              f"action_mode='normalized' (got {action_mode!r})")
@@ -187,6 +204,7 @@ class HybridArmEnv(EnvBase):
         self.max_steps = max_steps
         self.obs_pressure = bool(obs_pressure)
         self.obs_sincos = bool(obs_sincos)
+        self.history, self.history_stride = int(history), int(history_stride)
         self.strict_actions = bool(strict_actions)
         self.lambda_P = float(lambda_P)
         self.tol = float(tol)
@@ -232,9 +250,19 @@ class HybridArmEnv(EnvBase):
         n = self.params.n
         w = 5 * n if self.obs_sincos else 4 * n
         out = {"x_slow": slice(0, w), "p_ee": slice(w, w + 3), "p_goal": slice(w + 3, w + 6)}
+        end = w + 6
         if self.obs_pressure:
-            out["P"] = slice(w + 6, w + 6 + n)
+            out["P"] = slice(end, end + n)
+            end += n
+        if self.history > 1:
+            out["history"] = slice(end, end + (self.history - 1) * self.frame_dim)
         return out
+
+    @property
+    def frame_dim(self) -> int:
+        """Width F of one history frame [x_slow, a]."""
+        n = self.params.n
+        return (5 * n if self.obs_sincos else 4 * n) + 2 * n
 
     @property
     def obs_dim(self) -> int:
@@ -248,6 +276,8 @@ class HybridArmEnv(EnvBase):
         count = lambda: Unbounded(shape=one, dtype=torch.int64, device=dev)  # noqa: E731
         state = {STATE: cont(p.nx), DESIRED: cont(3), GOAL_Q: cont(p.nq),
                  EPISODE_STEP: count(), IN_TOL: count()}
+        if self.history > 1:
+            state[HISTORY] = cont((self.history - 1) * self.history_stride, self.frame_dim)
         obs = {OBS: cont(self.obs_dim), ACHIEVED: cont(3), U: cont(p.nq), DIST: cont(1),
                **{k: flag() for k in INFO_FLAGS}}
         self.observation_spec = Composite({**obs, **{k: v.clone() for k, v in state.items()}},
@@ -285,19 +315,31 @@ class HybridArmEnv(EnvBase):
     def _q(self, x: torch.Tensor) -> torch.Tensor:
         return x[..., self._pin]
 
-    def _observe(self, x: torch.Tensor, goal: torch.Tensor):
-        """x: [B, 6N], goal: [B, 3] -> (observation [B, D], p_ee [B, 3], q [B, 2N])."""
+    def _slow_obs(self, x: torch.Tensor) -> torch.Tensor:
+        """x: [B, 6N] -> x_slow [B, 4N] (or [B, 5N] with sincos), as in the observation."""
+        xs = x[..., self._slow]
+        if self.obs_sincos:
+            s = xs.unflatten(-1, (self.params.n, 4))
+            th = s[..., 0]
+            xs = torch.stack([th.sin(), th.cos(), s[..., 1], s[..., 2], s[..., 3]], -1).flatten(-2)
+        return xs
+
+    def _frame(self, x: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """History frame [B, F] of state x [B, 6N] and the clamped action a [B, 2N] applied there."""
+        return torch.cat([self._slow_obs(x), (a / self._a_scale).to(x.dtype)], -1)
+
+    def _observe(self, x: torch.Tensor, goal: torch.Tensor, hist: torch.Tensor | None = None):
+        """x: [B, 6N], goal: [B, 3], hist: [B, (H-1)s, F] (history > 1) -> (observation [B, D],
+        p_ee [B, 3], q [B, 2N])."""
         p = self.params
         q = self._q(x)
         p_ee = forward_kinematics(p, q)
-        xs = x[..., self._slow]
-        if self.obs_sincos:
-            s = xs.unflatten(-1, (p.n, 4))
-            th = s[..., 0]
-            xs = torch.stack([th.sin(), th.cos(), s[..., 1], s[..., 2], s[..., 3]], -1).flatten(-2)
-        parts = [xs, p_ee, goal]
+        parts = [self._slow_obs(x), p_ee, goal]
         if self.obs_pressure:
             parts.append(x[..., 4::6] / p.P_max)
+        if self.history > 1:
+            s = self.history_stride
+            parts.append(hist[:, s - 1::s].flatten(1))
         return torch.cat(parts, -1), p_ee, q
 
     def _in_bounds(self, x: torch.Tensor) -> torch.Tensor:
@@ -340,9 +382,9 @@ class HybridArmEnv(EnvBase):
         mdot = feedback_linearizing_flow(p, s[..., 2], s[..., 3], s[..., 4], P_cmd, self.lambda_P)
         return torch.stack([tau, mdot], -1).flatten(-2)
 
-    def _outcome(self, x, goal, in_tol_prev):
+    def _outcome(self, x, goal, in_tol_prev, hist=None):
         """Kinematic outcome of state x: observation, flags and the counter of steps in tol."""
-        obs, p_ee, q = self._observe(x, goal)
+        obs, p_ee, q = self._observe(x, goal, hist)
         dist = (p_ee - goal).norm(dim=-1, keepdim=True)
         in_tol = torch.where(dist < self.tol, in_tol_prev + 1, torch.zeros_like(in_tol_prev))
         adj, non = collision_report(self.params, q)
@@ -411,20 +453,26 @@ class HybridArmEnv(EnvBase):
         diverged = bad_in | ~self._in_bounds(x_new)
         x_new = torch.where(diverged.unsqueeze(-1), x_safe, x_new)
         diverged = diverged.unsqueeze(-1)
-        obs, p_ee, q, dist, in_tol, adj, non = self._outcome(x_new, goal, td.get(IN_TOL))
+        hist = None
+        if self.history > 1:  # the frame of this step (the state it started from, its action)
+            hist = torch.cat([self._frame(x_safe, a).unsqueeze(1), td.get(HISTORY)[:, :-1]], 1)
+        obs, p_ee, q, dist, in_tol, adj, non = self._outcome(x_new, goal, td.get(IN_TOL), hist)
         settled = in_tol >= self.settle_steps
         collision = adj | non
         reward = self._reward(dist, a, q, settled, collision | diverged)
         terminated = settled | collision | diverged
         k = td.get(EPISODE_STEP) + 1
         truncated = (k >= self.max_steps) & ~terminated
-        return TensorDict({
+        out = TensorDict({
             OBS: obs, ACHIEVED: p_ee, DESIRED: goal, GOAL_Q: td.get(GOAL_Q), STATE: x_new, U: u,
             DIST: dist, EPISODE_STEP: k, IN_TOL: in_tol, "settled": settled,
             "collision": collision, "collision_adjacent": adj, "collision_non_adjacent": non,
             "diverged": diverged, "reward": reward, "terminated": terminated,
             "truncated": truncated, "done": terminated | truncated,
         }, batch_size=self.batch_size, device=self.device)
+        if hist is not None:
+            out.set(HISTORY, hist)
+        return out
 
     def _reset(self, td: TensorDictBase | None, **kwargs) -> TensorDictBase:
         p, B = self.params, self.batch_size[0]
@@ -461,11 +509,21 @@ class HybridArmEnv(EnvBase):
         zeros_i = torch.zeros(B, 1, dtype=torch.int64, device=self.device)
         k = prior(EPISODE_STEP, zeros_i)
         k[idx] = 0
-        obs, p_ee, _ = self._observe(x, goal)
+        hist = None
+        if self.history > 1:
+            # envs reset start with a history of their start state held by the home action
+            rows = (self.history - 1) * self.history_stride
+            start = self._frame(x, self.home_action()).unsqueeze(1).expand(B, rows, -1)
+            hist = prior(HISTORY, start)
+            hist[idx] = start[idx]
+        obs, p_ee, _ = self._observe(x, goal, hist)
         f = torch.zeros(B, 1, dtype=torch.bool, device=self.device)
-        return TensorDict({
+        out = TensorDict({
             OBS: obs, ACHIEVED: p_ee, DESIRED: goal, GOAL_Q: goal_q, STATE: x,
             U: torch.zeros(B, p.nq, **kw), DIST: (p_ee - goal).norm(dim=-1, keepdim=True),
             EPISODE_STEP: k,
             IN_TOL: torch.zeros_like(zeros_i), **{name: f.clone() for name in INFO_FLAGS},
         }, batch_size=self.batch_size, device=self.device)
+        if hist is not None:
+            out.set(HISTORY, hist)
+        return out

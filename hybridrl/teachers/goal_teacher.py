@@ -7,9 +7,13 @@ function"):  pi*(o) = u_MPC(x, q_goal = Canon(p_goal)).
   the env's action map).  Optional integral action (the disturbance estimator) with a gate:
   the estimator integrates only while the end effector is within ``gate_radius`` of the goal.
 * ``TeacherFactory(params_dict, teacher_cfg)``: picklable, for the labeller pool; ``factory()``
-  returns a ``GoalLabeller`` with ``label(x, q_goal) -> (action, ok)`` (a fresh outer solve at
-  each state: what the teacher would command there, ok False on a failed QP solve) and
-  ``canonicalize(p_goal) -> (q_goal, ok)``.
+  returns a ``GoalLabeller`` with ``label(x, q_goal, d_hat=None) -> (action, ok)`` (a fresh
+  outer solve at each state: what the teacher would command there, ok False on a failed QP
+  solve; with ``d_hat`` the estimator teacher's, its disturbance estimate at that state given)
+  and ``canonicalize(p_goal) -> (q_goal, ok)``.
+* ``estimator_trace(...)``: the estimate d_hat the gated estimator teacher would hold at every
+  state of recorded trajectories (it is a function of the trajectory alone), so that a stateful
+  teacher still labels states one at a time.
 
 ``teacher_cfg`` keys (all optional): ``name`` ("mpc" | "lqr"), ``canon`` ("first" |
 ``"pressure_aware"``; default by task: pressure_aware on the widened task, first otherwise),
@@ -113,6 +117,57 @@ class GatedEstimator:
         return self.inner.update(q, q_d)
 
 
+class FixedDisturbance:
+    """An estimator stand-in that returns a given d_hat [M, 2N] (labels of the estimator teacher
+    at states whose estimate is known: ``estimator_trace``)."""
+
+    def __init__(self, d_hat: torch.Tensor):
+        self.d = d_hat
+
+    def reset(self, batch: int) -> None:
+        if batch != self.d.shape[0]:
+            raise ValueError(f"FixedDisturbance holds {self.d.shape[0]} rows, reset for {batch}")
+
+    @property
+    def value(self):
+        return self.d
+
+    def update(self, q: torch.Tensor, q_d: torch.Tensor) -> torch.Tensor:
+        return self.d.to(dtype=q.dtype, device=q.device)
+
+
+def estimator_trace(p: ArmParams, q: torch.Tensor, q_goal: torch.Tensor, near: torch.Tensor,
+                    start: torch.Tensor, K_theta: float = 5.0, K_L: float = 5000.0,
+                    dt: float = 0.005) -> torch.Tensor:
+    """d_hat [M, 2N] of the gated disturbance estimator along recorded trajectories.
+
+    q [M, 2N] (rad, m) and q_goal [M, 2N]: the joint state and the canonical goal at each
+    recorded step; near [M] bool: the end effector inside the gate (|p_ee - p_goal| <
+    gate_radius) at that step; start [M] bool: the step begins an episode.  Rows are episodes
+    laid end to end, each in time order with every step present (a strided subset is not a
+    trajectory).  As ``TeacherPolicy.act`` -> ``DisturbanceEstimator.update`` (paper,
+    "Disturbance estimator"), the estimate used at step t already integrates step t:
+
+        d_hat_t = dt K_I sum_{k <= t, near_k} (q_k - q_goal)   (sums restart at every episode)
+    """
+    if not (q.shape == q_goal.shape and q.shape[-1] == p.nq and q.dim() == 2):
+        raise ValueError(f"q {tuple(q.shape)} and q_goal {tuple(q_goal.shape)} must be [M, {p.nq}]")
+    M = q.shape[0]
+    if near.shape != (M,) or start.shape != (M,):
+        raise ValueError(f"near {tuple(near.shape)} and start {tuple(start.shape)} must be [{M}]")
+    if M and not bool(start[0]):
+        raise ValueError("the first row must start an episode (start[0] is False)")
+    K = torch.tensor([K_theta, K_L] * p.n, dtype=torch.float64)
+    e = dt * K * (q.double() - q_goal.double()) * near.double().unsqueeze(-1)
+    cs = torch.cumsum(e, 0)
+    # the running sum at the row before each episode's start, carried over the episode
+    first = torch.cummax(torch.where(start, torch.arange(M), torch.zeros(M, dtype=torch.long)),
+                         0).values
+    before = torch.where((first > 0).unsqueeze(-1), cs[(first - 1).clamp_min(0)],
+                         torch.zeros_like(cs))
+    return cs - before
+
+
 class TeacherPolicy:
     """Protocol policy of the goal-reaching teacher (see the module docstring)."""
 
@@ -171,22 +226,34 @@ class GoalLabeller:
         return q.numpy(), ok.numpy()
 
     @torch.no_grad()
-    def label(self, x, q_goal):
-        """x: [M, 6N], q_goal: [M, 2N] (numpy) -> (action [M, 2N] normalized, ok [M] bool).
+    def label(self, x, q_goal, d_hat=None):
+        """x: [M, 6N], q_goal: [M, 2N] (numpy), d_hat: [M, 2N] or None -> (action [M, 2N]
+        normalized, ok [M] bool).
 
         Each state gets a fresh outer solve (held commands and integrators cleared); the QP of a
-        goal is built once and reused while consecutive rows share that goal.
+        goal is built once and reused while consecutive rows share that goal.  With ``d_hat``
+        the solve subtracts that disturbance estimate from its feedforward (the estimator
+        teacher at a state whose estimate ``estimator_trace`` computed).
         """
         xt = torch.as_tensor(np.asarray(x), dtype=torch.float64)
         qt = torch.as_tensor(np.asarray(q_goal), dtype=torch.float64)
         M = xt.shape[0]
+        dt_ = None
+        if d_hat is not None:
+            dt_ = torch.as_tensor(np.asarray(d_hat), dtype=torch.float64)
+            if dt_.shape != (M, self.p.nq):
+                raise ValueError(f"d_hat has shape {tuple(dt_.shape)}, expected {(M, self.p.nq)}")
         out = np.zeros((M, self.p.nq))
         ok = np.ones(M, dtype=bool)
         c = self.controller
         name = self.cfg.get("name", "mpc")
         if name == "lqr":
+            own = c.estimator  # the LQR always holds one (disabled without integral action)
+            if dt_ is not None:
+                c.estimator = FixedDisturbance(dt_)
             c.reset(M)
             a = c.act_normalized(xt, qt)
+            c.estimator = own
             return a.numpy(), np.isfinite(a.numpy()).all(-1)
         # rows sharing a goal share one QP: the solver is set up once per goal (per worker) and
         # every state of the group is a fresh outer solve on it (held commands cleared)
@@ -208,7 +275,11 @@ class GoalLabeller:
                 self._qp_cache = {tuple(q_ref.tolist()): qp}  # one goal at a time: rows are grouped
             c._qps = [qp[0]] * Mg
             c._q_lin = [qp[1]] * Mg
+            own = c.estimator
+            if dt_ is not None:
+                c.estimator = FixedDisturbance(dt_[start:stop])
             a = c.act_normalized(xt[start:stop], qt[start:stop])
+            c.estimator = own
             out[start:stop] = a.numpy()
             ok[start:stop] = (c.failures == 0) & np.isfinite(out[start:stop]).all(-1)
             start = stop

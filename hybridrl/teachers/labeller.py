@@ -2,9 +2,11 @@
 
 A *teacher factory* is a picklable zero-argument callable returning an object with
 
-    label(x: np.ndarray [M, 6N], q_goal: np.ndarray [M, 2N]) -> (action [M, 2N], ok [M] bool)
+    label(x: np.ndarray [M, 6N], q_goal: np.ndarray [M, 2N], d_hat=None)
+        -> (action [M, 2N], ok [M] bool)
 
-(the student's normalized action and a flag per failed solve).  Each worker builds its teacher
+(the student's normalized action and a flag per failed solve; ``d_hat`` [M, 2N], when given, is
+the estimator teacher's disturbance estimate at each state and travels with its rows).  Each worker builds its teacher
 once (so its QPs are built once and reused); the pool groups requests by goal so that a worker
 sees runs of the same reference.  Labels come back in input order.  Backends:
 
@@ -47,9 +49,13 @@ def _maybe_die(cid, kill):
         os._exit(17)
 
 
-def _label_chunk(cid, x, qg, kill=None):
+def _call(teacher, x, qg, d):
+    return teacher.label(x, qg) if d is None else teacher.label(x, qg, d)
+
+
+def _label_chunk(cid, x, qg, kill=None, d=None):
     _maybe_die(cid, kill)
-    a, ok = _TEACHER.label(x, qg)
+    a, ok = _call(_TEACHER, x, qg, d)
     return cid, np.asarray(a), np.asarray(ok, dtype=bool)
 
 
@@ -101,6 +107,7 @@ class Labeller:
         self._actors = None
         self._serial = None
         self._kill = None  # test hook, see _maybe_die
+        self._d = None  # d_hat of the call in progress
 
     # ------------------------------------------------------------------------------------------
     def __enter__(self):
@@ -128,13 +135,19 @@ class Labeller:
         idx = [order[i:i + self.chunk_size] for i in range(0, len(order), self.chunk_size)]
         return idx
 
-    def label(self, x, q_goal) -> LabelResult:
-        """Label states x [M, 6N] toward joint-space goals q_goal [M, 2N] (numpy or torch)."""
-        x = np.asarray(x.detach().cpu() if hasattr(x, "detach") else x, dtype=np.float64)
-        qg = np.asarray(q_goal.detach().cpu() if hasattr(q_goal, "detach") else q_goal,
-                        dtype=np.float64)
+    def label(self, x, q_goal, d_hat=None) -> LabelResult:
+        """Label states x [M, 6N] toward joint-space goals q_goal [M, 2N] (numpy or torch);
+        d_hat [M, 2N]: the estimator teacher's estimate at each state (None: no estimator)."""
+        def arr(v):
+            return np.asarray(v.detach().cpu() if hasattr(v, "detach") else v, dtype=np.float64)
+
+        x, qg = arr(x), arr(q_goal)
         if x.ndim != 2 or qg.ndim != 2 or len(x) != len(qg):
             raise ValueError(f"x {x.shape} and q_goal {qg.shape} must be [M, 6N] and [M, 2N]")
+        d = None if d_hat is None else arr(d_hat)
+        if d is not None and d.shape != qg.shape:
+            raise ValueError(f"d_hat {d.shape} must have the shape of q_goal {qg.shape}")
+        self._d = d
         t0 = time.perf_counter()
         M = len(x)
         if M == 0:
@@ -152,12 +165,15 @@ class Labeller:
         return LabelResult(action, ok, time.perf_counter() - t0, restarts)
 
     # ------------------------------------------------------------------------------------------
+    def _dchunk(self, ids):
+        return None if self._d is None else self._d[ids]
+
     def _run_serial(self, x, qg, chunks):
         if self._serial is None:
             self._serial = self.factory()
         done = {}
         for cid, ids in enumerate(chunks):
-            a, o = self._serial.label(x[ids], qg[ids])
+            a, o = _call(self._serial, x[ids], qg[ids], self._dchunk(ids))
             done[cid] = (np.asarray(a), np.asarray(o, dtype=bool))
         return done, 0
 
@@ -172,7 +188,8 @@ class Labeller:
             if self._pool is None:
                 self._pool = self._new_pool()
             futs = {self._pool.submit(_label_chunk, cid, x[chunks[cid]], qg[chunks[cid]],
-                                      self._kill): cid for cid in pending_ids}
+                                      self._kill, self._dchunk(chunks[cid])): cid
+                    for cid in pending_ids}
             broken = False
             remaining = set(futs)
             while remaining:
@@ -214,7 +231,8 @@ class Labeller:
             while queue and free:
                 w = free.pop()
                 cid = queue.pop(0)
-                ref = self._actors[w].label.remote(cid, x[chunks[cid]], qg[chunks[cid]], self._kill)
+                ref = self._actors[w].label.remote(cid, x[chunks[cid]], qg[chunks[cid]], self._kill,
+                                                   self._dchunk(chunks[cid]))
                 inflight[ref] = (w, cid)
             ready, _ = ray.wait(list(inflight), num_returns=1)
             for ref in ready:
@@ -243,7 +261,7 @@ class _RayTeacher:
         torch.set_num_threads(1)
         self.teacher = factory()
 
-    def label(self, cid, x, qg, kill=None):
+    def label(self, cid, x, qg, kill=None, d=None):
         _maybe_die(cid, kill)
-        a, ok = self.teacher.label(x, qg)
+        a, ok = _call(self.teacher, x, qg, d)
         return cid, np.asarray(a), np.asarray(ok, dtype=bool)

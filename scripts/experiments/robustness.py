@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import shlex
 import sys
 import time
@@ -50,7 +49,7 @@ from hybridrl.eval.protocol import (COLLISION, DIVERGED, EVAL_SEEDS, SETTLED, TI
 from hybridrl.plant import presets
 from hybridrl.teachers import goal_teacher
 from hybridrl.teachers.goal_teacher import make_teacher_policy
-from hybridrl.teachers.perturb import perturbed
+from hybridrl.teachers.perturb import parse_condition, plant_for
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_CONDITIONS = "nominal,mass1.2,mass1.4,payload0.10,payload0.25"
@@ -71,27 +70,6 @@ PAPER_TEXT = ("At 0.25 kg the teacher holds at N=2 (95.0 %) and collapses at N=3
               "0.10 kg, where the teacher holds 100 %. Mass +20/+40 %: at N=2 the student "
               "follows the teacher's curve without collisions; at N=3 both degrade, the student "
               "more, two collisions at +40 %. Every teacher miss ends 10 to 32 mm from the goal.")
-
-
-def parse_condition(name: str):
-    """``nominal`` | ``massX`` | ``payloadX`` -> (perturb kind, level)."""
-    if name == "nominal":
-        return "nominal", None
-    m = re.fullmatch(r"(mass|payload)(\d+(?:\.\d*)?)", name)
-    if m is None:
-        raise ValueError(f"condition {name!r}; allowed: nominal, massX (mass and inertia scale X "
-                         f"> 0, e.g. mass1.2), payloadX (X kg >= 0, e.g. payload0.25)")
-    kind = "mass_scale" if m.group(1) == "mass" else "payload"
-    level = float(m.group(2))
-    if kind == "mass_scale" and not level > 0:
-        raise ValueError(f"condition {name!r}: mass scale {level} must be > 0")
-    return kind, level
-
-
-def plant_for(p_nominal, name: str):
-    """The perturbed plant of condition ``name`` (the controllers keep ``p_nominal``)."""
-    kind, level = parse_condition(name)
-    return perturbed(p_nominal, kind, level)
 
 
 def parse_conditions(s: str) -> list:
