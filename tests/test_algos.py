@@ -169,6 +169,9 @@ def test_dagger_reads_bc_demos_and_aggregate_accounting(chain):
     r0 = load_dataset(d / "data" / "round_0")
     assert r0.batch_size == bc_data.batch_size  # BC's demonstrations seeded round 0
     assert torch.equal(r0["teacher_action"], bc_data["teacher_action"])
+    # BC relabelled its demos with fresh solves: DAgger keeps them instead of solving again
+    r0_info = json.loads((d / "data" / "round_0.json").read_text())
+    assert r0_info["demo_labels"] == "kept" and r0_info["fresh_labels"] is True
     rounds = s["rounds"]
     assert [r["round"] for r in rounds] == [0, 1, 2]
     assert rounds[0]["aggregate"] == r0.batch_size[0]

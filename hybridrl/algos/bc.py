@@ -4,7 +4,8 @@ Algorithm 1, lines 1-3).
 Collects ``budget.demo_episodes`` teacher episodes on teacher-admitted goals (or reads a schema
 dataset from ``algo.dataset_in``), keeps the settled ones, relabels their states with fresh
 teacher solves (``algo.demo_labels``: ``relabel``, the default, or ``executed``: the held
-closed-loop commands; see ``relabel``), fits a fresh student
+closed-loop commands; see ``relabel``; a ``dataset_in`` written by a run that relabelled, e.g. a
+DAgger aggregate, already holds fresh solves and is kept), fits a fresh student
 (``common.fit_student``: MSE on tanh(mu), hold-phase weight) and reports the action error on the
 held-out teacher states (the validation episodes) beside the held-out settled success.
 
@@ -42,6 +43,12 @@ def demonstrations(cfg: dict, ctx: C.Context) -> tuple:
     mode = cfg["algo"].get("demo_labels", "relabel")
     if mode not in ("executed", "relabel"):
         raise ValueError(f"algo.demo_labels={mode!r}; allowed: 'executed', 'relabel'")
+    if (src and mode == "relabel" and _fresh_labels(Path(src))
+            and (ctx.estimator is None) == (S.D_HAT not in data.keys())):
+        # a DAgger aggregate (or demos) whose every label is already a fresh solve of this kind
+        # of teacher: relabelling would repeat the same solves
+        mode = "kept"
+        stats.update(demo_labels="kept", fresh_labels=True)
     if mode == "relabel" and int(data.batch_size[0]) > 0:
         data, rel = relabel(ctx, data)
         stats.update(rel)
@@ -51,6 +58,14 @@ def demonstrations(cfg: dict, ctx: C.Context) -> tuple:
         if k in stats:
             ctx.log(f"demos/{k}", stats[k], 0)
     return data, stats
+
+
+def _fresh_labels(src: Path) -> bool:
+    """Whether a dataset written by a DAgger/BC run (``<run>/data/aggregate`` or ``round_k``)
+    carries fresh teacher solves only: its run relabelled the demonstrations (every DAgger
+    round's labels are fresh solves)."""
+    info = C.read_json(src.parent / "round_0.json") if src.parent.name == "data" else None
+    return bool(info) and (info.get("demo_labels") == "relabel" or bool(info.get("fresh_labels")))
 
 
 def relabel(ctx: C.Context, data) -> tuple:
@@ -73,7 +88,8 @@ def relabel(ctx: C.Context, data) -> tuple:
     data = data.clone()
     data.set(S.TEACHER_ACTION, action)
     data = data[ok]
-    stats = {"demo_labels": "relabel", "relabel_failed_solves": int((~ok).sum()),
+    stats = {"demo_labels": "relabel", "fresh_labels": True,
+             "relabel_failed_solves": int((~ok).sum()),
              "relabel_rms_vs_executed": float(gap.pow(2).mean().sqrt()) if len(gap) else None,
              "relabel_seconds": secs, "transitions": int(data.batch_size[0])}
     return data, stats
