@@ -14,6 +14,9 @@ Keys (Hydra-style ``key=value`` overrides):
   estimator, gate_radius   teacher integral action and its gate (m)
   ik_starts  teacher IK starts: yaw (default, as conf/teacher/mpc.yaml) | home | null (paper)
   diagnose   true: also print the failure diagnostic (needs the goals' canonical postures)
+  action_gap true: with diagnose, the teacher's fresh solve at every visited state, so the
+             diagnostic reports the action gap |a - a*| on failures and successes (slow: one
+             MPC solve per env and step)
   out        optional path of a JSON file for the result
 Prints a short table and, last, one JSON object.
 """
@@ -33,11 +36,13 @@ from hybridrl.envs.goals import GOAL_SAMPLERS
 from hybridrl.eval.diagnostic import diagnose
 from hybridrl.eval.protocol import PolicyAdapter, evaluate
 from hybridrl.plant import presets
-from hybridrl.teachers.goal_teacher import canonicalize, default_canon, make_teacher_policy
+from hybridrl.teachers.goal_teacher import (FreshLabels, canonicalize, default_canon,
+                                            make_teacher_policy)
 
 DEFAULTS = dict(policy="teacher", arm=None, task=None, episodes=500, seed=1000, batch=None,
                 mass_scale=1.0, payload=0.0, teacher_name="mpc", estimator=False,
-                gate_radius=0.03, ik_starts="yaw", diagnose=False, out=None, threads=1)
+                gate_radius=0.03, ik_starts="yaw", diagnose=False, action_gap=False, out=None,
+                threads=1)
 ARMS = {"n1": 1, "n2": 2, "n3": 3}
 
 
@@ -94,10 +99,17 @@ def main(argv=None):
     torch.set_num_threads(int(cfg["threads"]))
     p, plant, task, pol, sampler, env_kwargs, meta = build(cfg)
     eps = int(cfg["episodes"])
+    label_fn = None
+    if cfg["action_gap"]:
+        if not cfg["diagnose"]:
+            raise SystemExit("action_gap=true is part of the diagnostic: add diagnose=true")
+        label_fn = FreshLabels(p, {"name": cfg["teacher_name"], "ik_starts": cfg["ik_starts"]},
+                               task)
     with tqdm(total=eps * 500, desc=f"evaluate seed {cfg['seed']}", unit="step", mininterval=2.0,
               file=sys.stderr) as bar:
         r = evaluate(pol, plant, episodes=eps, seed=int(cfg["seed"]), goal_sampler=sampler,
-                     batch=cfg["batch"], env_kwargs=env_kwargs, progress=bar.update)
+                     batch=cfg["batch"], env_kwargs=env_kwargs, progress=bar.update,
+                     label_fn=label_fn)
     out = {"config": cfg, "meta": meta, "arm": f"n{p.n}", "task": task, **r.summary()}
     if cfg["diagnose"]:
         q, _ = canonicalize(p, torch.as_tensor(r.records["p_goal"]), default_canon(task),

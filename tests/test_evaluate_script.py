@@ -54,3 +54,24 @@ def test_evaluate_bad_keys_fail_with_the_key_named():
     r = subprocess.run([sys.executable, str(ROOT / "scripts" / "evaluate.py"), "task=wide"],
                        capture_output=True, text=True)
     assert r.returncode != 0 and "task='wide'" in r.stderr
+
+
+def test_action_gap_is_zero_for_the_teacher_itself_and_not_for_a_student(tmp_path):
+    """The diagnostic's action gap: the LQR teacher (no held commands) matches its own fresh
+    labels exactly; a constant student does not."""
+    out = _main()(["policy=teacher", "teacher_name=lqr", "arm=n2", "episodes=3", "seed=1000",
+                   "diagnose=true", "action_gap=true"])
+    gap = out["diagnostic"]["action_gap"]
+    vals = [v for v in gap.values() if v == v]  # the outcome classes present (nan: none)
+    assert vals and max(vals) < 1e-6
+    env = HybridArmEnv(2, batch_size=1)
+    actor = StudentActor(env.obs_dim, 2, widths=(8,))
+    with torch.no_grad():
+        actor.head.weight.zero_()
+        actor.head.bias.zero_()
+    files = export(actor, tmp_path / "student", {"N": 2, "task": "raw"})
+    out = _main()([f"policy={files['pt']}", "episodes=3", "seed=1000", "diagnose=true",
+                   "action_gap=true", "teacher_name=lqr"])
+    assert out["diagnostic"]["action_gap"]["failures"] > 0.01
+    with pytest.raises(SystemExit, match="diagnose"):
+        _main()(["policy=teacher", "teacher_name=lqr", "episodes=1", "action_gap=true"])

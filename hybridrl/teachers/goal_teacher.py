@@ -211,6 +211,30 @@ def make_teacher_policy(params: ArmParams, teacher_cfg: dict | None = None,
     return TeacherPolicy(params, teacher_cfg, task)
 
 
+class FreshLabels:
+    """``label_fn`` for ``hybridrl.eval.protocol.evaluate``: the teacher's fresh solve at every
+    state the evaluated policy visits (the labels DAgger would give there), batched in-process,
+    for the diagnostic's *action gap*.  td -> action [B, 2N] (normalized)."""
+
+    def __init__(self, params: ArmParams, teacher_cfg: dict | None = None, task: str = "raw"):
+        self.p = params
+        self.cfg = _check_cfg(teacher_cfg)
+        self.rule = self.cfg.get("canon") or default_canon(task)
+        self.controller = make_controller(params, self.cfg)
+        self._goal = None
+        self.q_goal = None
+
+    @torch.no_grad()
+    def __call__(self, td) -> torch.Tensor:
+        goal, x = td.get("desired_goal"), td.get("state")
+        if self._goal is None or self._goal.shape != goal.shape or not torch.equal(self._goal, goal):
+            q, ok = canonicalize(self.p, goal, self.rule, starts=self.cfg.get("ik_starts"))
+            self.q_goal = torch.where(ok.unsqueeze(-1), q, home(self.p).expand_as(q))
+            self._goal = goal.clone()
+        self.controller.reset(goal.shape[0])  # held commands cleared: a fresh outer solve
+        return self.controller.act_normalized(x.double(), self.q_goal).to(x.dtype)
+
+
 class GoalLabeller:
     """Stateless labels of the teacher: the action it would command at each state."""
 
