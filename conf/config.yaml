@@ -41,6 +41,7 @@ env:                   # observation options of the goal env (HybridArmEnv)
   max_steps: 500       # episode budget of training rollouts and evaluation (protocol: 500; smaller only for smoke tests)
   history: 1          # frames in the observation: H - 1 past [x_slow, action] frames follow it (1: none)
   history_stride: 1   # steps between those frames (lags s, 2s, .., (H-1)s)
+  history_actions: true  # frames carry the applied action (false: states only, no copycat shortcut)
   train_plants: [nominal]  # plants of the training rollouts, cycled per batch (nominal | massX | payloadX); the teacher stays nominal
 
 labeller:              # hybridrl.teachers.labeller.Labeller

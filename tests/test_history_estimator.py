@@ -142,3 +142,24 @@ def test_dagger_distills_the_estimator_teacher_into_a_history_student(tmp_path):
                                                                     "payload0.25": 3}
     meta = load_policy(summary["export"]["onnx"]).metadata
     assert meta["obs_options"]["history"] == 3 and meta["obs_dim"] == 38
+
+
+def test_history_of_states_only_and_variant_parsing():
+    from scriptload import load_script
+
+    env = HybridArmEnv(2, batch_size=2, seed=0, history=3, history_stride=1,
+                       history_actions=False)
+    check_env_specs(env)
+    assert env.frame_dim == 8 and env.obs_dim == 14 + 2 * 8
+    td = env.reset()
+    x0 = td["state"].clone()
+    td["action"] = torch.full((2, 4), 0.3)
+    td = env.step(td)["next"]
+    sl = env.obs_layout["history"]
+    assert torch.allclose(td["observation"][:, sl][:, :8], x0[:, env._slow])
+    hs = load_script("scripts/experiments/history_student.py", "history_student")
+    assert hs.parse_variant("h5:5:4") == ("h5", 5, 4, True)
+    assert hs.parse_variant("h5s:5:4:states") == ("h5s", 5, 4, False)
+    for bad in ("h5", "h5:0:4", "h5:5:4:acts", "h5:x:4"):
+        with pytest.raises(ValueError, match="variant"):
+            hs.parse_variant(bad)

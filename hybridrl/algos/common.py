@@ -647,7 +647,8 @@ def export_metadata(ctx: Context, cfg: dict, extra: dict | None = None) -> dict:
         "N": p.n, "obs_dim": env.obs_dim, "obs_layout": layout,
         "obs_options": {"obs_pressure": env.obs_pressure, "obs_sincos": env.obs_sincos,
                         "pressure_model": env.pressure_model, "history": env.history,
-                        "history_stride": env.history_stride},
+                        "history_stride": env.history_stride,
+                        "history_actions": env.history_actions},
         "encoding": cfg["student"].get("encode", "none"),
         "action_map": "tau_i = a[2i] * tau_max; P_cmd_i = (a[2i+1] + 1) / 2 * P_max "
                       "(hybridrl.actions.action_to_commands); inner feedback-linearizing "

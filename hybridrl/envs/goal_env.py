@@ -87,6 +87,8 @@ class HybridArmEnv(EnvBase):
     unmodelled load from how the arm answered its last commands (the estimator teacher's
     integral action, distilled).  The frames travel in the tensordict as ``obs_history`` [B,
     (H - 1) s, F] (every step is kept, the observation takes every s-th).  D grows by (H - 1) F.
+    ``history_actions=False`` keeps the states only (F = 4N or 5N): a cloned policy that sees its
+    past actions can copy them (the "copycat" shortcut of behavior cloning from histories).
 
     **Reward** (paper, "Goal-conditioned MDP"), with s = ``max_reach(p)`` and Phi the collision
     potential with its 0.15 rad margin (``kinematics.collision_potential``)::
@@ -157,6 +159,7 @@ class HybridArmEnv(EnvBase):
         collision_margin: margin (rad) of the collision potential Phi.
         state_bounds: overrides of ``default_state_bounds`` (dict, same keys).
         history, history_stride: past frames in the observation (see **History**; 1 = none).
+        history_actions: the frames carry the action applied (default) or the state alone.
     """
 
     batch_locked = True
@@ -168,7 +171,7 @@ class HybridArmEnv(EnvBase):
                  obs_sincos: bool = False, strict_actions: bool = False, lambda_P: float = 50.0,
                  tol: float = 0.010, settle_steps: int = 20, collision_margin: float = 0.15,
                  state_bounds: dict | None = None, pressure_model: str = "dynamic",
-                 history: int = 1, history_stride: int = 1):
+                 history: int = 1, history_stride: int = 1, history_actions: bool = True):
         if isinstance(params, bool) or not isinstance(params, (int, ArmParams)):
             raise TypeError(f"params must be an ArmParams or an int N, got {type(params).__name__}")
         p = presets(params) if isinstance(params, int) else params
@@ -205,6 +208,7 @@ class HybridArmEnv(EnvBase):
         self.obs_pressure = bool(obs_pressure)
         self.obs_sincos = bool(obs_sincos)
         self.history, self.history_stride = int(history), int(history_stride)
+        self.history_actions = bool(history_actions)
         self.strict_actions = bool(strict_actions)
         self.lambda_P = float(lambda_P)
         self.tol = float(tol)
@@ -260,9 +264,9 @@ class HybridArmEnv(EnvBase):
 
     @property
     def frame_dim(self) -> int:
-        """Width F of one history frame [x_slow, a]."""
+        """Width F of one history frame [x_slow, a] (or [x_slow] without ``history_actions``)."""
         n = self.params.n
-        return (5 * n if self.obs_sincos else 4 * n) + 2 * n
+        return (5 * n if self.obs_sincos else 4 * n) + (2 * n if self.history_actions else 0)
 
     @property
     def obs_dim(self) -> int:
@@ -326,6 +330,8 @@ class HybridArmEnv(EnvBase):
 
     def _frame(self, x: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """History frame [B, F] of state x [B, 6N] and the clamped action a [B, 2N] applied there."""
+        if not self.history_actions:
+            return self._slow_obs(x)
         return torch.cat([self._slow_obs(x), (a / self._a_scale).to(x.dtype)], -1)
 
     def _observe(self, x: torch.Tensor, goal: torch.Tensor, hist: torch.Tensor | None = None):

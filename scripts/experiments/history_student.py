@@ -5,7 +5,8 @@ short history, and whether that carries mass and payload robustness.
         --teacher-from docs/robustness_n2.json --json docs/history_student_n2.json --plot
 
 For each student variant (``--variants``, default ``h1:1:1`` and ``h5:5:4``: name, history H,
-stride s) one ``scripts/train.py algo=dagger`` run with
+stride s; a fourth field ``states`` drops the past actions from the frames) one
+``scripts/train.py algo=dagger`` run with
 
 * the gated estimator teacher (``teacher.estimator=true``; its labels are fresh solves with
   the estimate it would hold at each visited state, ``goal_teacher.estimator_trace``),
@@ -51,22 +52,26 @@ SCALES = {
 
 
 def parse_variant(s: str) -> tuple:
-    """``name:H:s`` -> (name, H, s)."""
+    """``name:H:s`` or ``name:H:s:states`` (frames without the past actions) -> (name, H, s,
+    with_actions)."""
+    parts = s.split(":")
     try:
-        name, h, st = s.split(":")
-        h, st = int(h), int(st)
-    except ValueError:
-        raise ValueError(f"variant {s!r}; expected name:H:stride, e.g. h5:5:4") from None
+        name, h, st = parts[0], int(parts[1]), int(parts[2])
+        if len(parts) > 4 or (len(parts) == 4 and parts[3] != "states"):
+            raise ValueError
+    except (ValueError, IndexError):
+        raise ValueError(f"variant {s!r}; expected name:H:stride[:states], e.g. h5:5:4") from None
     if h < 1 or st < 1 or not name:
         raise ValueError(f"variant {s!r}: need a name, H >= 1 and stride >= 1")
-    return name, h, st
+    return name, h, st, len(parts) < 4
 
 
-def train_cmd(run: Path, n: int, task: str, scale: dict, h: int, stride: int, plants: list,
-              extra: list) -> list:
+def train_cmd(run: Path, n: int, task: str, scale: dict, h: int, stride: int, actions: bool,
+              plants: list, extra: list) -> list:
     return [PY, str(ROOT / "scripts" / "train.py"), "algo=dagger", f"arm=n{n}", f"task={task}",
             f"run_dir={run}", "teacher.estimator=true", f"env.history={h}",
-            f"env.history_stride={stride}", f"env.train_plants=[{','.join(plants)}]",
+            f"env.history_stride={stride}", f"env.history_actions={str(actions).lower()}",
+            f"env.train_plants=[{','.join(plants)}]",
             f"student.widths={scale['widths']}", f"student.encode={scale['encode']}",
             f"budget.demo_episodes={scale['demo_episodes']}",
             f"budget.dagger_rounds={scale['rounds']}",
@@ -188,10 +193,10 @@ def main(argv=None):
     scale = SCALES[a.scale][a.n]
     out = Path(a.out)
     results = {}
-    for name, h, stride in variants:
+    for name, h, stride, actions in variants:
         run = out / name
         steps = [(run / "summary.json",
-                  train_cmd(run, a.n, task, scale, h, stride, plants, extra)),
+                  train_cmd(run, a.n, task, scale, h, stride, actions, plants, extra)),
                  (out / f"robustness_{name}.json",
                   robust_cmd(run / "export" / "student.pt", a.n, task, ref, a.teacher_from,
                              out / f"robustness_{name}.json"))]
@@ -205,7 +210,8 @@ def main(argv=None):
                 out.mkdir(parents=True, exist_ok=True)
                 subprocess.run(cmd, check=True)
         if not a.dry_run:
-            results[f"{name} (H={h}, s={stride}), estimator teacher"] = json.loads(
+            what = "" if h == 1 else (", frames [x, a]" if actions else ", frames [x]")
+            results[f"{name} (H={h}, s={stride}{what}), estimator teacher"] = json.loads(
                 (out / f"robustness_{name}.json").read_text())
     if a.dry_run:
         return
