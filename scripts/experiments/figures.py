@@ -249,6 +249,14 @@ def stages_from_summary(summary: dict, round_episodes: int, seeds=None) -> tuple
                        **_counts(float(r["success"]), round_episodes),
                        "collision": _counts(float(r["collision"]), round_episodes),
                        "goals": f"held-out, {round_episodes} episodes"})
+    final, teacher = final_stage(summary, seeds)
+    return stages + ([final] if final else []), teacher
+
+
+def final_stage(summary: dict, seeds=None) -> tuple[dict | None, dict | None]:
+    """The selected round at the evaluation seeds of a ``train.py`` summary, pooled, and the
+    teacher on the same goals (None where the run has no such evaluation)."""
+    stage = None
     ev = summary.get("evaluation") or {}
     seeds = seeds or sorted({int(key.rsplit("seed", 1)[1]) for key in ev if "seed" in key})
     teacher = None
@@ -258,14 +266,13 @@ def stages_from_summary(summary: dict, round_episodes: int, seeds=None) -> tuple
         kc = sum(ev[f"student_seed{s}"]["collision"]["k"] for s in seeds)
         best = summary.get("best_round")
         name = "BC" if best == 0 else f"DAgger {best}"
-        stages.append({"label": f"{name}, final eval", "k": k, "n": n,
-                       "collision": {"k": kc, "n": n},
-                       "goals": "seeds " + ", ".join(map(str, seeds)) + f", {n} episodes pooled"})
+        stage = {"label": f"{name}, final eval", "k": k, "n": n, "collision": {"k": kc, "n": n},
+                 "goals": "seeds " + ", ".join(map(str, seeds)) + f", {n} episodes pooled"}
     if seeds and all(f"teacher_seed{s}" in ev for s in seeds):
         teacher = {"k": sum(ev[f"teacher_seed{s}"]["success"]["k"] for s in seeds),
                    "n": sum(ev[f"teacher_seed{s}"]["success"]["n"] for s in seeds),
                    "label": "MPC teacher, seeds " + ", ".join(map(str, seeds))}
-    return stages, teacher
+    return stage, teacher
 
 
 def plot_distill(stages: list, teacher: dict | None, stem, title: str | None = None,
@@ -499,6 +506,19 @@ def _cmd_distill(a):
         title = a.title
         if a.paper_n2:
             paper = dict(PAPER_N2)
+    for item in a.append_summary or []:
+        label, sep, path = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--append-summary {item!r}: expected LABEL=PATH")
+        final, t_extra = final_stage(json.loads(Path(path).read_text()))
+        if final is None:
+            raise SystemExit(f"--append-summary {path}: the run has no final evaluation")
+        stages.append({**final, "label": label})
+        teacher = teacher or t_extra
+    if a.teacher_summary:
+        _, teacher = final_stage(json.loads(Path(a.teacher_summary).read_text()))
+        if teacher is None:
+            raise SystemExit(f"--teacher-summary {a.teacher_summary}: no teacher evaluation")
     if a.teacher_k is not None:
         teacher = {"k": a.teacher_k, "n": a.teacher_n, "label": "MPC teacher"}
     elif a.teacher_rate is not None:
@@ -579,6 +599,10 @@ def main(argv=None):
     s.add_argument("--teacher-k", type=int, default=None)
     s.add_argument("--teacher-n", type=int, default=None)
     s.add_argument("--teacher-rate", type=float, default=None)
+    s.add_argument("--append-summary", action="append", metavar="LABEL=PATH",
+                   help="append a train.py run's final evaluation as a stage (repeatable)")
+    s.add_argument("--teacher-summary", metavar="PATH",
+                   help="the teacher line from this train.py run's teacher evaluation")
     s.add_argument("--paper-n2", action="store_true", help="overlay the paper's N = 2 numbers")
     s.add_argument("--title", default=None)
     s.add_argument("--out", default=str(FIG_DIR / "distill_n2"))
