@@ -163,3 +163,25 @@ def test_history_of_states_only_and_variant_parsing():
     for bad in ("h5", "h5:0:4", "h5:5:4:acts", "h5:x:4"):
         with pytest.raises(ValueError, match="variant"):
             hs.parse_variant(bad)
+
+
+def test_history_student_table_merges_reference_rows_and_variants():
+    from scriptload import load_script
+
+    hs = load_script("scripts/experiments/history_student.py", "history_student")
+
+    def row(k, n, c=0):
+        return {"pooled": {"success": {"rate": k / n, "low": 0.1, "high": 0.9},
+                           "collision": {"rate": c / n}, "episodes": n}}
+    ref = {"results": {"student": {"nominal": row(8, 10)}, "teacher": {"nominal": row(9, 10)}},
+           "supplementary": [
+               {"teacher_estimator_cfg": {"gate_radius": 0.06},
+                "results": {"teacher_estimator": {"payload0.10": row(1, 10)}}},
+               {"teacher_estimator_cfg": {"gate_radius": 0.03},
+                "results": {"teacher_estimator": {"payload0.10": row(7, 10)}}}]}
+    rows = hs.collect(ref, {"h5": {"results": {"student": {"nominal": row(5, 10, 1)}}}})
+    assert rows["frozen student (nominal teacher)"]["nominal"]["success"] == 0.8
+    assert rows["teacher_estimator"]["payload0.10"]["success"] == 0.7  # the default gate only
+    assert rows["h5"]["nominal"]["collision"] == 0.1
+    md = hs.table(rows, ["nominal", "payload0.10"])
+    assert "| h5 | 50.0 % [10.0, 90.0], coll. 10.0 % | - |" in md

@@ -93,7 +93,7 @@ def collect(ref: dict, variants: dict) -> dict:
     nominal student, teacher, estimator teacher) and each variant's student."""
     rows = {}
     for name, res in ref["results"].items():
-        rows["nominal student" if name == "student" else name] = res
+        rows["frozen student (nominal teacher)" if name == "student" else name] = res
     for sup in ref.get("supplementary") or []:
         if (sup.get("teacher_estimator_cfg") or {}).get("gate_radius", 0.03) != 0.03:
             continue  # only the default gate's runs
@@ -137,7 +137,7 @@ def plot(rows: dict, conditions: list, stem: str) -> list:
     names = list(rows)
     x = np.arange(len(conditions))
     w = 0.8 / max(len(names), 1)
-    fig, ax = plt.subplots(figsize=(9, 4))
+    fig, ax = plt.subplots(figsize=(9, 5))
     for i, name in enumerate(names):
         vals = [rows[name].get(c) for c in conditions]
         ys = [np.nan if v is None else 100 * v["success"] for v in vals]
@@ -147,7 +147,7 @@ def plot(rows: dict, conditions: list, stem: str) -> list:
     ax.set_xticks(x, conditions)
     ax.set_ylabel("settled success (%)")
     ax.set_ylim(0, 105)
-    ax.legend(fontsize=8, ncol=2, loc="lower left")
+    ax.legend(fontsize=8, ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.1))
     ax.set_title("Estimator teacher distilled with and without a history (95 % Wilson intervals)")
     fig.tight_layout()
     out = []
