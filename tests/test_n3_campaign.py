@@ -27,3 +27,8 @@ def test_campaign_steps_and_diagnosed_region(tmp_path):
         "widened/aggregate", "widened/data/aggregate") in hard
     assert hard[-1] == "labeller.backend=ray"
     assert "budget.demo_episodes=3400" in [c for n, _, c in camp.steps(tmp_path, "paper", [])][0]
+    hist = cmds["estimator teacher distilled into history students"]
+    assert str(tmp_path / "robustness_n3.json") in hist and hist[-2:] == ["--",
+                                                                          "labeller.backend=ray"]
+    assert names.index("robustness of the final student") < \
+        names.index("estimator teacher distilled into history students")

@@ -19,7 +19,9 @@ itself resumable):
 4. the depth ladder [1024] x 2..5 on the final aggregate;
 5. robustness of the final student (mass x1.2 / x1.4, payload 0.10 / 0.25 kg) beside the
    nominal and the estimator-gated teacher;
-6. the 3-D rollout figure of the final student.
+6. the gated estimator teacher distilled into students with and without a history, trained on
+   perturbed plants, scored on the robustness step's goals (``history_student.py``);
+7. the 3-D rollout figure of the final student.
 
 ``--scale small`` is what ran on the 2-core development machine (docs/results.md section 5
 says which parts); ``paper`` uses ``profile=paper`` budgets.  Extra ``key=value`` arguments after
@@ -101,6 +103,11 @@ def steps(out: Path, scale: str, extra: list):
             str(hard / "export" / "student.pt"), "--n", "3", "--task", "widened",
             "--episodes", str(s["robust_episodes"]), "--seeds", "1000", "2000",
             "--out", str(out / "robustness_n3.json")])
+    yield ("estimator teacher distilled into history students", out / "history_student_n3.json",
+           [PY, str(ROOT / "scripts" / "experiments" / "history_student.py"), "--n", "3",
+            "--out", str(out / "history"), "--scale", scale, "--variants", "h1:1:1", "h5:5:4",
+            "h5s:5:4:states", "--teacher-from", str(out / "robustness_n3.json"),
+            "--json", str(out / "history_student_n3.json"), *(["--", *extra] if extra else [])])
     yield ("3-D rollout figure", out / "rollout3d_n3.png",
            [PY, str(ROOT / "scripts" / "experiments" / "figures.py"), "rollout3d", "--policy",
             str(hard / "export" / "student.pt"), "--n", "3", "--seed", "1000",
