@@ -43,3 +43,11 @@ def test_ladder_refits_the_aggregate_at_each_depth(tmp_path):
         assert r["n"] == 2 and 0 <= r["k"] <= 2
         assert d["fit"]["epochs"] == 1
     assert json.loads(out_json.read_text())["table_md"].count("\n") == 3
+    # a run that selects checkpoints by closed-loop success keeps that rule in the ladder
+    saved = run / "config.yaml"
+    c = OmegaConf.to_container(OmegaConf.load(saved))
+    c["fit"].update(select="success", select_every=1, select_episodes=2)
+    OmegaConf.save(OmegaConf.create(c), saved)
+    out = ladder.main(["--run-dir", str(run), "--depths", "2", "--width", "8", "--epochs", "1",
+                       "--episodes", "2", "--seeds", "1000", "--work-dir", str(tmp_path / "w2")])
+    assert out["depths"]["2"]["fit"]["select_success"] is not None

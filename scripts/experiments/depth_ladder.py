@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT / "scripts"))
 
 from train import build_context  # noqa: E402
 
-from hybridrl.algos.common import eval_student, fit_student  # noqa: E402
+from hybridrl.algos.common import eval_student, fit_student, selection_fn  # noqa: E402
 from hybridrl.data import schema as S  # noqa: E402
 from hybridrl.eval.protocol import pooled  # noqa: E402
 from hybridrl.policy import save_checkpoint  # noqa: E402
@@ -73,7 +73,10 @@ def main(argv=None):
         cfg["student"]["widths"] = [a.width] * depth
         ctx = build_context(cfg, work)
         t0 = time.perf_counter()
-        actor, info = fit_student(ctx, cfg, data, f"depth{depth}", int(cfg["seed"]))
+        # the run's selection rule, closed-loop selection included (on DAgger's held-out seed)
+        sel = (selection_fn(ctx, cfg, 90_000 + int(cfg["seed"]))
+               if cfg["fit"]["select"] == "success" else None)
+        actor, info = fit_student(ctx, cfg, data, f"depth{depth}", int(cfg["seed"]), sel)
         t_fit = time.perf_counter() - t0
         save_checkpoint(actor, work / f"depth{depth}.pt", {"info": info})
         res = [eval_student(ctx, actor, a.episodes, s) for s in a.seeds]
