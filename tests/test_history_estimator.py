@@ -185,3 +185,17 @@ def test_history_student_table_merges_reference_rows_and_variants():
     assert rows["h5"]["nominal"]["collision"] == 0.1
     md = hs.table(rows, ["nominal", "payload0.10"])
     assert "| h5 | 50.0 % [10.0, 90.0], coll. 10.0 % | - |" in md
+
+
+def test_history_student_dry_run_passes_overrides_to_every_train_call(capsys):
+    from scriptload import load_script
+
+    hs = load_script("scripts/experiments/history_student.py", "history_student")
+    hs.main(["--n", "2", "--out", "runs/h", "--teacher-from", "docs/robustness_n2.json",
+             "--variants", "h1:1:1", "h5s:5:4:states", "--dry-run", "--",
+             "labeller.backend=ray"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    trains = [ln for ln in lines if "train.py" in ln]
+    assert len(trains) == 2 and all(ln.endswith("labeller.backend=ray") for ln in trains)
+    assert "env.history_actions=false" in trains[1] and "env.history=5" in trains[1]
+    assert sum("robustness.py" in ln and "--teacher-from" in ln for ln in lines) == 2

@@ -161,11 +161,6 @@ def plot(rows: dict, conditions: list, stem: str) -> list:
 
 
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else list(argv)
-    extra = []
-    if "--" in argv:
-        i = argv.index("--")
-        argv, extra = argv[:i], argv[i + 1:]
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, choices=(2, 3), default=2)
@@ -179,7 +174,10 @@ def main(argv=None):
     ap.add_argument("--json", default=None)
     ap.add_argument("--plot", action="store_true")
     ap.add_argument("--dry-run", action="store_true")
+    ap.add_argument("overrides", nargs="*", metavar="-- KEY=VALUE",
+                    help="after --: overrides for every train.py call (e.g. labeller.backend=ray)")
     a = ap.parse_args(argv)
+    extra = list(a.overrides)
     variants = [parse_variant(v) for v in a.variants]
     plants = [c.strip() for c in a.train_plants.split(",") if c.strip()]
     from hybridrl.teachers.perturb import parse_condition
