@@ -82,8 +82,8 @@ class Context:
     plants: the plants of the training rollouts, ``[(name, ArmParams)]`` (default: the nominal
     ``params`` alone); rollout batch j runs on plant j mod len(plants), while the teacher keeps
     the nominal model (``env.train_plants``: training under mass and payload errors).
-    estimator: the teacher's gated estimator (``{"gate_radius", "K_theta", "K_L"}``) when it has
-    integral action, else None; its estimate at each recorded state is then stored as ``d_hat``
+    estimator: the teacher's gated estimator (``{"gate_radius": m}``; its gains are the
+    ``DisturbanceEstimator`` defaults the teacher uses) when it has integral action, else None; its estimate at each recorded state is then stored as ``d_hat``
     and passed to the labeller (``attach_d_hat``).
     """
 
@@ -385,9 +385,7 @@ def attach_d_hat(ctx: Context, data: TensorDict) -> TensorDict:
     q = x.unflatten(-1, (p.n, 6))[..., [0, 2]].flatten(-2)
     near = (data.get(S.ACHIEVED) - data.get(S.DESIRED)).norm(dim=-1) < ctx.estimator["gate_radius"]
     start = data.get(S.STEP).squeeze(-1) == 0
-    d = estimator_trace(p, q, data.get(S.GOAL_Q).double(), near, start,
-                        K_theta=ctx.estimator.get("K_theta", 5.0),
-                        K_L=ctx.estimator.get("K_L", 5000.0))
+    d = estimator_trace(p, q, data.get(S.GOAL_Q).double(), near, start)
     data.set(S.D_HAT, d.float())
     return data
 

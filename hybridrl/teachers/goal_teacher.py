@@ -137,15 +137,16 @@ class FixedDisturbance:
 
 
 def estimator_trace(p: ArmParams, q: torch.Tensor, q_goal: torch.Tensor, near: torch.Tensor,
-                    start: torch.Tensor, K_theta: float = 5.0, K_L: float = 5000.0,
-                    dt: float = 0.005) -> torch.Tensor:
+                    start: torch.Tensor, estimator: DisturbanceEstimator | None = None
+                    ) -> torch.Tensor:
     """d_hat [M, 2N] of the gated disturbance estimator along recorded trajectories.
 
     q [M, 2N] (rad, m) and q_goal [M, 2N]: the joint state and the canonical goal at each
     recorded step; near [M] bool: the end effector inside the gate (|p_ee - p_goal| <
     gate_radius) at that step; start [M] bool: the step begins an episode.  Rows are episodes
     laid end to end, each in time order with every step present (a strided subset is not a
-    trajectory).  As ``TeacherPolicy.act`` -> ``DisturbanceEstimator.update`` (paper,
+    trajectory).  estimator: whose gains K_I and step dt (default ``DisturbanceEstimator(p)``,
+    the teacher's).  As ``TeacherPolicy.act`` -> ``DisturbanceEstimator.update`` (paper,
     "Disturbance estimator"), the estimate used at step t already integrates step t:
 
         d_hat_t = dt K_I sum_{k <= t, near_k} (q_k - q_goal)   (sums restart at every episode)
@@ -157,8 +158,8 @@ def estimator_trace(p: ArmParams, q: torch.Tensor, q_goal: torch.Tensor, near: t
         raise ValueError(f"near {tuple(near.shape)} and start {tuple(start.shape)} must be [{M}]")
     if M and not bool(start[0]):
         raise ValueError("the first row must start an episode (start[0] is False)")
-    K = torch.tensor([K_theta, K_L] * p.n, dtype=torch.float64)
-    e = dt * K * (q.double() - q_goal.double()) * near.double().unsqueeze(-1)
+    est = estimator or DisturbanceEstimator(p)
+    e = est.dt * est._K * (q.double() - q_goal.double()) * near.double().unsqueeze(-1)
     cs = torch.cumsum(e, 0)
     # the running sum at the row before each episode's start, carried over the episode
     first = torch.cummax(torch.where(start, torch.arange(M), torch.zeros(M, dtype=torch.long)),

@@ -53,6 +53,10 @@ def _call(teacher, x, qg, d):
     return teacher.label(x, qg) if d is None else teacher.label(x, qg, d)
 
 
+def _rows(d, ids):
+    return None if d is None else d[ids]
+
+
 def _label_chunk(cid, x, qg, kill=None, d=None):
     _maybe_die(cid, kill)
     a, ok = _call(_TEACHER, x, qg, d)
@@ -107,7 +111,6 @@ class Labeller:
         self._actors = None
         self._serial = None
         self._kill = None  # test hook, see _maybe_die
-        self._d = None  # d_hat of the call in progress
 
     # ------------------------------------------------------------------------------------------
     def __enter__(self):
@@ -147,14 +150,13 @@ class Labeller:
         d = None if d_hat is None else arr(d_hat)
         if d is not None and d.shape != qg.shape:
             raise ValueError(f"d_hat {d.shape} must have the shape of q_goal {qg.shape}")
-        self._d = d
         t0 = time.perf_counter()
         M = len(x)
         if M == 0:
             return LabelResult(np.zeros((0, qg.shape[1])), np.zeros(0, bool), 0.0, 0)
         chunks = self._chunks(x, qg)
         run = {"serial": self._run_serial, "local": self._run_local, "ray": self._run_ray}
-        done, restarts = run[self.backend](x, qg, chunks)
+        done, restarts = run[self.backend](x, qg, d, chunks)
         a0 = next(iter(done.values()))[0]
         action = np.zeros((M, a0.shape[1]), dtype=a0.dtype)
         ok = np.zeros(M, dtype=bool)
@@ -165,15 +167,12 @@ class Labeller:
         return LabelResult(action, ok, time.perf_counter() - t0, restarts)
 
     # ------------------------------------------------------------------------------------------
-    def _dchunk(self, ids):
-        return None if self._d is None else self._d[ids]
-
-    def _run_serial(self, x, qg, chunks):
+    def _run_serial(self, x, qg, d, chunks):
         if self._serial is None:
             self._serial = self.factory()
         done = {}
         for cid, ids in enumerate(chunks):
-            a, o = _call(self._serial, x[ids], qg[ids], self._dchunk(ids))
+            a, o = _call(self._serial, x[ids], qg[ids], _rows(d, ids))
             done[cid] = (np.asarray(a), np.asarray(o, dtype=bool))
         return done, 0
 
@@ -181,14 +180,14 @@ class Labeller:
         return ProcessPoolExecutor(max_workers=self.workers, initializer=_init_worker,
                                    initargs=(self.factory,))
 
-    def _run_local(self, x, qg, chunks):
+    def _run_local(self, x, qg, d, chunks):
         done, restarts = {}, 0
         pending_ids = list(range(len(chunks)))
         while pending_ids:
             if self._pool is None:
                 self._pool = self._new_pool()
             futs = {self._pool.submit(_label_chunk, cid, x[chunks[cid]], qg[chunks[cid]],
-                                      self._kill, self._dchunk(chunks[cid])): cid
+                                      self._kill, _rows(d, chunks[cid])): cid
                     for cid in pending_ids}
             broken = False
             remaining = set(futs)
@@ -211,7 +210,7 @@ class Labeller:
             pending_ids = [cid for cid in range(len(chunks)) if cid not in done]
         return done, restarts
 
-    def _run_ray(self, x, qg, chunks):
+    def _run_ray(self, x, qg, d, chunks):
         import ray
 
         if not ray.is_initialized():
@@ -232,7 +231,7 @@ class Labeller:
                 w = free.pop()
                 cid = queue.pop(0)
                 ref = self._actors[w].label.remote(cid, x[chunks[cid]], qg[chunks[cid]], self._kill,
-                                                   self._dchunk(chunks[cid]))
+                                                   _rows(d, chunks[cid]))
                 inflight[ref] = (w, cid)
             ready, _ = ray.wait(list(inflight), num_returns=1)
             for ref in ready:
