@@ -31,6 +31,9 @@ fit:                   # supervised fitting (BC, every DAgger round)
   val_frac: 0.1        # fraction of episodes held out for validation MSE
   select: last         # checkpoint selection: last | val_mse (the paper) | success (held-out rollouts)
   device: auto         # auto (CUDA when present) | cpu | cuda
+  precision: auto      # auto (bf16 where the CPU has AMX / AVX512-BF16, else fp32) | bf16 | fp32 (autocast; weights, exports, evaluation fp32)
+  threads: null        # torch threads during a fit (null: every core; the labeller pool idles meanwhile)
+  warm_start: false    # DAgger: start each round's fit from the previous round's student (else from scratch, the paper)
   select_every: 5      # epochs between held-out rollouts when select=success
   select_episodes: 100 # held-out rollouts per selection (paper: 100)
 

@@ -155,7 +155,7 @@ def save_checkpoint(actor: StudentActor, path, extra: dict | None = None) -> Pat
 
 def load_checkpoint(path) -> tuple[StudentActor, dict]:
     """-> (actor, the whole checkpoint dict)."""
-    ck = torch.load(path, map_location="cpu", weights_only=False)
+    ck = torch.load(path, map_location="cpu", weights_only=True)
     actor = StudentActor.from_config(ck["config"])
     actor.load_state_dict(ck["state_dict"])
     return actor.eval(), ck

@@ -89,6 +89,11 @@ def validate(cfg: dict) -> None:
         raise ConfigError(f"fit.select={f.get('select')!r}; allowed: val_mse, success, last")
     if f.get("lr_schedule", "constant") not in ("constant", "cosine"):
         raise ConfigError(f"fit.lr_schedule={f.get('lr_schedule')!r}; allowed: constant, cosine")
+    if f.get("precision", "auto") not in ("auto", "bf16", "fp32"):
+        raise ConfigError(f"fit.precision={f.get('precision')!r}; allowed: auto, bf16, fp32")
+    ft = f.get("threads")
+    if ft is not None and (isinstance(ft, bool) or not isinstance(ft, int) or ft < 1):
+        raise ConfigError(f"fit.threads={ft!r} must be a positive integer or null (every core)")
     ik = t.get("ik_starts")
     if ik is not None and ik not in ("home", "yaw"):
         raise ConfigError(f"teacher.ik_starts={ik!r}; allowed: home, yaw, null")

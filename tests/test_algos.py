@@ -299,7 +299,7 @@ def test_checkpoint_selection_by_heldout_success(tmp_path):
     s, d = run(tmp_path, "sel", ["algo=bc", "algo.demo_keep=all", "budget.epochs=3",
                                  "fit.select=success", "fit.select_every=1",
                                  "fit.select_episodes=2", "eval.final=false"])
-    hist = torch.load(d / "fits" / "bc.state", weights_only=False)["st"]["history"]
+    hist = torch.load(d / "fits" / "bc.state", weights_only=True)["st"]["history"]
     rates = [h["select_success"] for h in hist]
     assert len(rates) == 3 and all(0 <= r <= 1 for r in rates)
     assert s["fit"]["select_success"] == max(rates)
@@ -312,7 +312,7 @@ def test_cosine_schedule_decays_to_lr_min_and_last_keeps_the_final_epoch(tmp_pat
     s, d = run(tmp_path, "cos", ["algo=bc", "algo.demo_keep=all", "budget.epochs=3",
                                  "fit.lr_schedule=cosine", "fit.lr_min=1e-5", "fit.select=last",
                                  "eval.final=false", "eval.export=false"])
-    hist = torch.load(d / "fits" / "bc.state", weights_only=False)["st"]["history"]
+    hist = torch.load(d / "fits" / "bc.state", weights_only=True)["st"]["history"]
     lrs = [h["lr"] for h in hist]
     assert lrs[0] < 1e-3 and lrs == sorted(lrs, reverse=True) and len(set(lrs)) == 3
     assert abs(lrs[-1] - 1e-5) < 1e-9

@@ -1,7 +1,6 @@
 """Shared parts of the learning algorithms: the run context, rollouts into the replay schema,
 goal-sampler wrappers (teacher-admitted goals, hard regions), the supervised fit of the student
-(paper, "Distillation with DAgger": MSE on tanh(mu), targets clipped to +-0.999, Adam 1e-3,
-batches of 2048, hold-phase weight 1 + w_h), evaluation and atomic run-state files.
+(``fitting``), evaluation and export; the atomic run-state files are in ``runfiles``.
 
 Every algorithm is ``run(cfg, ctx) -> dict`` with ``cfg`` the resolved config (a plain dict) and
 ``ctx`` a ``Context``.  Config sections the algorithms read (documented in ``conf/``):
@@ -11,11 +10,8 @@ Every algorithm is ``run(cfg, ctx) -> dict`` with ``cfg`` the resolved config (a
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import time
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -31,6 +27,8 @@ from ..eval.diagnostic import goal_features
 from ..eval.protocol import PolicyAdapter, evaluate
 from ..plant.params import ArmParams
 from ..policy import StudentActor, config_hash, export, load_checkpoint, save_checkpoint
+from .fitting import fit_student, hold_weights, new_student, split_by_episode  # noqa: F401
+from .runfiles import read_json, torch_save_atomic, write_json  # noqa: F401
 
 
 # ----------------------------------------------------------------------------------------------
@@ -124,43 +122,6 @@ class Context:
     def log(self, tag: str, value: float, step: int) -> None:
         if value is not None and math.isfinite(float(value)):
             self.writer.add_scalar(tag, float(value), int(step))
-
-
-# ----------------------------------------------------------------------------------------------
-# atomic small files
-# ----------------------------------------------------------------------------------------------
-def write_json(path, obj) -> None:
-    """Write JSON atomically (temp file, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=_json_default))
-    os.replace(tmp, path)
-
-
-def read_json(path, default=None):
-    path = Path(path)
-    return json.loads(path.read_text()) if path.exists() else default
-
-
-def _json_default(o):
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    return str(o)
-
-
-def torch_save_atomic(obj, path) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -421,169 +382,6 @@ def label_states(ctx: Context, data, desc: str):
     if not acts:
         return torch.zeros(0, ctx.params.nq), torch.zeros(0, dtype=torch.bool), 0.0, 0
     return torch.cat(acts), torch.cat(oks), secs, restarts
-
-
-# ----------------------------------------------------------------------------------------------
-# supervised fit
-# ----------------------------------------------------------------------------------------------
-def split_by_episode(data: TensorDict, val_frac: float, seed: int):
-    """-> (train_idx, val_idx) LongTensors; whole episodes go to one side (by a seeded draw on
-    the (round, episode) pair)."""
-    ep = data.get(S.EPISODE).squeeze(-1) + 1_000_003 * data.get(S.ROUND).squeeze(-1)
-    uniq, inv = torch.unique(ep, return_inverse=True)
-    g = torch.Generator().manual_seed(int(seed))
-    is_val = torch.rand(len(uniq), generator=g) < val_frac
-    if val_frac > 0 and not is_val.any() and len(uniq) > 1:
-        is_val[0] = True
-    v = is_val[inv]
-    return (~v).nonzero().flatten(), v.nonzero().flatten()
-
-
-def hold_weights(data: TensorDict, w_h: float, tol: float = 0.010) -> torch.Tensor:
-    """Per-sample weight [M]: sample_weight x (1 + w_h on samples already inside ``tol``)."""
-    d = (data.get(S.ACHIEVED) - data.get(S.DESIRED)).norm(dim=-1)
-    w = data.get(S.WEIGHT).squeeze(-1).float()
-    return w * (1.0 + float(w_h) * (d < tol).float())
-
-
-def new_student(cfg: dict, obs_dim: int, n: int) -> StudentActor:
-    s = cfg["student"]
-    return StudentActor(obs_dim, n, list(s["widths"]), s.get("encode", "none"),
-                        s.get("activation", "relu"), bool(s.get("goal_error", False)))
-
-
-def fit_student(ctx: Context, cfg: dict, data: TensorDict, tag: str, seed: int,
-                select_fn: Callable | None = None) -> tuple[StudentActor, dict]:
-    """Fit a fresh student to ``data``'s teacher actions (paper, "Distillation with DAgger").
-
-    Loss: weighted MSE of tanh(mu) against targets clipped to +-``fit.target_clip`` (0.999),
-    weights ``hold_weights`` (1 + w_h inside 10 mm).  Adam at ``fit.lr``, batches of
-    ``fit.batch_size``, ``fit.epochs`` epochs, ``fit.val_frac`` of the episodes held out.
-    ``fit.lr_schedule``: ``"constant"`` (the paper) or ``"cosine"`` (Adam's rate decayed to
-    ``fit.lr_min`` over the epochs, per step: the fine last epochs fit the hold-phase actions
-    that a constant 1e-3 leaves noisy).  Checkpoint selection ``fit.select``: ``"val_mse"`` (best validation MSE) or ``"success"``
-    (settled success of ``select_fn(actor) -> rate`` every ``fit.select_every`` epochs, ties to
-    the lower validation MSE), or ``"last"``.  Resumable per epoch: the fit's state is written
-    atomically to ``run_dir/fits/<tag>.state`` after every epoch.
-    ``fit.device``: ``auto`` (a CUDA GPU when present, else the CPU), ``cpu`` or ``cuda``; the
-    returned actor is on the CPU.
-    Returns (best actor, info with val_mse, action_rms, epochs, best_epoch).
-    """
-    f = cfg["fit"]
-    epochs, bs, lr = int(f["epochs"]), int(f["batch_size"]), float(f["lr"])
-    clip, w_h, select = float(f["target_clip"]), float(f["w_h"]), f["select"]
-    if select not in ("val_mse", "success", "last"):
-        raise ValueError(f"fit.select={select!r}; allowed: 'val_mse', 'success', 'last'")
-    sched_kind = f.get("lr_schedule", "constant")
-    if sched_kind not in ("constant", "cosine"):
-        raise ValueError(f"fit.lr_schedule={sched_kind!r}; allowed: 'constant', 'cosine'")
-    if select == "success" and select_fn is None:
-        raise ValueError("fit.select='success' needs held-out rollouts (select_fn)")
-    dev = f.get("device", "auto")
-    if dev not in ("auto", "cpu", "cuda"):
-        raise ValueError(f"fit.device={dev!r}; allowed: 'auto', 'cpu', 'cuda'")
-    if dev == "cuda" and not torch.cuda.is_available():
-        raise ValueError("fit.device='cuda' but no CUDA device is available (use 'auto' or 'cpu')")
-    device = torch.device("cuda" if dev == "cuda" or (dev == "auto" and torch.cuda.is_available())
-                          else "cpu")
-    obs = data.get(S.OBS).float().to(device)
-    target = data.get(S.TEACHER_ACTION).float().clamp(-clip, clip).to(device)
-    weight = hold_weights(data, w_h).to(device)
-    tr, va = split_by_episode(data, float(f["val_frac"]), seed)
-    if len(tr) == 0:
-        raise ValueError(f"fit {tag}: no training samples (dataset of {len(obs)} transitions)")
-    state_path = Path(ctx.run_dir) / "fits" / f"{tag}.state"
-    torch.manual_seed(int(seed))
-    actor = new_student(cfg, obs.shape[-1], ctx.params.n).to(device)
-    tr, va = tr.to(device), va.to(device)
-    actor.set_normalization(obs[tr])
-    opt = torch.optim.Adam(actor.parameters(), lr=lr)
-    steps_per_epoch = max(1, math.ceil(len(tr) / bs))
-    sched = None
-    if sched_kind == "cosine":
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(
-            opt, T_max=epochs * steps_per_epoch, eta_min=float(f.get("lr_min", 1e-5)))
-    st = {"epoch": 0, "best": None, "best_score": None, "history": []}
-    if ctx.resume and state_path.exists():
-        saved = torch.load(state_path, map_location="cpu", weights_only=False)
-        actor.load_state_dict(saved["actor"])
-        opt.load_state_dict(saved["opt"])
-        if sched is not None and saved.get("sched") is not None:
-            sched.load_state_dict(saved["sched"])
-        st = saved["st"]
-
-    def val_metrics(model):
-        if len(va) == 0:
-            return float("nan"), float("nan")
-        with torch.no_grad():
-            pred = model(obs[va])
-            err = (pred - target[va]) ** 2
-            wv = weight[va]
-            mse_w = float((err.mean(-1) * wv).sum() / wv.sum())
-            rms = float(err.mean().sqrt())
-        return mse_w, rms
-
-    bar = ctx.progress(f"fit {tag}", epochs)
-    bar.update(st["epoch"])
-    for ep in range(st["epoch"], epochs):
-        g = torch.Generator().manual_seed(int(seed) * 100_003 + ep)
-        perm = tr[torch.randperm(len(tr), generator=g).to(device)]
-        actor.train()
-        tot, cnt = 0.0, 0
-        for i in range(0, len(perm), bs):
-            idx = perm[i:i + bs]
-            pred = actor(obs[idx])
-            w = weight[idx]
-            loss = (((pred - target[idx]) ** 2).mean(-1) * w).sum() / w.sum()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            if sched is not None:
-                sched.step()
-            tot += float(loss.detach()) * len(idx)
-            cnt += len(idx)
-        actor.eval()
-        mse, rms = val_metrics(actor)
-        rec = {"epoch": ep + 1, "train_loss": tot / max(cnt, 1), "val_mse": mse, "action_rms": rms,
-               "lr": float(opt.param_groups[0]["lr"])}
-        score = None
-        if select == "val_mse":
-            score = -mse if math.isfinite(mse) else -rec["train_loss"]
-        elif select == "success":
-            every = int(f.get("select_every", 1))
-            if (ep + 1) % every == 0 or ep + 1 == epochs:
-                rate = float(select_fn(actor.to("cpu")))
-                actor.to(device)
-                rec["select_success"] = rate
-                score = rate - 1e-6 * (mse if math.isfinite(mse) else 0.0)
-        else:
-            score = ep
-        if score is not None and (st["best_score"] is None or score > st["best_score"]):
-            st["best_score"] = score
-            st["best"] = {"epoch": ep + 1, "state_dict": {k: v.clone() for k, v in
-                                                          actor.state_dict().items()},
-                          **{k: v for k, v in rec.items() if k != "epoch"}}
-        st["history"].append(rec)
-        st["epoch"] = ep + 1
-        for k, v in rec.items():
-            if k != "epoch":
-                ctx.log(f"{tag}/{k}", v, ep + 1)
-        torch_save_atomic({"actor": actor.state_dict(), "opt": opt.state_dict(), "st": st,
-                           "sched": sched.state_dict() if sched is not None else None},
-                          state_path)
-        bar.update(1)
-        bar.set_postfix(val_mse=f"{mse:.4f}")
-    bar.close()
-    best = new_student(cfg, obs.shape[-1], ctx.params.n)
-    sd = st["best"]["state_dict"] if st["best"] else actor.state_dict()
-    best.load_state_dict({k: v.cpu() for k, v in sd.items()})
-    best.eval()
-    info = {"epochs": st["epoch"], "best_epoch": st["best"]["epoch"] if st["best"] else None,
-            "val_mse": st["best"].get("val_mse") if st["best"] else None,
-            "action_rms": st["best"].get("action_rms") if st["best"] else None,
-            "select_success": st["best"].get("select_success") if st["best"] else None,
-            "train_samples": int(len(tr)), "val_samples": int(len(va))}
-    return best, info
 
 
 # ----------------------------------------------------------------------------------------------

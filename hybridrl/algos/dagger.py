@@ -14,7 +14,7 @@ Round 0 is behavior cloning (``bc.demonstrations`` + a fit).  Each round k = 1..
    episode's canonical q_goal), drop failed solves and count them (``algo.label_stride`` > 1
    labels only every k-th state of each episode: a budget option of the default profile, the
    paper labels every state);
-4. aggregate, refit from scratch, evaluate settled success on held-out rollouts
+4. aggregate, refit from scratch (or from pi_hat with ``fit.warm_start``), evaluate settled success on held-out rollouts
    (``budget.round_eval_episodes``, the same goals every round);
 5. stop when settled success did not improve (``algo.stop_on_plateau``); pi_hat := pi_hat_k.
 
@@ -152,7 +152,10 @@ def run(cfg: dict, ctx: C.Context) -> dict:
         rec["aggregate"] = int(agg.batch_size[0])
         tag = f"round_{k}"
         select_fn = sel if cfg["fit"]["select"] == "success" else None
-        actor, info = C.fit_student(ctx, cfg, agg, tag, seed + k, select_fn)
+        init = None
+        if k > 0 and cfg["fit"].get("warm_start", False):
+            init, _ = load_checkpoint(run_dir / "checkpoints" / f"round_{state['best']}.pt")
+        actor, info = C.fit_student(ctx, cfg, agg, tag, seed + k, select_fn, init=init)
         ev = C.eval_student(ctx, actor, int(cfg["budget"]["round_eval_episodes"]), eval_seed,
                             goal_sampler=C.AdmittedGoalSampler(ctx.goal_sampler,
                                                                ctx.teacher().canonicalize))

@@ -220,7 +220,7 @@ def train_online(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
     ck = run_dir / "checkpoints" / f"{tag}_state.pt"
     st = {"frames": 0, "updates": 0, "episodes": 0, "batches": 0, "history": []}
     if ctx.resume and ck.exists():
-        saved = torch.load(ck, map_location="cpu", weights_only=False)
+        saved = torch.load(ck, map_location="cpu", weights_only=True)
         agent.actor.load_state_dict(saved["actor"])
         agent.load_state_dict(saved["agent"])
         st = saved["st"]

@@ -72,7 +72,7 @@ def run(cfg: dict, ctx: C.Context) -> dict:
     ck = run_dir / "checkpoints" / "td3bc_state.pt"
     st = {"updates": 0, "history": []}
     if ctx.resume and ck.exists():
-        saved = torch.load(ck, map_location="cpu", weights_only=False)
+        saved = torch.load(ck, map_location="cpu", weights_only=True)
         loss.load_state_dict(saved["loss"])
         opt_a.load_state_dict(saved["opt_a"])
         opt_q.load_state_dict(saved["opt_q"])
