@@ -103,8 +103,16 @@ def validate(cfg: dict) -> None:
         if not isinstance(f.get(k), int) or f[k] < 1:
             raise ConfigError(f"fit.{k}={f.get(k)!r} must be a positive integer")
     dl = cfg.get("algo", {}).get("demo_labels", "relabel")
-    if dl not in ("executed", "relabel"):
-        raise ConfigError(f"algo.demo_labels={dl!r}; allowed: executed, relabel")
+    if dl not in ("executed", "relabel", "fresh"):
+        raise ConfigError(f"algo.demo_labels={dl!r}; allowed: executed, relabel, fresh")
+    dn = cfg.get("algo", {}).get("demo_noise", 0.0) or 0.0
+    if isinstance(dn, bool) or not isinstance(dn, (int, float)) or not 0 <= dn <= 1:
+        raise ConfigError(f"algo.demo_noise={dn!r} must be a number in [0, 1]")
+    if dn > 0 and dl != "fresh":
+        raise ConfigError(f"algo.demo_noise={dn} needs algo.demo_labels=fresh")
+    dms = cfg.get("budget", {}).get("demo_max_steps")
+    if dms is not None and (isinstance(dms, bool) or not isinstance(dms, int) or dms < 1):
+        raise ConfigError(f"budget.demo_max_steps={dms!r} must be a positive integer or null")
     lb = cfg.get("labeller", {}).get("backend")
     if lb not in ("serial", "local", "ray"):
         raise ConfigError(f"labeller.backend={lb!r}; allowed: serial, local, ray")

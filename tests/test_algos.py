@@ -342,4 +342,46 @@ def test_demo_relabelling_replaces_the_held_commands_by_fresh_solves(tmp_path):
     keep = torch.as_tensor(lab.label(ex["state"].double().numpy(), ex["goal_q"].double().numpy())[1])
     assert torch.equal(re["action"], ex["action"][keep])  # executed commands stay in "action"
     with pytest.raises(train.ConfigError, match="algo.demo_labels"):
-        train.validate(config(TINY + ["algo=bc", "algo.demo_labels=fresh"]))
+        train.validate(config(TINY + ["algo=bc", "algo.demo_labels=fresher"]))
+    with pytest.raises(train.ConfigError, match="algo.demo_noise"):
+        train.validate(config(TINY + ["algo=bc", "algo.demo_noise=0.1"]))
+
+
+def test_fresh_demonstrator_with_dart_noise_labels_clean_actions(tmp_path):
+    """algo.demo_labels=fresh: the demonstrator's action at every kept state is the teacher's
+    fresh label there (failed solves dropped), the plant received that label plus DART noise,
+    and the noise scale stays within algo.demo_noise."""
+    from hybridrl.data import load_dataset
+    from hybridrl.plant.params import presets
+
+    s, d = run(tmp_path, "fresh", ["algo=bc", "algo.demo_labels=fresh", "algo.demo_noise=0.2",
+                                   "algo.demo_keep=all", "budget.demo_max_steps=20"])
+    demos = s["demos"]
+    assert demos["demonstrator"] == "fresh" and demos["noise"] == 0.2
+    assert demos["solves"] > 0 and demos["fresh_labels"] is True
+    data = load_dataset(d / "data" / "round_0")
+    assert int(data["step"].max()) < 20  # the demonstrations' own episode budget
+    assert data.batch_size[0] == demos["transitions"] == demos["solves"] - demos["failed_solves"]
+    lab = StandInLabeller(presets(2).to_dict())
+    a, ok = lab.label(data["state"].double().numpy(), data["goal_q"].double().numpy())
+    assert ok.all(), "a failed solve's state was kept"
+    np.testing.assert_allclose(a, data["teacher_action"].numpy(), atol=1e-5)
+    gap = data["action"] - data["teacher_action"]
+    assert gap.abs().max() > 1e-3, "no noise reached the plant"
+    assert float(gap.std()) < 0.2  # per-episode std drawn in [0, 0.2], clipped to [-1, 1]
+
+
+def test_rollout_noise_keeps_the_policy_action_as_label():
+    from hybridrl.algos.common import rollout
+    from hybridrl.algos.demos import DartNoise
+    from hybridrl.envs.goal_env import HybridArmEnv
+    from hybridrl.plant.params import presets
+
+    p = presets(2)
+    env = HybridArmEnv(p, batch_size=4, seed=0, max_steps=5)
+    pol = StandInPolicy(p)
+    ro = rollout(env, pol, noise=DartNoise(0.5, 4, torch.Generator().manual_seed(0)))
+    assert (ro.data["action"].abs() <= 1).all()
+    assert not torch.allclose(ro.data["action"], ro.data["teacher_action"])
+    with pytest.raises(ValueError, match="demo_noise"):
+        DartNoise(1.5, 4, torch.Generator())

@@ -8,4 +8,5 @@ hard_region: null       # e.g. {reach_max: 0.317, bend_min: 0.6, combine: any} (
 hard_region_rounds: null  # rounds that use hard_region (null: every round)
 dataset_in: null        # seed round 0 with a schema dataset (e.g. a BC run's data/round_0)
 demo_keep: settled
-demo_labels: relabel    # relabel (fresh teacher solves at the demo states) | executed (the held closed-loop commands)
+demo_labels: relabel    # relabel (fresh teacher solves at the demo states) | executed (the held closed-loop commands) | fresh (the fresh-solve demonstrator: one solve per state on the labeller pool, its action is the label)
+demo_noise: 0.0         # fresh only: DART noise, largest per-episode std of the executed action (normalized units); labels stay clean

@@ -3,6 +3,7 @@
 # (measured 4 min 47 s with the MPC teacher at load ~5; labels and demos dominate).
 name: default
 demo_episodes: 384        # teacher episodes (settled ones kept; paper 3400)
+demo_max_steps: null       # episode budget of the demonstrations (null: env.max_steps)
 dagger_rounds: 2          # DAgger rounds after BC
 dagger_episodes: 200      # student episodes per round (paper 1000)
 label_stride: 4           # label every 4th visited state (an MPC label is a fresh QP solve, 2-30 ms here)

@@ -4,7 +4,9 @@ Algorithm 1, lines 1-3).
 Collects ``budget.demo_episodes`` teacher episodes on teacher-admitted goals (or reads a schema
 dataset from ``algo.dataset_in``), keeps the settled ones, relabels their states with fresh
 teacher solves (``algo.demo_labels``: ``relabel``, the default, or ``executed``: the held
-closed-loop commands; see ``relabel``; a ``dataset_in`` written by a run that relabelled, e.g. a
+closed-loop commands; see ``relabel``; or ``fresh``: the fresh-solve demonstrator of
+``demos.FreshTeacher``, whose actions are their own labels, with DART noise
+``algo.demo_noise``; a ``dataset_in`` written by a run that relabelled, e.g. a
 DAgger aggregate, already holds fresh solves and is kept), fits a fresh student
 (``common.fit_student``: MSE on tanh(mu), hold-phase weight) and reports the action error on the
 held-out teacher states (the validation episodes) beside the held-out settled success.
@@ -20,6 +22,10 @@ from pathlib import Path
 from ..data import schema as S
 from ..policy import load_checkpoint, save_checkpoint
 from . import common as C
+from . import demos as D
+
+
+DEMO_LABELS = ("relabel", "executed", "fresh")
 
 
 def demonstrations(cfg: dict, ctx: C.Context) -> tuple:
@@ -35,14 +41,21 @@ def demonstrations(cfg: dict, ctx: C.Context) -> tuple:
     elif ctx.resume and path.exists() and stats_path.exists():
         data, stats = S.load_dataset(path), C.read_json(stats_path)
         return data, stats
-    else:
-        b = cfg["budget"]
-        data, stats = C.teacher_demos(ctx, int(b["demo_episodes"]), int(cfg["seed"]),
-                                      int(b.get("rollout_batch", 256)),
-                                      keep=cfg["algo"].get("demo_keep", "settled"))
     mode = cfg["algo"].get("demo_labels", "relabel")
-    if mode not in ("executed", "relabel"):
-        raise ValueError(f"algo.demo_labels={mode!r}; allowed: 'executed', 'relabel'")
+    if mode not in DEMO_LABELS:
+        raise ValueError(f"algo.demo_labels={mode!r}; allowed: {DEMO_LABELS}")
+    if not src:
+        b = cfg["budget"]
+        data, stats = D.teacher_demos(ctx, int(b["demo_episodes"]), int(cfg["seed"]),
+                                      int(b.get("rollout_batch", 256)),
+                                      keep=cfg["algo"].get("demo_keep", "settled"),
+                                      fresh=mode == "fresh",
+                                      noise=float(cfg["algo"].get("demo_noise", 0.0) or 0.0),
+                                      max_steps=b.get("demo_max_steps"))
+        if mode == "fresh":
+            stats.update(demo_labels="fresh", fresh_labels=True)
+    elif mode == "fresh":
+        mode = "relabel"  # a given dataset's states get fresh solves
     if (src and mode == "relabel" and _fresh_labels(Path(src))
             and (ctx.estimator is None) == (S.D_HAT not in data.keys())):
         # a DAgger aggregate (or demos) whose every label is already a fresh solve of this kind
@@ -83,7 +96,7 @@ def relabel(ctx: C.Context, data) -> tuple:
         raise ValueError(f"algo.demo_labels='relabel' needs the dataset keys {missing} (the "
                          "plant state and the canonical goal); use demo_labels=executed")
     old = data.get(S.TEACHER_ACTION).clone()
-    action, ok, secs, restarts = C.label_states(ctx, data, "demo labels")
+    action, ok, secs, restarts = D.label_states(ctx, data, "demo labels")
     gap = (action - old.float())[ok]
     data = data.clone()
     data.set(S.TEACHER_ACTION, action)

@@ -11,7 +11,6 @@ Every algorithm is ``run(cfg, ctx) -> dict`` with ``cfg`` the resolved config (a
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -29,6 +28,7 @@ from ..plant.params import ArmParams
 from ..policy import StudentActor, config_hash, export, load_checkpoint, save_checkpoint
 from .fitting import fit_student, hold_weights, new_student, split_by_episode  # noqa: F401
 from .runfiles import read_json, torch_save_atomic, write_json  # noqa: F401
+
 
 
 # ----------------------------------------------------------------------------------------------
@@ -217,14 +217,17 @@ class Rollout:
 @torch.no_grad()
 def rollout(env: HybridArmEnv, policy, episodes_offset: int = 0, round_index: int = 0,
             teacher=None, beta: float = 0.0, rng: torch.Generator | None = None,
-            progress=None, max_steps: int | None = None) -> Rollout:
+            progress=None, max_steps: int | None = None, noise=None) -> Rollout:
     """Roll out the protocol policy ``policy`` (``reset(td)``, ``act(td) -> action [B, 2N]``)
     from a fresh reset of ``env`` until every episode ended; record every transition of every
     live episode.
 
     teacher: a protocol policy run alongside (reset on the same goals); its action is stored as
     ``teacher_action`` and, with probability ``beta`` per step, executed instead of the
-    policy's (DAgger's mixing).  Without a teacher, ``teacher_action`` is the executed action.
+    policy's (DAgger's mixing).  Without a teacher, ``teacher_action`` is the policy's action.
+    noise: ``noise(a [B, 2N]) -> executed action`` applied to what would be executed (DART's
+    noise injection: the demonstrator's clean action stays the label, ``teacher_action``, and
+    ``action`` records what the plant received).
     """
     td = env.reset()
     B = env.batch_size[0]
@@ -243,6 +246,8 @@ def rollout(env: HybridArmEnv, policy, episodes_offset: int = 0, round_index: in
         if teacher is not None and beta > 0:
             use_t = torch.rand(B, generator=rng) < beta
             a = torch.where(use_t.unsqueeze(-1), a_t, a)
+        if noise is not None:
+            a = noise(a).to(env.dtype)
         td.set("action", a)
         out = env.step(td)
         nxt = out.get("next")
@@ -287,101 +292,6 @@ def rollout(env: HybridArmEnv, policy, episodes_offset: int = 0, round_index: in
     # the env's float dtype may be float64: store the schema's float32
     flat = flat.apply(lambda x: x.float() if x.is_floating_point() else x)
     return Rollout(flat, outcome, total)
-
-
-def keep_episodes(data: TensorDict, episodes) -> TensorDict:
-    """Transitions of ``data`` whose ``episode`` is in ``episodes`` (iterable of ints)."""
-    ep = data.get(S.EPISODE).squeeze(-1)
-    keep = torch.isin(ep, torch.as_tensor(list(episodes), dtype=torch.int64))
-    return data[keep]
-
-
-def teacher_demos(ctx: Context, episodes: int, seed: int, batch: int, progress_desc="demos",
-                  keep: str = "settled", episode_offset: int = 0) -> tuple[TensorDict, dict]:
-    """Teacher rollouts on admitted goals (Algorithm 1, line 1).  keep: ``"settled"`` keeps
-    settled episodes only (the paper), ``"all"`` keeps everything.  -> (dataset, stats)."""
-    sampler = AdmittedGoalSampler(ctx.goal_sampler, ctx.teacher().canonicalize)
-    parts, stats = [], {"episodes": 0, "settled": 0, "collision": 0, "transitions": 0}
-    done, k = 0, 0
-    bar = ctx.progress(progress_desc, episodes)
-    t0 = time.perf_counter()
-    while done < episodes:
-        B = min(batch, episodes - done)
-        name, plant = ctx.plant(k)
-        env = ctx.make_env(B, seed * 7919 + k, goal_sampler=sampler, plant=plant)
-        ro = rollout(env, ctx.make_teacher(), episodes_offset=episode_offset + done,
-                     round_index=0)
-        eps = np.arange(done, done + B) + episode_offset
-        o = ro.outcome
-        sel = eps[o["settled"] & o["goal_ok"]] if keep == "settled" else eps
-        d = attach_d_hat(ctx, ro.data)
-        parts.append(keep_episodes(d, sel.tolist()))
-        stats.setdefault("plants", {}).setdefault(name, 0)
-        stats["plants"][name] += B
-        stats["episodes"] += B
-        stats["settled"] += int(o["settled"].sum())
-        stats["collision"] += int(o["collision"].sum())
-        done += B
-        k += 1
-        bar.update(B)
-    bar.close()
-    data = S.cat(parts) if parts else S.empty(ctx.make_env(1, 0).obs_dim, ctx.params.n)
-    stats["transitions"] = int(data.batch_size[0])
-    stats["seconds"] = time.perf_counter() - t0
-    stats["goals_rejected"] = sampler.n_rejected
-    return data, stats
-
-
-def attach_d_hat(ctx: Context, data: TensorDict) -> TensorDict:
-    """``data`` (whole episodes in time order, as ``rollout`` returns them) with ``d_hat``
-    [M, 2N]: the gated estimator teacher's disturbance estimate at each state
-    (``goal_teacher.estimator_trace``), when the teacher has one (``ctx.estimator``); else
-    ``data`` unchanged.  Call before any strided subsampling."""
-    if ctx.estimator is None or int(data.batch_size[0]) == 0:
-        return data
-    from ..teachers.goal_teacher import estimator_trace
-
-    x = data.get(S.STATE).double()
-    p = ctx.params
-    q = x.unflatten(-1, (p.n, 6))[..., [0, 2]].flatten(-2)
-    near = (data.get(S.ACHIEVED) - data.get(S.DESIRED)).norm(dim=-1) < ctx.estimator["gate_radius"]
-    start = data.get(S.STEP).squeeze(-1) == 0
-    d = estimator_trace(p, q, data.get(S.GOAL_Q).double(), near, start)
-    data.set(S.D_HAT, d.float())
-    return data
-
-
-def label_states(ctx: Context, data, desc: str):
-    """Label every state of ``data`` toward its ``goal_q`` through the labeller pool, in
-    slices (for the progress bar); with the estimator teacher (``ctx.estimator``) each state's
-    ``d_hat`` goes with it.  -> (action [M, 2N] float32, ok [M] bool, seconds, worker
-    restarts)."""
-    x, qg = data.get(S.STATE).double(), data.get(S.GOAL_Q).double()
-    dh = None
-    if ctx.estimator is not None:
-        if S.D_HAT not in data.keys():
-            raise ValueError("the teacher has integral action (teacher.estimator=true) but the "
-                             "dataset has no 'd_hat' (its estimate at each state): collect it "
-                             "with this config, or label it without the estimator")
-        dh = data.get(S.D_HAT).double()
-    M = x.shape[0]
-    lab = ctx.labeller
-    step = max(1, int(getattr(lab, "chunk_size", 256)) * int(getattr(lab, "workers", 1)) * 4)
-    acts, oks, secs, restarts = [], [], 0.0, 0
-    bar = ctx.progress(desc, M)
-    for i in range(0, M, step):
-        res = lab.label(x[i:i + step], qg[i:i + step],
-                        None if dh is None else dh[i:i + step])
-        acts.append(torch.as_tensor(res.action, dtype=torch.float32))
-        oks.append(torch.as_tensor(res.ok, dtype=torch.bool))
-        secs += res.seconds
-        restarts += res.restarts
-        bar.update(len(res.ok))
-        bar.set_postfix(labels_per_s=f"{len(res.ok) / max(res.seconds, 1e-9):.0f}")
-    bar.close()
-    if not acts:
-        return torch.zeros(0, ctx.params.nq), torch.zeros(0, dtype=torch.bool), 0.0, 0
-    return torch.cat(acts), torch.cat(oks), secs, restarts
 
 
 # ----------------------------------------------------------------------------------------------
@@ -464,6 +374,6 @@ def export_student(ctx: Context, cfg: dict, actor, extra: dict | None = None) ->
 
 __all__ = ["AdmittedGoalSampler", "Context", "RegionGoalSampler", "Rollout", "eval_student",
            "export_student", "final_evaluation", "fit_student", "goal_features",
-           "hold_weights", "keep_episodes", "load_checkpoint", "new_student", "read_json",
-           "rollout", "save_checkpoint", "selection_fn", "split_by_episode", "teacher_demos",
+           "hold_weights", "load_checkpoint", "new_student", "read_json",
+           "rollout", "save_checkpoint", "selection_fn", "split_by_episode",
            "torch_save_atomic", "write_json"]

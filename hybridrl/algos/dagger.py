@@ -36,6 +36,7 @@ from ..data import schema as S
 from ..policy import load_checkpoint, save_checkpoint
 from . import bc
 from . import common as C
+from . import demos as D
 
 
 def beta_for(cfg: dict, k: int) -> float:
@@ -73,7 +74,7 @@ def collect_round(cfg: dict, ctx: C.Context, actor, k: int, episode_offset: int)
         teacher = ctx.make_teacher() if beta > 0 else None
         ro = C.rollout(env, C.student_policy(actor), episodes_offset=episode_offset + done,
                        round_index=k, teacher=teacher, beta=beta, rng=rng)
-        parts.append(C.attach_d_hat(ctx, ro.data))
+        parts.append(D.attach_d_hat(ctx, ro.data))
         out["settled"] += int(ro.outcome["settled"].sum())
         out["collision"] += int(ro.outcome["collision"].sum())
         done += B
@@ -89,7 +90,7 @@ def collect_round(cfg: dict, ctx: C.Context, actor, k: int, episode_offset: int)
     if stride > 1:  # label every stride-th visited state of each episode (budget option)
         data = data[(data.get(S.STEP).squeeze(-1) % stride) == 0]
     requested = int(data.batch_size[0])
-    action, ok, secs, restarts = C.label_states(ctx, data, f"round {k} labels")
+    action, ok, secs, restarts = D.label_states(ctx, data, f"round {k} labels")
     data.set(S.TEACHER_ACTION, action)
     data = data[ok]
     stats = {"round": k, "episodes": episodes, "visited": visited, "requested": requested,

@@ -24,6 +24,7 @@ from torchrl.objectives import SoftUpdate, TD3BCLoss
 from ..data import schema as S
 from ..policy import save_checkpoint
 from . import common as C
+from . import demos as D
 from .sac_her import QNet
 
 
@@ -37,7 +38,7 @@ def dataset(cfg: dict, ctx: C.Context):
     if ctx.resume and path.exists():
         return S.load_dataset(path), str(path)
     b = cfg["budget"]
-    data, _ = C.teacher_demos(ctx, int(b["demo_episodes"]), int(cfg["seed"]),
+    data, _ = D.teacher_demos(ctx, int(b["demo_episodes"]), int(cfg["seed"]),
                               int(b.get("rollout_batch", 256)),
                               keep=cfg["algo"].get("demo_keep", "all"))
     S.save_dataset(data, path)

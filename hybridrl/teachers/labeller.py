@@ -131,16 +131,18 @@ class Labeller:
             self._actors = None
 
     # ------------------------------------------------------------------------------------------
-    def _chunks(self, x, qg):
-        """Group by goal (stable), then cut into chunks.  Returns (order, list of index arrays)."""
+    def _chunks(self, x, qg, chunk_size=None):
+        """Group by goal (stable), then cut into chunks.  Returns a list of index arrays."""
         _, inv = np.unique(qg, axis=0, return_inverse=True)
         order = np.argsort(inv.reshape(-1), kind="stable")
-        idx = [order[i:i + self.chunk_size] for i in range(0, len(order), self.chunk_size)]
-        return idx
+        c = int(chunk_size or self.chunk_size)
+        return [order[i:i + c] for i in range(0, len(order), c)]
 
-    def label(self, x, q_goal, d_hat=None) -> LabelResult:
+    def label(self, x, q_goal, d_hat=None, chunk_size: int | None = None) -> LabelResult:
         """Label states x [M, 6N] toward joint-space goals q_goal [M, 2N] (numpy or torch);
-        d_hat [M, 2N]: the estimator teacher's estimate at each state (None: no estimator)."""
+        d_hat [M, 2N]: the estimator teacher's estimate at each state (None: no estimator).
+        chunk_size: states per task for this call (default ``self.chunk_size``; a small batch
+        labelled every env step splits as ceil(M / workers) to keep every worker busy)."""
         def arr(v):
             return np.asarray(v.detach().cpu() if hasattr(v, "detach") else v, dtype=np.float64)
 
@@ -154,7 +156,9 @@ class Labeller:
         M = len(x)
         if M == 0:
             return LabelResult(np.zeros((0, qg.shape[1])), np.zeros(0, bool), 0.0, 0)
-        chunks = self._chunks(x, qg)
+        if chunk_size is not None and int(chunk_size) < 1:
+            raise ValueError(f"chunk_size={chunk_size!r} must be >= 1")
+        chunks = self._chunks(x, qg, chunk_size)
         run = {"serial": self._run_serial, "local": self._run_local, "ray": self._run_ray}
         done, restarts = run[self.backend](x, qg, d, chunks)
         a0 = next(iter(done.values()))[0]
