@@ -94,6 +94,13 @@ def validate(cfg: dict) -> None:
     ft = f.get("threads")
     if ft is not None and (isinstance(ft, bool) or not isinstance(ft, int) or ft < 1):
         raise ConfigError(f"fit.threads={ft!r} must be a positive integer or null (every core)")
+    for k in ("tube_radius", "tube_weight"):
+        v = f.get(k, 0.0)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 10:
+            raise ConfigError(f"fit.{k}={v!r} must be a number in [0, 10]")
+    if f.get("tube_radius", 0) and not cfg.get("algo", {}).get("label_jacobian", False):
+        raise ConfigError(f"fit.tube_radius={f['tube_radius']} needs algo.label_jacobian=true "
+                          "(labels with their Jacobians)")
     ik = t.get("ik_starts")
     if ik is not None and ik not in ("home", "yaw"):
         raise ConfigError(f"teacher.ik_starts={ik!r}; allowed: home, yaw, null")

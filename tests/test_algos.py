@@ -64,6 +64,19 @@ class StandInLabeller:
         return a.clamp(-1, 1).numpy(), ok.numpy()
 
 
+    def label_with_jacobian(self, x, q_goal, d_hat=None):
+        """The stand-in's label and its Jacobian with respect to x_slow (autograd)."""
+        x = torch.as_tensor(x, dtype=torch.float64)
+        qg = torch.as_tensor(q_goal, dtype=torch.float64)
+        a, ok = self.label(x.numpy(), qg.numpy())
+        f = lambda xx, gg: _pd_action(self.p, xx[None], gg[None])[0]  # noqa: E731
+        J = torch.func.vmap(torch.func.jacrev(f))(x, qg)  # [M, 2N, 6N]
+        n = self.p.n
+        cols = [6 * i + c for i in range(n) for c in range(4)]
+        J = J[..., cols] * torch.as_tensor(ok, dtype=torch.float64)[:, None, None]
+        return a, J.numpy(), ok
+
+
 class StandInFactory:
     def __init__(self, params_dict, teacher_cfg=None):
         self.params_dict = dict(params_dict)
@@ -385,3 +398,46 @@ def test_rollout_noise_keeps_the_policy_action_as_label():
     assert not torch.allclose(ro.data["action"], ro.data["teacher_action"])
     with pytest.raises(ValueError, match="demo_noise"):
         DartNoise(1.5, 4, torch.Generator())
+
+
+def test_jacobian_labels_and_tube_augmentation(tmp_path):
+    """algo.label_jacobian=true: every demonstration and DAgger label carries d a / d x_slow
+    (here the stand-in's, exact by autograd), and fit.tube_radius fits on neighbours labelled
+    a + J dx; a dataset without Jacobians is refused for the tube."""
+    from hybridrl.algos.fitting import TUBE_SIGMA, Tube
+    from hybridrl.data import load_dataset
+    from hybridrl.plant.params import presets
+
+    s, d = run(tmp_path, "jac", ["algo=dagger", "algo.demo_labels=fresh", "algo.demo_keep=all",
+                                 "algo.label_jacobian=true", "budget.dagger_rounds=1",
+                                 "algo.stop_on_plateau=false", "fit.tube_radius=0.5"])
+    p = presets(2)
+    lab = StandInLabeller(p.to_dict())
+    for k in (0, 1):
+        dk = load_dataset(d / "data" / f"round_{k}")
+        _, J, ok = lab.label_with_jacobian(dk["state"].double().numpy(),
+                                           dk["goal_q"].double().numpy())
+        assert ok.all() and dk["label_jac"].shape == (dk.batch_size[0], 32)
+        np.testing.assert_allclose(dk["label_jac"].numpy(), J.reshape(len(J), -1), rtol=1e-5,
+                                   atol=1e-6)
+    assert all(r["fit"]["tube_radius"] == 0.5 for r in s["rounds"])
+    # the neighbours: x_slow moved, p_ee recomputed by FK, label moved by J dx
+    dk = load_dataset(d / "data" / "round_0")
+    obs, tgt = dk["observation"], dk["teacher_action"]
+    tube = Tube(p, obs, tgt, dk["label_jac"], radius=0.5, clip=10.0)
+    idx = torch.arange(min(64, len(obs)))
+    o2, t2 = tube.sample(idx, torch.Generator().manual_seed(0))
+    dx = o2[:, :8] - obs[idx, :8]
+    assert (dx.std(0) / (0.5 * torch.tensor(TUBE_SIGMA * 2))).mean().item() == pytest.approx(1, abs=0.3)
+    from hybridrl.plant.kinematics import forward_kinematics
+
+    q2 = o2[:, :8].view(-1, 2, 4)[..., [0, 2]].flatten(-2)
+    torch.testing.assert_close(o2[:, 8:11], forward_kinematics(p, q2.double()).float(),
+                               atol=1e-5, rtol=0)
+    x2 = dk["state"][idx].clone().view(-1, 2, 6)
+    x2[..., :4] = o2[:, :8].view(-1, 2, 4)
+    a2, _ = lab.label(x2.view(-1, 12).double().numpy(), dk["goal_q"][idx].double().numpy())
+    # the stand-in is affine in the state, so the first-order label is its exact label there
+    np.testing.assert_allclose(t2.numpy(), a2, atol=1e-4)
+    with pytest.raises(train.ConfigError, match="algo.label_jacobian"):
+        train.validate(config(TINY + ["algo=bc", "fit.tube_radius=0.5"]))

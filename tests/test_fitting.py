@@ -107,3 +107,10 @@ def test_precision_switch_and_threads():
     with pytest.raises(ValueError, match="fit.threads"):
         with F.fit_threads(-1):
             pass
+
+
+def test_tube_needs_jacobian_labels(tmp_path):
+    cfg = _cfg("fp32", epochs=1)
+    cfg["fit"]["tube_radius"] = 0.5
+    with pytest.raises(ValueError, match="label_jac"):
+        F.fit_student(_ctx(tmp_path), cfg, _dataset(), "t", seed=0)

@@ -9,4 +9,5 @@ hard_region_rounds: null  # rounds that use hard_region (null: every round)
 dataset_in: null        # seed round 0 with a schema dataset (e.g. a BC run's data/round_0)
 demo_keep: settled
 demo_labels: relabel    # relabel (fresh teacher solves at the demo states) | executed (the held closed-loop commands) | fresh (the fresh-solve demonstrator: one solve per state on the labeller pool, its action is the label)
+label_jacobian: false   # every fresh label also carries d action / d x_slow (the KKT sensitivity; fit.tube_radius uses it)
 demo_noise: 0.0         # fresh only: DART noise, largest per-episode std of the executed action (normalized units); labels stay clean

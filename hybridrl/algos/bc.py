@@ -42,6 +42,10 @@ def demonstrations(cfg: dict, ctx: C.Context) -> tuple:
         data, stats = S.load_dataset(path), C.read_json(stats_path)
         return data, stats
     mode = cfg["algo"].get("demo_labels", "relabel")
+    jac = bool(cfg["algo"].get("label_jacobian", False))
+    if jac and mode == "executed":
+        raise ValueError("algo.label_jacobian=true needs fresh labels (demo_labels=fresh or "
+                         "relabel), not the executed commands")
     if mode not in DEMO_LABELS:
         raise ValueError(f"algo.demo_labels={mode!r}; allowed: {DEMO_LABELS}")
     if not src:
@@ -51,7 +55,8 @@ def demonstrations(cfg: dict, ctx: C.Context) -> tuple:
                                       keep=cfg["algo"].get("demo_keep", "settled"),
                                       fresh=mode == "fresh",
                                       noise=float(cfg["algo"].get("demo_noise", 0.0) or 0.0),
-                                      max_steps=b.get("demo_max_steps"))
+                                      max_steps=b.get("demo_max_steps"),
+                                      jacobian=mode == "fresh" and jac)
         if mode == "fresh":
             stats.update(demo_labels="fresh", fresh_labels=True)
     elif mode == "fresh":
@@ -63,7 +68,7 @@ def demonstrations(cfg: dict, ctx: C.Context) -> tuple:
         mode = "kept"
         stats.update(demo_labels="kept", fresh_labels=True)
     if mode == "relabel" and int(data.batch_size[0]) > 0:
-        data, rel = relabel(ctx, data)
+        data, rel = relabel(ctx, data, jacobian=jac)
         stats.update(rel)
     S.save_dataset(data, path)
     C.write_json(stats_path, stats)
@@ -81,7 +86,7 @@ def _fresh_labels(src: Path) -> bool:
     return bool(info) and (info.get("demo_labels") == "relabel" or bool(info.get("fresh_labels")))
 
 
-def relabel(ctx: C.Context, data) -> tuple:
+def relabel(ctx: C.Context, data, jacobian: bool = False) -> tuple:
     """Replace the demonstrations' teacher actions by the labeller's fresh solves at the same
     states, so that round 0 carries the same function as every DAgger round.
 
@@ -96,10 +101,12 @@ def relabel(ctx: C.Context, data) -> tuple:
         raise ValueError(f"algo.demo_labels='relabel' needs the dataset keys {missing} (the "
                          "plant state and the canonical goal); use demo_labels=executed")
     old = data.get(S.TEACHER_ACTION).clone()
-    action, ok, secs, restarts = D.label_states(ctx, data, "demo labels")
+    action, ok, secs, restarts, jac = D.label_states(ctx, data, "demo labels", jacobian)
     gap = (action - old.float())[ok]
     data = data.clone()
     data.set(S.TEACHER_ACTION, action)
+    if jac is not None:
+        data.set(S.LABEL_JAC, jac)
     data = data[ok]
     stats = {"demo_labels": "relabel", "fresh_labels": True,
              "relabel_failed_solves": int((~ok).sum()),

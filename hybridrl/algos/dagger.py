@@ -90,8 +90,11 @@ def collect_round(cfg: dict, ctx: C.Context, actor, k: int, episode_offset: int)
     if stride > 1:  # label every stride-th visited state of each episode (budget option)
         data = data[(data.get(S.STEP).squeeze(-1) % stride) == 0]
     requested = int(data.batch_size[0])
-    action, ok, secs, restarts = D.label_states(ctx, data, f"round {k} labels")
+    jac_on = bool(cfg["algo"].get("label_jacobian", False))
+    action, ok, secs, restarts, jac = D.label_states(ctx, data, f"round {k} labels", jac_on)
     data.set(S.TEACHER_ACTION, action)
+    if jac is not None:
+        data.set(S.LABEL_JAC, jac)
     data = data[ok]
     stats = {"round": k, "episodes": episodes, "visited": visited, "requested": requested,
              "label_stride": stride, "labelled": int(ok.sum()),

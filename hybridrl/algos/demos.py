@@ -43,8 +43,9 @@ class FreshTeacher:
 
     action_mode = "normalized"
 
-    def __init__(self, labeller):
+    def __init__(self, labeller, jacobian: bool = False):
         self.labeller = labeller
+        self.jacobian = bool(jacobian)
         self.failed = 0
         self.solves = 0
         self.seconds = 0.0
@@ -56,6 +57,7 @@ class FreshTeacher:
         self.last = torch.zeros(B, self.goal_q.shape[-1])
         self.goal_ok = torch.ones(B, dtype=torch.bool)
         self.ok_log = []
+        self.jac_log = []
 
     @torch.no_grad()
     def act(self, td) -> torch.Tensor:
@@ -64,10 +66,13 @@ class FreshTeacher:
             self.dead |= done.reshape(-1).bool()
         live = (~self.dead).nonzero().flatten()
         step_ok = torch.ones(self.dead.shape[0], dtype=torch.bool)
+        n2 = self.goal_q.shape[-1]  # 2N; a Jacobian row block is 2N x 4N
+        step_jac = torch.zeros(self.dead.shape[0], 2 * n2 * n2) if self.jacobian else None
         if len(live):
             workers = max(1, int(getattr(self.labeller, "workers", 1)))
             res = self.labeller.label(td.get(S.STATE)[live].double(), self.goal_q[live],
-                                      chunk_size=max(1, math.ceil(len(live) / workers)))
+                                      chunk_size=max(1, math.ceil(len(live) / workers)),
+                                      jacobian=self.jacobian)
             a = torch.as_tensor(res.action, dtype=torch.float32)
             ok = torch.as_tensor(res.ok, dtype=torch.bool)
             self.failed += int((~ok).sum())
@@ -75,7 +80,11 @@ class FreshTeacher:
             self.seconds += res.seconds
             self.last[live[ok]] = a[ok]
             step_ok[live[~ok]] = False
+            if self.jacobian:
+                step_jac[live] = torch.as_tensor(res.jac, dtype=torch.float32).flatten(1)
         self.ok_log.append(step_ok)
+        if self.jacobian:
+            self.jac_log.append(step_jac)
         return self.last.clone()
 
 
@@ -104,12 +113,14 @@ def keep_episodes(data: TensorDict, episodes) -> TensorDict:
 
 def teacher_demos(ctx: Context, episodes: int, seed: int, batch: int, progress_desc="demos",
                   keep: str = "settled", episode_offset: int = 0, fresh: bool = False,
-                  noise: float = 0.0, max_steps: int | None = None) -> tuple[TensorDict, dict]:
+                  noise: float = 0.0, max_steps: int | None = None,
+                  jacobian: bool = False) -> tuple[TensorDict, dict]:
     """Teacher rollouts on admitted goals (Algorithm 1, line 1).  keep: ``"settled"`` keeps
     settled episodes only (the paper), ``"all"`` keeps everything.  fresh: the fresh-solve
     demonstrator (``FreshTeacher`` on ``ctx.labeller``) instead of the closed-loop teacher;
     noise: DART's sigma (``DartNoise``; the labels stay clean); max_steps: a shorter episode
-    budget for the demonstrations (default the env's).  -> (dataset, stats)."""
+    budget for the demonstrations (default the env's); jacobian: the fresh demonstrator's labels
+    carry their Jacobians (``schema.LABEL_JAC``).  -> (dataset, stats)."""
     if noise and not fresh:
         raise ValueError("algo.demo_noise > 0 needs algo.demo_labels=fresh (the closed-loop "
                          "teacher's held commands are no label of a perturbed state)")
@@ -119,7 +130,9 @@ def teacher_demos(ctx: Context, episodes: int, seed: int, batch: int, progress_d
     sampler = AdmittedGoalSampler(ctx.goal_sampler, ctx.teacher().canonicalize)
     parts, stats = [], {"episodes": 0, "settled": 0, "collision": 0, "transitions": 0}
     g = torch.Generator().manual_seed(int(seed) * 7_717 + 11)
-    fresh_pol = FreshTeacher(ctx.labeller) if fresh else None
+    if jacobian and not fresh:
+        raise ValueError("algo.label_jacobian=true needs algo.demo_labels=fresh or relabel")
+    fresh_pol = FreshTeacher(ctx.labeller, jacobian) if fresh else None
     done, k = 0, 0
     bar = ctx.progress(progress_desc, episodes)
     t0 = time.perf_counter()
@@ -135,9 +148,11 @@ def teacher_demos(ctx: Context, episodes: int, seed: int, batch: int, progress_d
         sel = eps[o["settled"] & o["goal_ok"]] if keep == "settled" else eps
         d = attach_d_hat(ctx, ro.data)
         if fresh:  # a failed fresh solve is no label: drop its state
-            ok_bt = torch.stack(fresh_pol.ok_log, 1)
-            d = d[ok_bt[d.get(S.EPISODE).squeeze(-1) - (episode_offset + done),
-                        d.get(S.STEP).squeeze(-1)]]
+            e = d.get(S.EPISODE).squeeze(-1) - (episode_offset + done)
+            t = d.get(S.STEP).squeeze(-1)
+            if jacobian:
+                d.set(S.LABEL_JAC, torch.stack(fresh_pol.jac_log, 1)[e, t])
+            d = d[torch.stack(fresh_pol.ok_log, 1)[e, t]]
         parts.append(keep_episodes(d, sel.tolist()))
         stats.setdefault("plants", {}).setdefault(name, 0)
         stats["plants"][name] += B
@@ -179,11 +194,12 @@ def attach_d_hat(ctx: Context, data: TensorDict) -> TensorDict:
     return data
 
 
-def label_states(ctx: Context, data, desc: str):
+def label_states(ctx: Context, data, desc: str, jacobian: bool = False):
     """Label every state of ``data`` toward its ``goal_q`` through the labeller pool, in
     slices (for the progress bar); with the estimator teacher (``ctx.estimator``) each state's
-    ``d_hat`` goes with it.  -> (action [M, 2N] float32, ok [M] bool, seconds, worker
-    restarts)."""
+    ``d_hat`` goes with it.  jacobian: also each label's Jacobian with respect to x_slow.
+    -> (action [M, 2N] float32, ok [M] bool, seconds, worker restarts, jac [M, 8N^2] float32
+    or None)."""
     x, qg = data.get(S.STATE).double(), data.get(S.GOAL_Q).double()
     dh = None
     if ctx.estimator is not None:
@@ -195,11 +211,13 @@ def label_states(ctx: Context, data, desc: str):
     M = x.shape[0]
     lab = ctx.labeller
     step = max(1, int(getattr(lab, "chunk_size", 256)) * int(getattr(lab, "workers", 1)) * 4)
-    acts, oks, secs, restarts = [], [], 0.0, 0
+    acts, oks, jacs, secs, restarts = [], [], [], 0.0, 0
     bar = ctx.progress(desc, M)
     for i in range(0, M, step):
         res = lab.label(x[i:i + step], qg[i:i + step],
-                        None if dh is None else dh[i:i + step])
+                        None if dh is None else dh[i:i + step], jacobian=jacobian)
+        if jacobian:
+            jacs.append(torch.as_tensor(res.jac, dtype=torch.float32).flatten(1))
         acts.append(torch.as_tensor(res.action, dtype=torch.float32))
         oks.append(torch.as_tensor(res.ok, dtype=torch.bool))
         secs += res.seconds
@@ -207,6 +225,9 @@ def label_states(ctx: Context, data, desc: str):
         bar.update(len(res.ok))
         bar.set_postfix(labels_per_s=f"{len(res.ok) / max(res.seconds, 1e-9):.0f}")
     bar.close()
+    n = ctx.params.n
     if not acts:
-        return torch.zeros(0, ctx.params.nq), torch.zeros(0, dtype=torch.bool), 0.0, 0
-    return torch.cat(acts), torch.cat(oks), secs, restarts
+        return (torch.zeros(0, ctx.params.nq), torch.zeros(0, dtype=torch.bool), 0.0, 0,
+                torch.zeros(0, 8 * n * n) if jacobian else None)
+    return (torch.cat(acts), torch.cat(oks), secs, restarts,
+            torch.cat(jacs) if jacobian else None)

@@ -16,6 +16,17 @@ paper (all in ``conf/config.yaml``'s ``fit`` section):
   folded into the first layer so that the warm network computes the same function
   (``warm_start_from``).
 
+* ``fit.tube_radius`` r > 0: sensitivity-guided (tube) augmentation (Tagliabue & How 2023,
+  with the MPC's own sensitivities instead of an ancillary controller).  Every training batch
+  is doubled by perturbed neighbours of its states, dx ~ N(0, diag(r sigma)^2) on the slow
+  state x_slow with sigma = (0.02 rad, 0.2 rad/s, 2 mm, 0.02 m/s) per segment, the end-effector
+  block of the observation recomputed by forward kinematics, and labelled with the first-order
+  model of the fresh solve, clip(a + J dx) (J: the label's Jacobian ``label_jac``, the KKT
+  sensitivity of the QP with its active set fixed).  A new draw every step, so no neighbour is
+  seen twice.  Within r = 1 the first-order label matches a fresh solve within 0.02 for 87 %
+  of neighbours (../shared/studies/sensitivity_probe.md); ``fit.tube_weight`` weighs the
+  neighbours' loss against the labelled states'.
+
 ``bench_fit.py`` times ``train_step`` for each precision and thread count.
 """
 
@@ -96,6 +107,48 @@ def train_step(actor: StudentActor, opt: torch.optim.Optimizer, obs: torch.Tenso
     loss.backward()
     opt.step()
     return loss.detach()
+
+
+# ----------------------------------------------------------------------------------------------
+# tube augmentation
+# ----------------------------------------------------------------------------------------------
+TUBE_SIGMA = (0.02, 0.2, 0.002, 0.02)  # per segment: theta (rad), theta' (rad/s), L (m), L' (m/s)
+
+
+class Tube:
+    """Perturbed neighbours of labelled states, labelled by the first-order model of the
+    teacher (see the module docstring).
+
+    params: the arm; obs [M, D] with the goal env's default layout [x_slow (4N), p_ee, p_goal,
+    ...]; target [M, 2N]; jac [M, 2N * 4N] (``schema.LABEL_JAC``); radius r; clip: the targets'
+    clip.  ``sample(idx, generator) -> (obs [B, D], target [B, 2N])``.
+    """
+
+    def __init__(self, params, obs, target, jac, radius: float, clip: float):
+        n = params.n
+        if jac.shape[-1] != 8 * n * n:
+            raise ValueError(f"label_jac has width {jac.shape[-1]}, expected 8N^2 = {8 * n * n}")
+        if obs.shape[-1] < 4 * n + 6:
+            raise ValueError("fit.tube_radius needs the [x_slow, p_ee, p_goal] observation "
+                             f"layout (obs width {obs.shape[-1]} < 4N + 6)")
+        self.p, self.n, self.obs, self.target = params, n, obs, target
+        self.jac = jac.view(-1, 2 * n, 4 * n)
+        self.clip = float(clip)
+        self.sigma = float(radius) * torch.tensor(TUBE_SIGMA * n, dtype=torch.float32,
+                                                  device=obs.device)
+
+    def sample(self, idx: torch.Tensor, generator: torch.Generator | None = None):
+        from ..plant.kinematics import forward_kinematics
+
+        n = self.n
+        o = self.obs[idx].clone()
+        dx = torch.randn(len(idx), 4 * n, generator=generator).to(o.device) * self.sigma
+        o[:, :4 * n] += dx
+        xs = o[:, :4 * n].view(-1, n, 4)
+        q = torch.stack([xs[..., 0], xs[..., 2]], -1).flatten(-2)  # [theta_i, L_i] (q order)
+        o[:, 4 * n:4 * n + 3] = forward_kinematics(self.p, q.double()).to(o.dtype)
+        t = self.target[idx] + torch.einsum("bij,bj->bi", self.jac[idx], dx)
+        return o, t.clamp(-self.clip, self.clip)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -208,6 +261,15 @@ def _fit(ctx, cfg, data, tag, seed, select_fn, init, device, precision, epochs, 
     tr, va = split_by_episode(data, float(f["val_frac"]), seed)
     if len(tr) == 0:
         raise ValueError(f"fit {tag}: no training samples (dataset of {len(obs)} transitions)")
+    radius = float(f.get("tube_radius", 0.0) or 0.0)
+    tube = None
+    if radius > 0:
+        if S.LABEL_JAC not in data.keys():
+            raise ValueError(f"fit.tube_radius={radius} needs labels with Jacobians "
+                             "(algo.label_jacobian=true; the dataset has no 'label_jac')")
+        tube = Tube(ctx.params, obs, target, data.get(S.LABEL_JAC).float().to(device), radius,
+                    clip)
+        w_tube = float(f.get("tube_weight", 1.0))
     state_path = Path(ctx.run_dir) / "fits" / f"{tag}.state"
     torch.manual_seed(int(seed))
     actor = new_student(cfg, obs.shape[-1], ctx.params.n)
@@ -254,12 +316,16 @@ def _fit(ctx, cfg, data, tag, seed, select_fn, init, device, precision, epochs, 
         t0 = time.perf_counter()
         for i in range(0, len(perm), bs):
             idx = perm[i:i + bs]
-            loss = train_step(actor, opt, obs[idx], target[idx], weight[idx], precision, device)
+            o, t, w = obs[idx], target[idx], weight[idx]
+            if tube is not None:
+                oa, ta = tube.sample(idx, g)
+                o, t, w = torch.cat([o, oa]), torch.cat([t, ta]), torch.cat([w, w_tube * w])
+            loss = train_step(actor, opt, o, t, w, precision, device)
             if sched is not None:
                 sched.step()
             tot += loss * len(idx)
         t_train += time.perf_counter() - t0
-        n_train += len(perm)
+        n_train += len(perm) * (2 if tube is not None else 1)
         actor.eval()
         mse, rms = val_metrics(actor)
         rec = {"epoch": ep + 1, "train_loss": float(tot) / max(len(perm), 1), "val_mse": mse,
@@ -302,5 +368,6 @@ def _fit(ctx, cfg, data, tag, seed, select_fn, init, device, precision, epochs, 
             "select_success": st["best"].get("select_success") if st["best"] else None,
             "train_samples": int(len(tr)), "val_samples": int(len(va)),
             "precision": precision, "warm_start": init is not None,
+            "tube_radius": radius,
             "samples_per_s": n_train / t_train if t_train > 0 else None}
     return best, info

@@ -58,7 +58,9 @@ EPISODE, STEP, ROUND = "episode", "step", "round"
 REWARD, DONE, TERMINATED, TRUNCATED = "reward", "done", "terminated", "truncated"
 NEXT = "next"
 D_HAT = "d_hat"
-OPTIONAL_KEYS = {D_HAT: (lambda D, N: 2 * N, torch.float32)}
+LABEL_JAC = "label_jac"  # d teacher_action / d x_slow, [M, 2N * 4N] (row-major [2N, 4N])
+OPTIONAL_KEYS = {D_HAT: (lambda D, N: 2 * N, torch.float32),
+                 LABEL_JAC: (lambda D, N: 8 * N * N, torch.float32)}
 
 # key -> (width as a function of (D, N), dtype) ; width None means [1]
 _FLOAT, _LONG, _BOOL = torch.float32, torch.int64, torch.bool

@@ -49,18 +49,23 @@ def _maybe_die(cid, kill):
         os._exit(17)
 
 
-def _call(teacher, x, qg, d):
-    return teacher.label(x, qg) if d is None else teacher.label(x, qg, d)
+def _call(teacher, x, qg, d, jac=False):
+    """-> (action, ok, jacobian or None)."""
+    if jac:
+        a, J, ok = teacher.label_with_jacobian(x, qg, d)
+        return a, ok, np.asarray(J, dtype=np.float32)
+    a, ok = teacher.label(x, qg) if d is None else teacher.label(x, qg, d)
+    return a, ok, None
 
 
 def _rows(d, ids):
     return None if d is None else d[ids]
 
 
-def _label_chunk(cid, x, qg, kill=None, d=None):
+def _label_chunk(cid, x, qg, kill=None, d=None, jac=False):
     _maybe_die(cid, kill)
-    a, ok = _call(_TEACHER, x, qg, d)
-    return cid, np.asarray(a), np.asarray(ok, dtype=bool)
+    a, ok, J = _call(_TEACHER, x, qg, d, jac)
+    return cid, np.asarray(a), np.asarray(ok, dtype=bool), J
 
 
 @dataclass
@@ -71,6 +76,7 @@ class LabelResult:
     ok: np.ndarray  # [M] bool, False where the teacher's solve failed
     seconds: float
     restarts: int  # workers replaced during this call
+    jac: np.ndarray | None = None  # [M, 2N, 4N] d action / d x_slow (``jacobian=True``)
 
     @property
     def n_failed(self) -> int:
@@ -111,6 +117,7 @@ class Labeller:
         self._actors = None
         self._serial = None
         self._kill = None  # test hook, see _maybe_die
+        self._jac = False  # this call's jacobian flag
 
     # ------------------------------------------------------------------------------------------
     def __enter__(self):
@@ -138,11 +145,14 @@ class Labeller:
         c = int(chunk_size or self.chunk_size)
         return [order[i:i + c] for i in range(0, len(order), c)]
 
-    def label(self, x, q_goal, d_hat=None, chunk_size: int | None = None) -> LabelResult:
+    def label(self, x, q_goal, d_hat=None, chunk_size: int | None = None,
+              jacobian: bool = False) -> LabelResult:
         """Label states x [M, 6N] toward joint-space goals q_goal [M, 2N] (numpy or torch);
         d_hat [M, 2N]: the estimator teacher's estimate at each state (None: no estimator).
         chunk_size: states per task for this call (default ``self.chunk_size``; a small batch
-        labelled every env step splits as ceil(M / workers) to keep every worker busy)."""
+        labelled every env step splits as ceil(M / workers) to keep every worker busy).
+        jacobian: also return each label's Jacobian with respect to the slow state
+        (``LabelResult.jac``; the teacher's ``label_with_jacobian``)."""
         def arr(v):
             return np.asarray(v.detach().cpu() if hasattr(v, "detach") else v, dtype=np.float64)
 
@@ -160,15 +170,19 @@ class Labeller:
             raise ValueError(f"chunk_size={chunk_size!r} must be >= 1")
         chunks = self._chunks(x, qg, chunk_size)
         run = {"serial": self._run_serial, "local": self._run_local, "ray": self._run_ray}
+        self._jac = bool(jacobian)
         done, restarts = run[self.backend](x, qg, d, chunks)
-        a0 = next(iter(done.values()))[0]
+        a0, _, j0 = next(iter(done.values()))
         action = np.zeros((M, a0.shape[1]), dtype=a0.dtype)
         ok = np.zeros(M, dtype=bool)
+        jac = np.zeros((M, *j0.shape[1:]), dtype=np.float32) if jacobian else None
         for cid, ids in enumerate(chunks):
-            a, o = done[cid]
+            a, o, J = done[cid]
             action[ids] = a
             ok[ids] = o
-        return LabelResult(action, ok, time.perf_counter() - t0, restarts)
+            if jacobian:
+                jac[ids] = J
+        return LabelResult(action, ok, time.perf_counter() - t0, restarts, jac)
 
     # ------------------------------------------------------------------------------------------
     def _run_serial(self, x, qg, d, chunks):
@@ -176,8 +190,8 @@ class Labeller:
             self._serial = self.factory()
         done = {}
         for cid, ids in enumerate(chunks):
-            a, o = _call(self._serial, x[ids], qg[ids], _rows(d, ids))
-            done[cid] = (np.asarray(a), np.asarray(o, dtype=bool))
+            a, o, J = _call(self._serial, x[ids], qg[ids], _rows(d, ids), self._jac)
+            done[cid] = (np.asarray(a), np.asarray(o, dtype=bool), J)
         return done, 0
 
     def _new_pool(self):
@@ -191,7 +205,7 @@ class Labeller:
             if self._pool is None:
                 self._pool = self._new_pool()
             futs = {self._pool.submit(_label_chunk, cid, x[chunks[cid]], qg[chunks[cid]],
-                                      self._kill, _rows(d, chunks[cid])): cid
+                                      self._kill, _rows(d, chunks[cid]), self._jac): cid
                     for cid in pending_ids}
             broken = False
             remaining = set(futs)
@@ -199,8 +213,8 @@ class Labeller:
                 finished, remaining = wait(remaining, return_when=FIRST_COMPLETED)
                 for f in finished:
                     try:
-                        cid, a, o = f.result()
-                        done[cid] = (a, o)
+                        cid, a, o, J = f.result()
+                        done[cid] = (a, o, J)
                     except BrokenProcessPool:
                         broken = True
             if broken:
@@ -235,14 +249,14 @@ class Labeller:
                 w = free.pop()
                 cid = queue.pop(0)
                 ref = self._actors[w].label.remote(cid, x[chunks[cid]], qg[chunks[cid]], self._kill,
-                                                   _rows(d, chunks[cid]))
+                                                   _rows(d, chunks[cid]), self._jac)
                 inflight[ref] = (w, cid)
             ready, _ = ray.wait(list(inflight), num_returns=1)
             for ref in ready:
                 w, cid = inflight.pop(ref)
                 try:
-                    _, a, o = ray.get(ref)
-                    done[cid] = (a, o)
+                    _, a, o, J = ray.get(ref)
+                    done[cid] = (a, o, J)
                 except ray.exceptions.RayActorError as err:
                     restarts += 1
                     if restarts > self.max_restarts:
@@ -264,7 +278,7 @@ class _RayTeacher:
         torch.set_num_threads(1)
         self.teacher = factory()
 
-    def label(self, cid, x, qg, kill=None, d=None):
+    def label(self, cid, x, qg, kill=None, d=None, jac=False):
         _maybe_die(cid, kill)
-        a, ok = _call(self.teacher, x, qg, d)
-        return cid, np.asarray(a), np.asarray(ok, dtype=bool)
+        a, ok, J = _call(self.teacher, x, qg, d, jac)
+        return cid, np.asarray(a), np.asarray(ok, dtype=bool), J
