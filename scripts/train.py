@@ -271,7 +271,38 @@ def main(dcfg: DictConfig) -> None:
     except ConfigError as e:
         print(f"config error: {e}", file=sys.stderr)
         sys.exit(2)
+    print(human_summary(summary))
     print(json.dumps(summary, default=str, allow_nan=False))
+
+
+def human_summary(summary: dict) -> str:
+    """A few lines for a person: success per evaluation (pooled over seeds, Wilson 95 %
+    interval), collisions, wall time and where the export is."""
+    from hybridrl.eval.metrics import rate
+
+    ev = summary.get("evaluation") or {}
+    lines = [f"{summary.get('algo')} at N = {summary.get('arm')}, task {summary.get('task')}, "
+             f"profile {summary.get('profile')}, seed {summary.get('seed')}"]
+    for who in ("student", "teacher"):
+        rows = {k: v for k, v in ev.items() if k.startswith(who + "_")}
+        if not rows:
+            continue
+        k = sum(v["success"]["k"] for v in rows.values())
+        n = sum(v["success"]["n"] for v in rows.values())
+        kc = sum(v["collision"]["k"] for v in rows.values())
+        r = rate(k, n)
+        seeds = ", ".join(f"{name.split('seed')[-1]}: {100 * v['success']['rate']:.1f} %"
+                          for name, v in rows.items())
+        lines.append(f"  {who:8s} settled {100 * r['rate']:.1f} % [{100 * r['low']:.1f}, "
+                     f"{100 * r['high']:.1f}] on {n} goals ({seeds}); collisions {kc} of {n}")
+    w = summary.get("wall_seconds")
+    if w is not None:
+        lines.append(f"  wall time {int(w // 60)} min {int(w % 60)} s")
+    ex = summary.get("export") or {}
+    if ex.get("onnx"):
+        lines.append(f"  export: {ex.get('onnx')} (and {ex.get('pt')}, {ex.get('json')})")
+    lines.append(f"  run directory: {summary.get('run_dir')}")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -113,3 +113,18 @@ def test_resume_at_a_round_boundary_gives_the_same_aggregate(tmp_path, monkeypat
     bad["run_dir"] = str(tmp_path / "resumed")
     with pytest.raises(train.ConfigError, match="fit"):
         train.run_pipeline(bad, tmp_path / "resumed", teacher_api=StandInAPI)
+
+
+def test_human_summary_pools_seeds_with_an_interval():
+    from hybridrl.eval.metrics import rate
+
+    ev = {"student_seed1000": {"success": rate(90, 100), "collision": rate(1, 100)},
+          "student_seed2000": {"success": rate(80, 100), "collision": rate(0, 100)}}
+    text = train.human_summary({"algo": "dagger", "arm": 2, "task": "raw", "profile": "default",
+                                "seed": 0, "evaluation": ev, "wall_seconds": 125.0,
+                                "export": {"onnx": "e/student.onnx", "pt": "e/student.pt",
+                                           "json": "e/student.json"}, "run_dir": "r"})
+    lo, hi = rate(170, 200)["low"], rate(170, 200)["high"]
+    assert f"settled 85.0 % [{100 * lo:.1f}, {100 * hi:.1f}] on 200 goals" in text
+    assert "collisions 1 of 200" in text and "2 min 5 s" in text and "e/student.onnx" in text
+    assert "teacher" not in text
