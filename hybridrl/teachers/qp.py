@@ -49,6 +49,13 @@ Two backends solve the same problem:
 * ``"qpsolvers"`` (rebuilt): the sparse matrices (P, A and G) are assembled and
   ``qpsolvers.solve_problem`` is called from scratch every time (setup included), with any
   installed solver, on the same problem (G w <= h is one-sided in both).
+
+Sensitivity (``StageQP.sensitivity``, with ``keep_kkt``).  With the active set of a solution
+fixed, the minimizer is an affine function of b (dx_0, d_aff) and of the bounds; its derivative
+follows from one sparse LU of the reduced KKT matrix (active bounds fix their variables, active
+G rows join the equalities).  The active set is read from the solution's multipliers and checked
+on the exact ("polished") minimizer of that active set, which the same factorization gives:
+``teachers.sensitivity`` and ``GoalLabeller.label_with_jacobian`` chain it to the MPC's command.
 """
 
 from __future__ import annotations
@@ -62,6 +69,9 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 
 BACKENDS = ("piqp", "qpsolvers")
+# the parts of the primal-dual point kept in QPSolution.kkt (PIQP's result attribute names; x = w)
+_KKT_KEYS = ("x", "y", "z_bl", "s_bl", "z_bu", "s_bu", "z_u", "s_u")
+KKT_CACHE_SIZE = 8  # reduced-KKT factorizations a caller's cache keeps (about 0.2 MB each at N = 3)
 _PIQP_SOLVED = None  # piqp.PIQP_SOLVED, bound on first use (piqp is imported lazily)
 
 
@@ -75,6 +85,13 @@ class QPSolution:
     ``t_total`` is the wall time of ``StageQP.solve`` (s) and ``t_cpu`` the CPU time this thread
     spent in it (insensitive to preemption on a loaded machine); ``t_update``/``t_solve``/
     ``t_setup`` split it where the backend reports them (PIQP's internal timers).
+    ``kkt``: the solver's primal-dual point in the QP's internal variables (pressure in kPa), for
+    ``StageQP.active_set`` and ``StageQP.sensitivity``: x [nz] (= w), y [neq] (equalities), and for
+    each side of each inequality its multiplier z >= 0 and slack s >= 0 (s = inf where that side
+    is unbounded): z_bl, s_bl, z_bu, s_bu [nz] (variable bounds), z_u, s_u [nin] (G rows).
+    With them the data the point solves: b [neq], c [nz], h [nin], x_l, x_u [nz] (copies: the
+    QP's own arrays are overwritten by its next solve).  Empty on a failed solve and unless the
+    StageQP keeps it (``keep_kkt``).
     """
 
     ok: bool
@@ -89,6 +106,7 @@ class QPSolution:
     t_update: float = math.nan
     t_solve: float = math.nan
     extra: dict = field(default_factory=dict)
+    kkt: dict = field(default_factory=dict)
 
 
 def terminal_weight(Ad: np.ndarray, Bd: np.ndarray, Q: np.ndarray, R: np.ndarray, kind: str):
@@ -118,12 +136,14 @@ class StageQP:
     ``soft_idx`` [n_s]: the state components whose boxes are soft (None/empty: all hard), with
     exact-penalty weights ``soft_linear`` rho [n_s] > 0 and ``soft_quadratic`` mu [n_s] >= 0 (per
     unit of the component's violation: rad or m; see the module docstring).
+    ``keep_kkt``: keep every solution's primal-dual point in ``QPSolution.kkt`` (needed by
+    ``sensitivity``).
     """
 
     def __init__(self, Ad, Bd, Q, R, Qf, horizon: int, p_scale, backend: str = "piqp",
                  qp_solver: str = "piqp", num_threads: int = 1, kkt_solver: str = "sparse_multistage",
                  eps: float | None = None, solver_settings: dict | None = None,
-                 soft_idx=None, soft_linear=None, soft_quadratic=None):
+                 soft_idx=None, soft_linear=None, soft_quadratic=None, keep_kkt: bool = False):
         if backend not in BACKENDS:
             raise ValueError(f"backend={backend!r}; allowed: {BACKENDS}")
         if not (isinstance(horizon, int) and horizon >= 1):
@@ -173,6 +193,9 @@ class StageQP:
         self._xu_st = self.x_u.reshape(H, nb)
         self._xl_st[:, nu + nx:] = 0.0  # s >= 0
         self.bounds_hook = None  # test hook: f(x_l, x_u) -> None, edits the arrays in place
+        # keep each solution's primal-dual point and data in QPSolution.kkt (for sensitivity();
+        # off by default: the copies cost about 12 us a solve, 2-3 % of a hot-path solve)
+        self.keep_kkt = bool(keep_kkt)
         self._solver = None
         self.n_setups = 0
 
@@ -183,7 +206,7 @@ class StageQP:
         kw = dict(horizon=self.H, p_scale=self.s, backend=self.backend, qp_solver=self.qp_solver,
                   num_threads=self.num_threads, kkt_solver=self.kkt_solver, eps=self.eps,
                   solver_settings=self.solver_settings, soft_idx=self.soft_idx,
-                  soft_linear=self.rho, soft_quadratic=self.mu)
+                  soft_linear=self.rho, soft_quadratic=self.mu, keep_kkt=self.keep_kkt)
         kw.update(overrides)
         return StageQP(self.Ad, self.Bd_s @ S, self.Q, S @ self.R_s @ S, self.Qf, **kw)
 
@@ -344,7 +367,13 @@ class StageQP:
         if not np.isfinite(w).all():
             return self._fail("non-finite solution", **kw)
         du, dx, sl = self._unpack(w)
-        return QPSolution(True, "solved", du, dx, sl, **kw)
+        kkt = {}
+        if self.keep_kkt:
+            kkt = {k: np.array(getattr(res, k), dtype=float) for k in _KKT_KEYS}
+            for k in ("s_bl", "s_bu", "s_u"):  # PIQP reports 1e30 as an infinite bound's slack
+                kkt[k][kkt[k] >= 1e29] = np.inf
+            kkt.update(self._data_copy())
+        return QPSolution(True, "solved", du, dx, sl, kkt=kkt, **kw)
 
     def _solve_qpsolvers(self) -> QPSolution:
         import qpsolvers
@@ -371,4 +400,263 @@ class StageQP:
         if not np.all(np.isfinite(w)):
             return self._fail("non-finite solution")
         du, dx, sl = self._unpack(w)
-        return QPSolution(True, "found", du, dx, sl)
+        kkt = {}
+        if self.keep_kkt and res.y is not None and (res.z is not None or not self.ns) \
+                and res.z_box is not None:
+            # qpsolvers: one signed multiplier per box (negative on the lower side)
+            zb = np.asarray(res.z_box, dtype=float)
+            kkt = dict(x=w.copy(), y=np.asarray(res.y, dtype=float),
+                       z_bl=np.maximum(-zb, 0.0), s_bl=w - self.x_l,
+                       z_bu=np.maximum(zb, 0.0), s_bu=self.x_u - w,
+                       z_u=np.asarray(res.z if self.ns else np.zeros(0), dtype=float),
+                       s_u=h - G @ w if self.ns else np.zeros(0), **self._data_copy())
+        return QPSolution(True, "found", du, dx, sl, kkt=kkt)
+
+    def _data_copy(self) -> dict:
+        return dict(b=self.b.copy(), c=self.c.copy(), h=self.h.copy(), x_l=self.x_l.copy(),
+                    x_u=self.x_u.copy())
+
+    # ------------------------------------------------------------------------------------------
+    # sensitivity of the solution: the parametric QP with its active set fixed
+
+    def active_set(self, sol: QPSolution):
+        """The inequalities active at a solution as its interior-point multipliers read.
+
+        -> (lower [nz], upper [nz], rows [nin]) bool: variable w_j on its lower / upper bound, G
+        row r holding with equality.  An interior-point solution has z s ~ mu > 0 on every
+        inequality side; a side counts as active where its multiplier exceeds its slack, z > s,
+        both in the QP's internal variables (kPa on the pressure inputs).  Strictly
+        complementary sides are far from that threshold (z / s > 1e10 on the MPC's binding
+        boxes); ``sensitivity`` checks the reading and corrects it where it is not.
+        """
+        k = sol.kkt
+        if not (sol.ok and k):
+            raise ValueError(f"solution {sol.status!r} carries no primal-dual point (a failed "
+                             f"solve, or the StageQP had keep_kkt=False)")
+        lower = np.isfinite(k["s_bl"]) & (k["z_bl"] > k["s_bl"])
+        upper = np.isfinite(k["s_bu"]) & (k["z_bu"] > k["s_bu"])
+        upper &= ~lower | (k["z_bu"] > k["z_bl"])  # both only for x_l = x_u: the larger z
+        lower &= ~upper
+        rows = np.isfinite(k["s_u"]) & (k["z_u"] > k["s_u"])
+        return lower, upper, rows
+
+    def _kkt_template(self, cache=None):
+        """[[P, A', G'], [A, 0, 0], [G, 0, 0]] (CSR) over (w, y, z), of which every reduced KKT
+        matrix is a principal submatrix, and the stage of each of its rows [nz + neq + nin];
+        kept in ``cache`` (a dict) when given."""
+        if cache is not None and "template" in cache:
+            return cache["template"]
+        blocks = [[self.P, self.A.T], [self.A, None]]
+        if self.ns:
+            blocks = [[self.P, self.A.T, self.G.T], [self.A, None, None], [self.G, None, None]]
+        H = self.H
+        stage = np.concatenate([np.repeat(np.arange(H), self.nb), np.repeat(np.arange(H), self.nx),
+                                np.repeat(np.arange(H), 2 * self.ns)])
+        t = (sp.bmat(blocks, format="csr"), stage)
+        if cache is not None:
+            cache["template"] = t
+        return t
+
+    def _factor(self, lower, upper, rows, cache=None):
+        """Sparse LU of the reduced KKT matrix of one active set (None if it is singular), with
+        the index sets it needs; looked up in / stored to ``cache`` (a dict) when given."""
+        import scipy.sparse.linalg as spla
+
+        key, factors = None, None
+        if cache is not None:
+            key = b"".join(np.packbits(a).tobytes() for a in (lower, upper, rows))
+            factors = cache.setdefault("factors", {})
+            if key in factors:
+                return factors[key]
+        nz, neq = self.nz, self.neq
+        fixed = lower | upper
+        Fi, Bi = np.flatnonzero(~fixed), np.flatnonzero(fixed)
+        Ri = np.flatnonzero(rows)
+        keep = np.concatenate([Fi, nz + np.arange(neq), nz + neq + Ri])
+        T, stage = self._kkt_template(cache)
+        # factorized in stage order (each stage's variables, its equalities and G rows): the
+        # matrix is then banded and SuperLU's natural ordering has the least fill (0.7 ms
+        # against 1.1 ms for MMD at N = 3)
+        perm = np.argsort(stage[keep], kind="stable")
+        Kk = T[keep[perm]].tocsc()
+        try:
+            lu = spla.splu(Kk[:, keep[perm]], permc_spec="NATURAL")
+            f = dict(lu=lu, Fi=Fi, Bi=Bi, Ri=Ri, keep_p=keep[perm], perm=perm, C=Kk[:, Bi])
+        except RuntimeError:  # singular: the active constraints are linearly dependent
+            f = None
+        if factors is not None:
+            if len(factors) >= KKT_CACHE_SIZE:
+                factors.pop(next(iter(factors)))  # the oldest
+            factors[key] = f
+        return f
+
+    def _polish(self, sol, lower, upper, rows, param=None, cache=None):
+        """Solve the equality-constrained QP of one active set (and, with ``param`` = (db
+        [neq, p], dw_bound [nz, p]), its parameter derivative) with one sparse LU.
+
+        -> None if the reduced KKT matrix is singular, else dict: w [nz] (the minimizer with the
+        active sides held as equalities), g [nz] = P w + c + A' y + G_a' z_a (the bound
+        multipliers: z_bl = g on lower-active, z_bu = -g on upper-active variables), z_rows
+        [n_active_rows], dw [nz, p] (or None).
+        """
+        f = self._factor(lower, upper, rows, cache)
+        if f is None:
+            return None
+        k = sol.kkt
+        nz, neq = self.nz, self.neq
+        Fi, Bi, Ri, perm, C = f["Fi"], f["Bi"], f["Ri"], f["perm"], f["C"]
+        w_B = np.where(lower, k["x_l"], k["x_u"])[Bi]
+        r0 = np.concatenate([-k["c"], k["b"], k["h"]])[f["keep_p"]] - C @ w_B
+        R = r0[:, None]
+        if param is not None:
+            db, dwb = param
+            rp = np.zeros((perm.size, db.shape[1]))
+            rp[Fi.size:Fi.size + neq] = db
+            rp = rp[perm] - C @ dwb[Bi]
+            R = np.column_stack([r0, rp])
+        Xp = f["lu"].solve(R)
+        X = np.empty_like(Xp)
+        X[perm] = Xp  # back to the order of keep: free variables, equalities, active rows
+        w = np.empty(nz)
+        w[Fi], w[Bi] = X[:Fi.size, 0], w_B
+        y = X[Fi.size:Fi.size + neq, 0]
+        z_rows = X[Fi.size + neq:, 0]
+        g = self.P @ w + k["c"] + self.A.T @ y
+        if Ri.size:
+            g += self.G[Ri].T @ z_rows
+        dw = None
+        if param is not None:
+            dw = np.empty((nz, R.shape[1] - 1))
+            dw[Fi], dw[Bi] = X[:Fi.size, 1:], param[1][Bi]
+        return dict(w=w, g=g, z_rows=z_rows, dw=dw)
+
+    def sensitivity(self, sol: QPSolution, d_dx0=None, d_daff=None, d_ulo=None, d_uhi=None,
+                    max_corrections: int = 8, tol: float = 1e-9, cache: dict | None = None
+                    ) -> "QPSensitivity":
+        """Derivative of the first input du_0 of ``sol`` with respect to p parameters.
+
+        The arguments are the parameters' derivatives of ``set_data``'s inputs (SI units, None:
+        zero): d_dx0 [n_x, p] (dx_0, which enters b[:n_x] = Ad dx_0), d_daff [n_x, p] (the affine
+        term, in every stage's b), d_ulo, d_uhi [n_u, p] (the stage-invariant input boxes).
+        The state boxes, h and c are taken as constant.
+
+        With the active set fixed the minimizer is that of the equality-constrained QP in which
+        the active sides hold as equalities, an affine function of the data (b, the bounds);
+        differentiating its KKT conditions gives, for the free variables F (the active bounds
+        fix the others, B, at their bounds, dw_B = their bounds' derivatives):
+
+            [P_FF  A_F'  G_aF'] [dw_F]   [-P_FB dw_B        ]
+            [A_F   0     0    ] [dy  ] = [db - A_B dw_B     ]
+            [G_aF  0     0    ] [dz_a]   [dh_a - G_aB dw_B  ]
+
+        one sparse LU factorization (``scipy.sparse.linalg.splu``) and 1 + p right-hand sides.
+        The first right-hand side solves the equality-constrained QP itself on the data kept
+        in ``sol.kkt`` (the "polished" solution), which checks the active set read from the
+        multipliers (``active_set``): the polished multipliers of the active sides must be
+        >= 0 and the inactive sides must hold, to ``tol`` relative (to the largest multiplier,
+        resp. 1 + |bound|).  Where they do not (an interior-point solve that stopped with
+        some z and s both small, e.g. a soft-box solve after many iterations), the offending
+        sides are switched (a primal-dual active-set step) and the system solved again, at
+        most ``max_corrections`` times; ``QPSensitivity.corrections`` counts them.
+
+        The derivative is one-sided where a side is weakly active (z = s = 0) and undefined
+        where the active set changes; it is that of the exact minimizer, which the interior
+        point approximates to ``QPSensitivity.gap``.
+
+        ``cache``: a dict (empty at first) that the caller keeps while it differentiates
+        several solutions of this QP, one per StageQP: it holds the KKT matrix's template and
+        up to ``KKT_CACHE_SIZE`` factorizations by active set (oldest dropped), so solutions
+        that share an active set share one factorization.  None: nothing is kept.
+
+        -> QPSensitivity with du0 [n_u, p] in SI units (N m and Pa per unit of each parameter).
+        """
+        cols = [a for a in (d_dx0, d_daff, d_ulo, d_uhi) if a is not None]
+        if not cols:
+            raise ValueError("sensitivity needs at least one of d_dx0, d_daff, d_ulo, d_uhi")
+        npar = np.shape(cols[0])[1]
+        H, nx, nu, nb = self.H, self.nx, self.nu, self.nb
+        for name, a, nr in (("d_dx0", d_dx0, nx), ("d_daff", d_daff, nx), ("d_ulo", d_ulo, nu),
+                            ("d_uhi", d_uhi, nu)):
+            if a is not None and np.shape(a) != (nr, npar):
+                raise ValueError(f"{name} has shape {np.shape(a)}, expected {(nr, npar)}")
+        # the data's derivatives: b (dx_0 in the first stage, d_aff in every stage) and the
+        # input bounds, in the internal variables (du / s)
+        db = np.zeros((self.neq, npar))
+        if d_dx0 is not None:
+            db[:nx] += self.Ad @ np.asarray(d_dx0, dtype=float)
+        if d_daff is not None:
+            db.reshape(H, nx, npar)[:] += np.asarray(d_daff, dtype=float)
+        dxl = np.zeros((self.nz, npar))
+        dxu = np.zeros((self.nz, npar))
+        if d_ulo is not None:
+            dxl.reshape(H, nb, npar)[:, :nu] = np.asarray(d_ulo, dtype=float) / self.s[:, None]
+        if d_uhi is not None:
+            dxu.reshape(H, nb, npar)[:, :nu] = np.asarray(d_uhi, dtype=float) / self.s[:, None]
+
+        k = sol.kkt
+        lower, upper, rows = self.active_set(sol)
+        xl, xu, h = k["x_l"], k["x_u"], k["h"]
+        Gm = self.G if self.ns else None
+        corrections, consistent, out = 0, False, None
+        while True:
+            param = (db, np.where(lower[:, None], dxl, dxu))
+            out = self._polish(sol, lower, upper, rows, param, cache)
+            if out is None:
+                break
+            w, g = out["w"], out["g"]
+            z_all = np.concatenate([g[lower], -g[upper], out["z_rows"]])
+            zt = tol * max(1.0, float(np.abs(z_all).max(initial=0.0)))
+            free = ~(lower | upper)
+            drop_l, drop_u = lower & (g < -zt), upper & (-g < -zt)
+            add_l = free & (xl - w > tol * (1 + np.abs(xl)))
+            add_u = free & (w - xu > tol * (1 + np.abs(xu)))
+            drop_r = np.zeros_like(rows)
+            add_r = np.zeros_like(rows)
+            if self.ns:
+                drop_r[np.flatnonzero(rows)] = out["z_rows"] < -zt
+                add_r = ~rows & (Gm @ w - h > tol * (1 + np.abs(h)))
+            if not (drop_l.any() or drop_u.any() or add_l.any() or add_u.any()
+                    or drop_r.any() or add_r.any()):
+                consistent = True
+                break
+            if corrections == max_corrections:
+                break
+            corrections += 1
+            lower = (lower & ~drop_l) | add_l
+            upper = (upper & ~drop_u) | add_u
+            rows = (rows & ~drop_r) | add_r
+        margin = []
+        for z, s_ in (("z_bl", "s_bl"), ("z_bu", "s_bu"), ("z_u", "s_u")):
+            fin = np.isfinite(k[s_])
+            margin.append(np.log10(np.maximum(k[z][fin], 1e-300) / np.maximum(k[s_][fin], 1e-300)))
+        margin = float(np.abs(np.concatenate(margin)).min(initial=np.inf))
+        if out is None or not consistent:
+            return QPSensitivity(np.full((nu, npar), np.nan), False, math.nan, margin, corrections,
+                                 (lower, upper, rows))
+        gap = float(np.max(np.abs(out["w"] - k["x"])))
+        return QPSensitivity(out["dw"][:nu] * self.s[:, None], True, gap, margin, corrections,
+                             (lower, upper, rows), out["w"])
+
+
+@dataclass
+class QPSensitivity:
+    """``StageQP.sensitivity``'s result.
+
+    du0 [n_u, p]: d du_0 / d parameters (SI: N m and Pa per parameter unit; NaN when ``ok`` is
+    False: a singular reduced KKT matrix, or no consistent active set within the allowed
+    corrections).  gap: max |w_polished - w_IP| over the decision vector (internal variables:
+    N m, kPa, rad, rad/s, m, m/s): how far the interior-point solution is from the exact
+    minimizer of that active set.  margin: the smallest |log10(z / s)| over the solution's
+    inequality sides (how clearly the multipliers read the active set; near 0 some side is
+    ambiguous).  corrections: active-set switches the check needed (0: the multipliers' reading
+    was consistent).  active: (lower [nz], upper [nz], rows [nin]) the active set used.
+    w [nz]: the polished (exact) minimizer, internal variables.
+    """
+
+    du0: np.ndarray
+    ok: bool
+    gap: float
+    margin: float
+    corrections: int
+    active: tuple
+    w: np.ndarray | None = None
