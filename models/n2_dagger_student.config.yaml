@@ -1,5 +1,5 @@
 seed: 0
-run_dir: /tmp/runs/n2_relabel
+run_dir: runs/n2_dart
 resume: false
 progress: true
 threads: 1
@@ -15,11 +15,15 @@ fit:
   lr_schedule: cosine
   lr_min: 1.0e-05
   batch_size: 2048
-  epochs: 25
+  epochs: 100
   target_clip: 0.999
   w_h: 6.0
   val_frac: 0.1
   select: last
+  device: auto
+  precision: auto
+  threads: null
+  warm_start: true
   select_every: 5
   select_episodes: 100
 env:
@@ -27,12 +31,17 @@ env:
   obs_sincos: false
   pressure_model: dynamic
   max_steps: 500
+  history: 1
+  history_stride: 1
+  history_actions: true
+  train_plants:
+  - nominal
 labeller:
   backend: local
   workers: null
   chunk_size: 256
 eval:
-  teacher: true
+  teacher: false
   final: true
   export: true
 algo:
@@ -43,9 +52,10 @@ algo:
   stop_on_plateau: true
   hard_region: null
   hard_region_rounds: null
-  dataset_in: /tmp/runs/n2_paper/data/round_0
-  demo_keep: settled
-  demo_labels: relabel
+  dataset_in: null
+  demo_keep: all
+  demo_labels: fresh
+  demo_noise: 0.3
 arm:
   'n': 2
 task:
@@ -66,10 +76,11 @@ teacher:
 budget:
   name: paper
   demo_episodes: 3400
+  demo_max_steps: 200
   dagger_rounds: 2
   dagger_episodes: 1000
   label_stride: 1
-  epochs: 25
+  epochs: 100
   round_eval_episodes: 500
   eval_episodes: 500
   eval_seeds:
