@@ -33,7 +33,7 @@ fit:                   # supervised fitting (BC, every DAgger round)
   device: auto         # auto (CUDA when present) | cpu | cuda
   precision: auto      # auto (bf16 where the CPU has AMX / AVX512-BF16, else fp32) | bf16 | fp32 (autocast; weights, exports, evaluation fp32)
   threads: null        # torch threads during a fit (null: every core; the labeller pool idles meanwhile)
-  warm_start: false    # DAgger: start each round's fit from the previous round's student (else from scratch, the paper)
+  warm_start: true     # DAgger: start each round's fit from the previous round's student (false: from scratch, the paper)
   tube_radius: 0.0     # > 0: tube augmentation, neighbours dx ~ N(0, (r sigma)^2) labelled a + J dx (needs algo.label_jacobian=true)
   tube_weight: 1.0     # weight of the neighbours' loss against the labelled states'
   select_every: 5      # epochs between held-out rollouts when select=success

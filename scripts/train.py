@@ -117,6 +117,11 @@ def validate(cfg: dict) -> None:
         raise ConfigError(f"algo.demo_noise={dn!r} must be a number in [0, 1]")
     if dn > 0 and dl != "fresh":
         raise ConfigError(f"algo.demo_noise={dn} needs algo.demo_labels=fresh")
+    if dl == "fresh" and t.get("estimator") and name in ("bc", "dagger") \
+            and not cfg.get("algo", {}).get("dataset_in"):
+        raise ConfigError("algo.demo_labels=fresh does not support teacher.estimator=true (its "
+                          "labels need the estimate of a closed-loop trajectory): set "
+                          "algo.demo_labels=relabel algo.demo_noise=0")
     dms = cfg.get("budget", {}).get("demo_max_steps")
     if dms is not None and (isinstance(dms, bool) or not isinstance(dms, int) or dms < 1):
         raise ConfigError(f"budget.demo_max_steps={dms!r} must be a positive integer or null")

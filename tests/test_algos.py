@@ -340,9 +340,10 @@ def test_demo_relabelling_replaces_the_held_commands_by_fresh_solves(tmp_path):
     from hybridrl.data import load_dataset
     from hybridrl.plant.params import presets
 
-    common = ["algo=bc", "algo.demo_keep=all", "eval.final=false", "eval.export=false"]
+    common = ["algo=bc", "algo.demo_keep=all", "eval.final=false", "eval.export=false",
+              "algo.demo_noise=0"]
     s_ex, d_ex = run(tmp_path, "ex", common + ["algo.demo_labels=executed"])
-    s_re, d_re = run(tmp_path, "re", common)  # default: relabel
+    s_re, d_re = run(tmp_path, "re", common + ["algo.demo_labels=relabel"])
     ex, re = load_dataset(d_ex / "data" / "round_0"), load_dataset(d_re / "data" / "round_0")
     st = s_re["demos"]
     assert st["demo_labels"] == "relabel" and st["relabel_failed_solves"] > 0
@@ -357,7 +358,7 @@ def test_demo_relabelling_replaces_the_held_commands_by_fresh_solves(tmp_path):
     with pytest.raises(train.ConfigError, match="algo.demo_labels"):
         train.validate(config(TINY + ["algo=bc", "algo.demo_labels=fresher"]))
     with pytest.raises(train.ConfigError, match="algo.demo_noise"):
-        train.validate(config(TINY + ["algo=bc", "algo.demo_noise=0.1"]))
+        train.validate(config(TINY + ["algo=bc", "algo.demo_labels=relabel", "algo.demo_noise=0.1"]))
 
 
 def test_fresh_demonstrator_with_dart_noise_labels_clean_actions(tmp_path):
@@ -424,7 +425,7 @@ def test_jacobian_labels_and_tube_augmentation(tmp_path):
     # the neighbours: x_slow moved, p_ee recomputed by FK, label moved by J dx
     dk = load_dataset(d / "data" / "round_0")
     obs, tgt = dk["observation"], dk["teacher_action"]
-    tube = Tube(p, obs, tgt, dk["label_jac"], radius=0.5, clip=10.0)
+    tube = Tube(p, obs, tgt, dk["label_jac"], radius=0.5, clip=1.0)  # the stand-in clamps at 1
     idx = torch.arange(min(64, len(obs)))
     o2, t2 = tube.sample(idx, torch.Generator().manual_seed(0))
     dx = o2[:, :8] - obs[idx, :8]

@@ -130,6 +130,7 @@ def test_dagger_distills_the_estimator_teacher_into_a_history_student(tmp_path):
 
     summary, rd = run(tmp_path, "hist", [
         "algo=dagger", "budget.dagger_rounds=1", "teacher.estimator=true",
+        "algo.demo_labels=relabel", "algo.demo_noise=0",
         "teacher.gate_radius=0.5", "env.history=3", "env.history_stride=2",
         "env.train_plants=[nominal,payload0.25]", "budget.rollout_batch=3",
         "algo.demo_keep=all", "algo.stop_on_plateau=false"], api=None)

@@ -71,7 +71,7 @@ def test_good_config_validates_and_profiles_differ():
     paper, default = config(["profile=paper"])["budget"], config([])["budget"]
     assert paper["dagger_episodes"] == 1000 and paper["epochs"] == 100
     assert paper["eval_seeds"] == [1000, 2000] and paper["eval_episodes"] == 500
-    assert default["dagger_rounds"] == 2
+    assert default["dagger_rounds"] == 1 and default["demo_episodes"] < paper["demo_episodes"]
     assert config(["arm=n3"])["student"]["widths"] == [1024, 1024, 1024]
 
 

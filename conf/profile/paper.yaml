@@ -3,7 +3,7 @@
 # 500 episodes at two evaluation seeds).
 name: paper
 demo_episodes: 3400
-demo_max_steps: null       # episode budget of the demonstrations (null: env.max_steps)
+demo_max_steps: 200        # episode budget of the demonstrations (null: env.max_steps; the teacher settles in ~80 steps)
 dagger_rounds: 2
 dagger_episodes: 1000
 label_stride: 1

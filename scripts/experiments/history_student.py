@@ -70,6 +70,9 @@ def train_cmd(run: Path, n: int, task: str, scale: dict, h: int, stride: int, ac
               plants: list, extra: list) -> list:
     return [PY, str(ROOT / "scripts" / "train.py"), "algo=dagger", f"arm=n{n}", f"task={task}",
             f"run_dir={run}", "teacher.estimator=true", f"env.history={h}",
+            # the estimator teacher's labels carry the estimate of the visited trajectory:
+            # the closed-loop demonstrations relabelled (the fresh demonstrator has none)
+            "algo.demo_labels=relabel", "algo.demo_noise=0", "algo.demo_keep=settled",
             f"env.history_stride={stride}", f"env.history_actions={str(actions).lower()}",
             f"env.train_plants=[{','.join(plants)}]",
             f"student.widths={scale['widths']}", f"student.encode={scale['encode']}",
