@@ -129,3 +129,16 @@ def test_rollout3d(figures, tmp_path):
     res = figures.plot_rollout3d(traj, p, tmp_path / "r3d", snapshots=3)
     _written(res["files"])
     assert res["snapshots"] == [0, 6, 12]
+
+
+def test_labels_plot_uses_the_aggregate_as_labels_spent(figures, tmp_path):
+    rounds = [{"round": 0, "aggregate": 1000, "success": 0.5},
+              {"round": 1, "aggregate": 1500, "labelled": 500, "success": 0.8}]
+    (tmp_path / "s.json").write_text(json.dumps({"rounds": rounds}))
+    res = figures.main(["labels", "--run", f"a={tmp_path / 's.json'}:100",
+                        "--out", str(tmp_path / "lab")])
+    assert res["curves"]["a"] == [{"labels": 1000, "success": 0.5},
+                                  {"labels": 1500, "success": 0.8}]
+    assert all(Path(f).exists() for f in res["files"])
+    with pytest.raises(SystemExit, match="LABEL=PATH:HELDOUT_EPISODES"):
+        figures.main(["labels", "--run", "nocolon", "--out", str(tmp_path / "x")])

@@ -573,6 +573,60 @@ def _cmd_rollout3d(a):
             "p_goal_m": traj["p_goal"].tolist()}
 
 
+# ---------------------------------------------------------------------------------------------
+# held-out success against labels
+# ---------------------------------------------------------------------------------------------
+def label_curve(rounds: list) -> list[tuple[int, float]]:
+    """(cumulative labels, held-out success) per round of a DAgger run's ``rounds`` records:
+    every sample of the aggregate is one fresh teacher solve (relabelled or fresh-solve
+    demonstrations, labelled student states), so the aggregate size is the labels spent."""
+    return [(int(r["aggregate"]), float(r["success"])) for r in rounds if "success" in r]
+
+
+def plot_labels(curves: dict, stem, title: str | None = None) -> dict:
+    """curves: {label: (rounds, heldout_episodes)} -> held-out success vs cumulative labels,
+    one line per run with Wilson 95 % bars, round numbers annotated."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    out = {}
+    for i, (name, (rounds, n)) in enumerate(curves.items()):
+        pts = label_curve(rounds)
+        xs = np.array([x for x, _ in pts], dtype=float)
+        ys = np.array([y for _, y in pts])
+        lo_hi = [wilson_interval(int(round(y * n)), n) for y in ys]
+        err = np.array([[y - lo, hi - y] for y, (lo, hi) in zip(ys, lo_hi)]).T
+        ax.errorbar(xs / 1e3, 100 * ys, yerr=100 * err, marker="o", capsize=3, label=name,
+                    color=f"C{i}")
+        for k, (x, y) in enumerate(zip(xs, ys)):
+            ax.annotate(f"r{k}", (x / 1e3, 100 * y), textcoords="offset points",
+                        xytext=(4, -12), fontsize=8, color=f"C{i}")
+        out[name] = [{"labels": int(x), "success": float(y)} for x, y in zip(xs, ys)]
+    ax.set_xlabel("cumulative teacher labels (thousands)")
+    ax.set_ylabel("held-out settled success (%)")
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    if title:
+        ax.set_title(title)
+    return {"curves": out, "files": save(fig, stem)}
+
+
+def _cmd_labels(a):
+    curves = {}
+    for item in a.run:
+        try:
+            name, rest = item.split("=", 1)
+            path, n = rest.rsplit(":", 1)
+            n = int(n)
+        except ValueError:
+            raise SystemExit(f"--run {item!r}: expected LABEL=PATH:HELDOUT_EPISODES") from None
+        rounds = json.loads(Path(path).read_text()).get("rounds")
+        if not rounds:
+            raise SystemExit(f"--run {item!r}: {path} has no 'rounds' (a train.py summary or a "
+                             "dagger_state.json)")
+        curves[name] = (rounds, n)
+    return plot_labels(curves, a.out, a.title)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -607,6 +661,13 @@ def main(argv=None):
     s.add_argument("--title", default=None)
     s.add_argument("--out", default=str(FIG_DIR / "distill_n2"))
     s.set_defaults(fn=_cmd_distill)
+    s = sub.add_parser("labels", help="held-out success against cumulative teacher labels")
+    s.add_argument("--run", action="append", required=True, metavar="LABEL=PATH:EPISODES",
+                   help="a train.py summary or dagger_state.json and its held-out episodes per "
+                        "round (repeatable)")
+    s.add_argument("--title", default=None)
+    s.add_argument("--out", default=str(FIG_DIR / "labels_n2"))
+    s.set_defaults(fn=_cmd_labels)
     s = sub.add_parser("rollout3d", help="one episode of an exported student in 3-D")
     s.add_argument("--policy", required=True)
     s.add_argument("--n", type=int, default=None, help="N (checked against the export)")
