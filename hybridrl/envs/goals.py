@@ -9,11 +9,17 @@ beside ``UniformGoalSampler`` by later issues)::
 
 ``generator`` is the caller's ``torch.Generator`` (the env's own one), so that a seeded env draws
 the same goals on every run.  Samplers never touch the global RNG.
+
+Two wrappers narrow any sampler for training: ``AdmittedGoalSampler`` keeps the goals the
+teacher's canonicalization admits (q_goal := Canon(p_goal)), ``RegionGoalSampler`` the goals of a
+hard region given by thresholds on ``goal_features`` (reach, bend, base yaw).
 """
 
 from __future__ import annotations
 
 import math
+
+import numpy as np
 
 import torch
 
@@ -201,3 +207,98 @@ def admission_rates(p: ArmParams, n: int = 400, seed: int = 0) -> dict:
 # "raw" is the paper's name for the uniform distribution (tasks raw | narrow | widened)
 GOAL_SAMPLERS = {"uniform": UniformGoalSampler, "raw": UniformGoalSampler,
                  "narrow": NarrowGoalSampler, "widened": WidenedGoalSampler}
+
+
+# ---------------------------------------------------------------------------------------------
+# goal features and the samplers that wrap a task's sampler (teacher-admitted goals, hard regions)
+# ---------------------------------------------------------------------------------------------
+def goal_features(p, p_goal, q_goal) -> dict:
+    """Diagnostic coordinates of goals and their canonical postures (the one definition, also
+    used by hard-region DAgger, ``RegionGoalSampler``, and the failure diagnostic).
+
+    reach: |p_goal| (m, from the base origin); bend: norm of the pitch-joint angles of q_goal
+    (rad); base_yaw: |theta_1| of q_goal (rad).  p_goal: [G, 3], q_goal: [G, 2N], torch or
+    numpy -> {name: [G]} of the same kind.
+    """
+    as_np = isinstance(p_goal, np.ndarray)
+    pg = torch.as_tensor(p_goal, dtype=torch.float64)
+    th = torch.as_tensor(q_goal, dtype=torch.float64)[..., 0::2]
+    pitch = [i for i in range(p.n) if p.is_pitch(i)]
+    bend = th[..., pitch].norm(dim=-1) if pitch else torch.zeros_like(th[..., 0])
+    out = {"reach": pg.norm(dim=-1), "bend": bend, "base_yaw": th[..., 0].abs()}
+    return {k: v.numpy() for k, v in out.items()} if as_np else out
+
+
+class AdmittedGoalSampler:
+    """Goals of ``base`` that the teacher's canonicalization admits, with q_goal := Canon(p_goal).
+
+    ``canonicalize(p_goal [G, 3]) -> (q_goal [G, 2N], ok [G])``.  Rejection-samples the base
+    sampler in batches; ``n_drawn``/``n_rejected`` count draws.  Used for every *training*
+    rollout, so that the env's ``goal_q`` is the canonical posture the teacher tracks (the
+    labels of Algorithm 1, line 2).
+    """
+
+    def __init__(self, base, canonicalize, max_rounds: int = 50):
+        self.base, self.canonicalize, self.max_rounds = base, canonicalize, int(max_rounds)
+        self.n_drawn = self.n_rejected = 0
+
+    def sample(self, n: int, generator=None, dtype=torch.float32, device=None):
+        def draw(m):
+            p, _ = self.base.sample(m, generator, dtype=torch.float64, device=device)
+            q, ok = self.canonicalize(p.double().cpu().numpy())
+            ok = torch.as_tensor(np.asarray(ok), dtype=torch.bool)
+            self.n_drawn += m
+            self.n_rejected += int((~ok).sum())
+            return p, torch.as_tensor(np.asarray(q), dtype=torch.float64), ok
+
+        p, q, _ = rejection_sample(draw, n, lambda r: max(r, 4) + r // 8, self.max_rounds,
+                                   lambda k, d: f"the teacher admitted {k} of {d} goals drawn")
+        return p.to(dtype), q.to(dtype)
+
+
+class RegionGoalSampler:
+    """Hard-region goals: rejection-samples ``base`` for goals inside a region given by
+    thresholds on ``goal_features`` (paper: "reach below 0.317 m or bend above 0.6 rad").
+
+    region: dict with any of ``reach_max``, ``reach_min`` (m), ``bend_min``, ``bend_max``,
+    ``yaw_min``, ``yaw_max`` (rad) and ``combine`` ("any": a goal inside any threshold counts,
+    "all": inside every one).  Wrap the ``AdmittedGoalSampler`` so that bend is measured on the
+    canonical posture.
+    """
+
+    KEYS = {"reach_max": ("reach", "lt"), "reach_min": ("reach", "gt"),
+            "bend_min": ("bend", "gt"), "bend_max": ("bend", "lt"),
+            "yaw_min": ("base_yaw", "gt"), "yaw_max": ("base_yaw", "lt")}
+
+    def __init__(self, base, params: ArmParams, region: dict, max_rounds: int = 200):
+        region = {k: v for k, v in dict(region).items() if v is not None}
+        combine = region.pop("combine", "any")
+        unknown = set(region) - set(self.KEYS)
+        if unknown:
+            raise ValueError(f"algo.hard_region has unknown keys {sorted(unknown)}; allowed: "
+                             f"{sorted(self.KEYS) + ['combine']}")
+        if not region:
+            raise ValueError("algo.hard_region needs at least one threshold "
+                             f"({sorted(self.KEYS)})")
+        if combine not in ("any", "all"):
+            raise ValueError(f"algo.hard_region.combine={combine!r}; allowed: 'any', 'all'")
+        self.base, self.params, self.region, self.combine = base, params, region, combine
+        self.max_rounds = int(max_rounds)
+
+    def inside(self, p_goal, q_goal) -> torch.Tensor:
+        f = goal_features(self.params, p_goal.double(), q_goal.double())
+        tests = []
+        for k, v in self.region.items():
+            name, op = self.KEYS[k]
+            tests.append(f[name] < v if op == "lt" else f[name] > v)
+        t = torch.stack(tests)
+        return t.any(0) if self.combine == "any" else t.all(0)
+
+    def sample(self, n: int, generator=None, dtype=torch.float32, device=None):
+        def draw(m):
+            p, q = self.base.sample(m, generator, dtype=torch.float64, device=device)
+            return p, q, self.inside(p, q)
+
+        p, q, _ = rejection_sample(draw, n, lambda r: max(2 * r, 8), self.max_rounds,
+                                   lambda k, d: f"hard region {self.region} accepted {k} of {d} goals")
+        return p.to(dtype), q.to(dtype)

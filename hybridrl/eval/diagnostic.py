@@ -13,26 +13,9 @@ success falls clearly below the rest, as thresholds in ``algo.hard_region``'s ke
 from __future__ import annotations
 
 import numpy as np
-import torch
 
+from ..envs.goals import goal_features  # noqa: F401  (the one definition, re-exported)
 from .protocol import OUTCOMES, SETTLED
-
-
-def goal_features(p, p_goal, q_goal) -> dict:
-    """Diagnostic coordinates of goals and their canonical postures (the one definition, also
-    used by hard-region DAgger, ``algos.common.RegionGoalSampler``).
-
-    reach: |p_goal| (m, from the base origin); bend: norm of the pitch-joint angles of q_goal
-    (rad); base_yaw: |theta_1| of q_goal (rad).  p_goal: [G, 3], q_goal: [G, 2N], torch or
-    numpy -> {name: [G]} of the same kind.
-    """
-    as_np = isinstance(p_goal, np.ndarray)
-    pg = torch.as_tensor(p_goal, dtype=torch.float64)
-    th = torch.as_tensor(q_goal, dtype=torch.float64)[..., 0::2]
-    pitch = [i for i in range(p.n) if p.is_pitch(i)]
-    bend = th[..., pitch].norm(dim=-1) if pitch else torch.zeros_like(th[..., 0])
-    out = {"reach": pg.norm(dim=-1), "bend": bend, "base_yaw": th[..., 0].abs()}
-    return {k: v.numpy() for k, v in out.items()} if as_np else out
 
 
 # failing-region thresholds in the hard-region config's vocabulary (algo.hard_region)

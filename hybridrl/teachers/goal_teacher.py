@@ -31,7 +31,6 @@ from collections import OrderedDict
 import numpy as np
 import torch
 
-from ..actions import commands_to_action
 from ..plant.kinematics import forward_kinematics
 from ..plant.params import ArmParams
 from .estimator import DisturbanceEstimator
