@@ -1,5 +1,5 @@
 seed: 0
-run_dir: /tmp/runs/n3_relabel
+run_dir: runs/n3w_dart
 resume: false
 progress: true
 threads: 1
@@ -16,11 +16,17 @@ fit:
   lr_schedule: cosine
   lr_min: 1.0e-05
   batch_size: 2048
-  epochs: 20
+  epochs: 100
   target_clip: 0.999
   w_h: 6.0
   val_frac: 0.1
   select: last
+  device: auto
+  precision: auto
+  threads: null
+  warm_start: true
+  tube_radius: 0.0
+  tube_weight: 1.0
   select_every: 5
   select_episodes: 100
 env:
@@ -28,6 +34,11 @@ env:
   obs_sincos: false
   pressure_model: dynamic
   max_steps: 500
+  history: 1
+  history_stride: 1
+  history_actions: true
+  train_plants:
+  - nominal
 labeller:
   backend: local
   workers: null
@@ -38,15 +49,17 @@ eval:
   export: true
 algo:
   name: dagger
-  rounds: 3
-  label_stride: 2
+  rounds: 2
+  label_stride: 1
   beta: 0.0
   stop_on_plateau: true
   hard_region: null
   hard_region_rounds: null
-  dataset_in: /tmp/runs/n3_widened/data/round_0
-  demo_keep: settled
-  demo_labels: relabel
+  dataset_in: null
+  demo_keep: all
+  demo_labels: fresh
+  label_jacobian: false
+  demo_noise: 0.3
 arm:
   'n': 3
 task:
@@ -65,18 +78,19 @@ teacher:
   hysteresis_comp: false
   horizon: 25
 budget:
-  name: default
-  demo_episodes: 384
-  dagger_rounds: 3
-  dagger_episodes: 300
-  label_stride: 2
-  epochs: 20
-  round_eval_episodes: 100
-  eval_episodes: 200
+  name: paper
+  demo_episodes: 3400
+  demo_max_steps: 200
+  dagger_rounds: 2
+  dagger_episodes: 1000
+  label_stride: 1
+  epochs: 100
+  round_eval_episodes: 500
+  eval_episodes: 500
   eval_seeds:
   - 1000
   - 2000
-  eval_batch: null
-  rollout_batch: 300
-  sac_frames: 20000
-  td3bc_updates: 2000
+  eval_batch: 500
+  rollout_batch: 500
+  sac_frames: 2000000
+  td3bc_updates: 200000
