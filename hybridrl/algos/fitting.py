@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 import os
+import time
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Callable
@@ -252,8 +253,6 @@ def fit_student(ctx, cfg: dict, data: TensorDict, tag: str, seed: int,
 
 def _fit(ctx, cfg, data, tag, seed, select_fn, init, device, precision, epochs, bs, lr, clip,
          w_h, select, sched_kind):
-    import time
-
     f = cfg["fit"]
     obs = data.get(S.OBS).float().to(device)
     target = data.get(S.TEACHER_ACTION).float().clamp(-clip, clip).to(device)
