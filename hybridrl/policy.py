@@ -1,4 +1,4 @@
-"""The student network, its export (TorchScript and ONNX) and loading.
+"""The student network, its export (torch.export and ONNX) and loading.
 
 The student is the stock SAC-style actor (paper, "Distillation with DAgger"): an MLP trunk of
 configurable widths (``[256, 256]`` at N = 2, ``[1024] * 3`` at N = 3) with a Gaussian head
@@ -14,10 +14,13 @@ the module, so that an exported file takes the env's *raw* observation:
     a = actor(obs)                  # [B, 2N] in (-1, 1), tanh(mu)
     mu, log_std = actor.dist_params(obs)
 
-``export(actor, "out/student", metadata)`` writes ``student.pt`` (TorchScript, metadata in
-``_extra_files["metadata.json"]``), ``student.onnx`` (metadata in ``metadata_props``) and
-``student.json``; ``load_policy(path)`` returns a callable obs [B, D] -> action [B, 2N] for
-either file (ONNX Runtime for .onnx), which ``hybridrl.eval.protocol.PolicyAdapter`` wraps.
+``export(actor, "out/student", metadata)`` writes ``student.pt2`` (a ``torch.export``
+ExportedProgram, metadata in the archive's ``extra/metadata.json``), ``student.onnx`` (metadata
+in ``metadata_props``) and ``student.json``; ``load_policy(path)`` returns a callable
+obs [B, D] -> action [B, 2N] for either file (ONNX Runtime for .onnx), which
+``hybridrl.eval.protocol.PolicyAdapter`` wraps.  Loading never unpickles: checkpoints load with
+``weights_only=True`` and a .pt2 archive is checked for pickled payloads before
+``torch.export.load`` (``check_pt2_archive``).
 """
 
 from __future__ import annotations
@@ -162,56 +165,108 @@ def load_checkpoint(path) -> tuple[StudentActor, dict]:
 
 
 def _atomic_file(path: Path, write):
-    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}{path.suffix}"
-    write(tmp)
-    os.replace(tmp, path)
+    """write(tmp) then rename tmp -> path.  tmp keeps path's name (in a private folder beside
+    it): torch.export.save names the archive's root folder after the file."""
+    import shutil
+
+    tmp_dir = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp_dir.mkdir()
+    try:
+        write(tmp_dir / path.name)
+        os.replace(tmp_dir / path.name, path)
+    finally:
+        shutil.rmtree(tmp_dir, ignore_errors=True)
+
+
+_MAX_BATCH = 1 << 20
+
+
+def _quiet_export():
+    """A context for torch's exporters: their advice to the user of torch (a FutureWarning of
+    torch's own pytree code, the ONNX registry's notes on torchvision) is not this user's."""
+    import contextlib
+    import logging
+    import warnings
+
+    @contextlib.contextmanager
+    def ctx():
+        loggers = [logging.getLogger(n) for n in ("torch.onnx", "torch.export", "torch._export",
+                                                  "onnxscript")]
+        levels = [lg.level for lg in loggers]
+        for lg in loggers:
+            lg.setLevel(logging.ERROR)
+        try:
+            with warnings.catch_warnings():
+                # torch's own pytree deprecation, raised inside torch.export (via copyreg)
+                warnings.filterwarnings("ignore", message=r"`isinstance\(treespec",
+                                        category=FutureWarning)
+                warnings.filterwarnings("ignore", category=UserWarning, module=r"torch\.onnx")
+                yield
+        finally:
+            for lg, lv in zip(loggers, levels):
+                lg.setLevel(lv)
+
+    return ctx()
+
+
+def exported_program(actor: StudentActor) -> "torch.export.ExportedProgram":
+    """``torch.export`` of the deterministic policy obs [B, D] -> action [B, 2N], B dynamic."""
+    det = _Deterministic(actor).eval()
+    batch = torch.export.Dim("B", min=1, max=_MAX_BATCH)
+    with torch.no_grad(), _quiet_export():
+        return torch.export.export(det, (torch.zeros(2, actor.obs_dim),),
+                                   dynamic_shapes=({0: batch},))
+
+
+def _write_onnx_metadata(p: Path, meta_s: str) -> None:
+    import onnx
+
+    model = onnx.load(str(p))
+    for e in list(model.metadata_props):
+        if e.key == "metadata.json":
+            model.metadata_props.remove(e)
+    entry = model.metadata_props.add()
+    entry.key, entry.value = "metadata.json", meta_s
+    onnx.save(model, str(p))
 
 
 def export(actor: StudentActor, path_stem, metadata: dict | None = None,
            int8: bool = False) -> dict:
-    """Write ``<stem>.pt`` (TorchScript), ``<stem>.onnx`` and ``<stem>.json`` (the metadata).
+    """Write ``<stem>.pt2`` (a ``torch.export`` ExportedProgram), ``<stem>.onnx`` and
+    ``<stem>.json`` (the metadata).
 
     metadata: anything JSON-able the user of the file needs (N, observation layout, action map,
     limits, training config hash, ...); the network's own config (obs_dim, widths, encode) is
-    added under ``"network"``.  int8: also write ``<stem>_int8.onnx``, ONNX Runtime's dynamic
-    int8 quantization of the weights (about 4x faster at [1024]*3 on this CPU; its actions differ
-    from the float model's by ~1e-3, so score it with the protocol before using it).
-    Returns {"pt", "onnx", "json"} paths (and "onnx_int8").
+    added under ``"network"``.  The metadata is embedded in both files (``extra/metadata.json``
+    of the .pt2 archive, ``metadata_props`` of the ONNX model).  Both are made from one
+    ExportedProgram (the ONNX file by torch's dynamo exporter, opset 18), so neither goes
+    through TorchScript, which torch 2.13 deprecates.  int8: also write ``<stem>_int8.onnx``,
+    ONNX Runtime's dynamic int8 quantization of the weights (score it in closed loop before
+    using it).  Returns {"pt2", "onnx", "json"} paths (and "onnx_int8").
     """
-    import onnx
-
     stem = Path(path_stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     meta = {**(metadata or {}), "network": actor.config(), "input": "observation",
             "output": "action", "action_mode": "normalized"}
     meta_s = json.dumps(meta, sort_keys=True, default=str)
     was_training = actor.training
-    det = _Deterministic(actor).eval()
-    ex = torch.zeros(1, actor.obs_dim)
-    pt, ox, js = (stem.with_suffix(s) for s in (".pt", ".onnx", ".json"))
-    with torch.no_grad():
-        scripted = torch.jit.trace(det, ex)
-    scripted = torch.jit.freeze(scripted.eval())
-    _atomic_file(pt, lambda p: torch.jit.save(scripted, str(p),
-                                              _extra_files={"metadata.json": meta_s}))
+    actor.eval()
+    ep = exported_program(actor)
+    pt2, ox, js = (stem.with_suffix(s) for s in (".pt2", ".onnx", ".json"))
+    _atomic_file(pt2, lambda p: torch.export.save(ep, str(p),
+                                                  extra_files={"metadata.json": meta_s}))
 
     def write_onnx(p):
-        torch.onnx.export(det, (ex,), str(p), dynamo=False, input_names=["observation"],
-                          output_names=["action"], opset_version=17,
-                          dynamic_axes={"observation": {0: "B"}, "action": {0: "B"}})
-        model = onnx.load(str(p))
-        entry = model.metadata_props.add()
-        entry.key, entry.value = "metadata.json", meta_s
-        onnx.save(model, str(p))
+        with _quiet_export():
+            torch.onnx.export(ep, f=str(p), dynamo=True, input_names=["observation"],
+                              output_names=["action"], opset_version=18,
+                              external_data=False, verbose=False)
+        _write_onnx_metadata(p, meta_s)
 
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        _atomic_file(ox, write_onnx)
+    _atomic_file(ox, write_onnx)
     _atomic_file(js, lambda p: p.write_text(json.dumps(meta, indent=2, sort_keys=True, default=str)))
     actor.train(was_training)
-    out = {"pt": str(pt), "onnx": str(ox), "json": str(js)}
+    out = {"pt2": str(pt2), "onnx": str(ox), "json": str(js)}
     if int8:
         import logging
 
@@ -228,31 +283,100 @@ def export(actor: StudentActor, path_stem, metadata: dict | None = None,
                 quantize_dynamic(str(ox), str(p), weight_type=QuantType.QInt8)
             finally:
                 logging.getLogger().setLevel(level)
-            model = onnx.load(str(p))
-            for e in list(model.metadata_props):
-                if e.key == "metadata.json":
-                    model.metadata_props.remove(e)
-            entry = model.metadata_props.add()
-            entry.key, entry.value = "metadata.json", q_meta
-            onnx.save(model, str(p))
+            _write_onnx_metadata(p, q_meta)
 
         _atomic_file(q, write_q)
         out["onnx_int8"] = str(q)
     return out
 
 
+class UnsafePolicyFile(ValueError):
+    """A policy file whose loading would unpickle (run code from) part of it."""
+
+
+def check_pt2_archive(path) -> None:
+    """Refuse a ``.pt2`` archive that ``torch.export.load`` would unpickle any part of.
+
+    torch.export.load reads weights and constants raw, but unpickles a payload marked
+    ``use_pickle``, custom or opaque objects, legacy ``.pt`` weight files, and falls back to
+    ``weights_only=False`` for sample inputs that fail the safe load.  The files this module
+    writes have none of these (plain tensors); a file that does is refused before it is loaded.
+    """
+    import io
+    import zipfile
+
+    path = Path(path)
+    try:
+        z = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError) as e:
+        raise UnsafePolicyFile(f"{path} is not a torch.export archive (.pt2): {e}") from None
+    with z:
+        names = z.namelist()
+        for n in names:
+            part = n.split("/")
+            if "data" in part and part[-2:-1] in (["weights"], ["constants"]) \
+                    and n.endswith(".pt"):
+                raise UnsafePolicyFile(f"{path}: legacy pickled payload {n}; re-export it")
+            if n.endswith(("_weights_config.json", "_constants_config.json")):
+                cfg = json.loads(z.read(n)).get("config", {})
+                for fqn, entry in cfg.items():
+                    if entry.get("use_pickle") or not str(entry.get("path_name", "")).startswith(
+                            ("weight_", "tensor_")):
+                        raise UnsafePolicyFile(f"{path}: {fqn} in {n} is stored as a pickled or "
+                                               "custom object; only plain tensors are loaded")
+            if "/aotinductor/" in n or n.endswith((".so", ".dll", ".dylib")):
+                raise UnsafePolicyFile(f"{path}: contains compiled code ({n}); not loaded")
+            if "sample_inputs" in part:
+                try:
+                    torch.load(io.BytesIO(z.read(n)), weights_only=True)
+                except Exception as e:  # noqa: BLE001 - any failure means an unsafe payload
+                    raise UnsafePolicyFile(f"{path}: sample inputs {n} are not plain tensors "
+                                           f"({type(e).__name__})") from None
+
+
+def actor_from_onnx(path) -> tuple[StudentActor, dict]:
+    """Rebuild the ``StudentActor`` of an ONNX export of this module (its weights are the
+    named initializers ``actor.*``, its network config is in the embedded metadata).
+    -> (actor, metadata).  For re-exporting a file whose checkpoint is gone."""
+    import onnx
+    from onnx import numpy_helper
+
+    model = onnx.load(str(path))
+    meta = {e.key: e.value for e in model.metadata_props}
+    if "metadata.json" not in meta:
+        raise ValueError(f"{path} carries no hybridrl metadata (metadata_props['metadata.json'])")
+    metadata = json.loads(meta["metadata.json"])
+    actor = StudentActor.from_config(metadata["network"])
+    sd = {i.name[len("actor."):]: torch.from_numpy(numpy_helper.to_array(i).copy())
+          for i in model.graph.initializer if i.name.startswith("actor.")}
+    missing, unexpected = actor.load_state_dict(sd, strict=False)
+    derived = {"theta_idx", "rest_idx"}  # index buffers, rebuilt from the config
+    if set(missing) - derived or unexpected:
+        raise ValueError(f"{path}: initializers do not match the network config: missing "
+                         f"{sorted(set(missing) - derived)}, unexpected {sorted(unexpected)}")
+    return actor.eval(), metadata
+
+
+POLICY_SUFFIXES = (".pt2", ".onnx", ".json")
+
+
 class LoadedPolicy:
     """Callable obs [B, D] (torch or numpy) -> action [B, 2N] (torch float32) of an exported
-    file; ``metadata`` holds the embedded metadata, ``kind`` is ``"torchscript"`` | ``"onnx"``."""
+    file; ``metadata`` holds the embedded metadata, ``kind`` is ``"exported_program"`` (.pt2)
+    or ``"onnx"``.  TorchScript exports (``.pt``, written before torch deprecated TorchScript)
+    are refused with the command that re-exports the ``.onnx`` beside them."""
 
     def __init__(self, path, threads: int | None = None):
         path = Path(path)
         self.path = path
-        if path.suffix == ".pt":
+        if path.suffix == ".pt2":
+            check_pt2_archive(path)
             extra = {"metadata.json": ""}
-            self.module = torch.jit.load(str(path), _extra_files=extra, map_location="cpu")
+            with _quiet_export():
+                self.program = torch.export.load(str(path), extra_files=extra)
+            self.module = self.program.module()
             self.metadata = json.loads(extra["metadata.json"] or "{}")
-            self.kind = "torchscript"
+            self.kind = "exported_program"
         elif path.suffix == ".onnx":
             import onnxruntime as ort
 
@@ -265,29 +389,39 @@ class LoadedPolicy:
                                                 providers=["CPUExecutionProvider"])
             meta = self.session.get_modelmeta().custom_metadata_map
             self.metadata = json.loads(meta.get("metadata.json", "{}"))
+            self.input_name = self.session.get_inputs()[0].name
             self.kind = "onnx"
         else:
-            raise ValueError(f"policy file {path} must end in .pt or .onnx")
+            raise ValueError(f"policy file {path} must end in one of {POLICY_SUFFIXES}")
         self.action_mode = self.metadata.get("action_mode", "normalized")
 
     def __call__(self, obs) -> torch.Tensor:
-        if self.kind == "torchscript":
+        if self.kind != "onnx":
             with torch.no_grad():
                 return self.module(torch.as_tensor(obs, dtype=torch.float32))
         x = obs.detach().cpu().numpy() if hasattr(obs, "detach") else np.asarray(obs)
-        out = self.session.run(None, {"observation": x.astype(np.float32, copy=False)})[0]
+        out = self.session.run(None, {self.input_name: x.astype(np.float32, copy=False)})[0]
         return torch.from_numpy(out)
 
 
 def load_policy(path, threads: int | None = None) -> LoadedPolicy:
-    """Load an exported ``.pt`` or ``.onnx`` (or a ``.json`` sidecar: its ``.pt``)."""
+    """Load an exported ``.pt2`` or ``.onnx`` (or a ``.json`` sidecar: its ``.pt2``, else its
+    ``.onnx``)."""
     path = Path(path)
     if path.suffix == ".json":
-        path = path.with_suffix(".pt")
+        cands = [path.with_suffix(s) for s in (".pt2", ".onnx")]
+        path = next((c for c in cands if c.exists()), cands[0])
+    if path.suffix == ".pt":
+        raise ValueError(f"policy file {path}: .pt is a training checkpoint or a TorchScript export "
+                         f"(no longer read); export it with scripts/export.py checkpoint={path} "
+                         f"or policy={path.with_suffix('.onnx')}, then load the .pt2 or .onnx")
+    if path.suffix not in POLICY_SUFFIXES:
+        raise ValueError(f"policy file {path} must end in one of {POLICY_SUFFIXES}")
     if not path.exists():
         raise FileNotFoundError(f"no exported policy at {path}")
     return LoadedPolicy(path, threads)
 
 
-__all__ = ["ENCODINGS", "LoadedPolicy", "StudentActor", "config_hash", "export", "load_checkpoint",
-           "load_policy", "save_checkpoint"]
+__all__ = ["ENCODINGS", "POLICY_SUFFIXES", "LoadedPolicy", "StudentActor", "UnsafePolicyFile",
+           "actor_from_onnx", "check_pt2_archive", "config_hash", "export", "exported_program",
+           "load_checkpoint", "load_policy", "save_checkpoint"]

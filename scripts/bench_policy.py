@@ -1,8 +1,8 @@
-"""Single-decision latency of the student on one thread: torch eager, TorchScript, ONNX Runtime.
+"""Single-decision latency of the student on one thread: torch eager, torch.export, ONNX Runtime.
 
     python scripts/bench_policy.py                       # N=2 [256, 256] and N=3 [1024]*3
     python scripts/bench_policy.py n=3 widths=1024,1024,1024 encode=sincos repeats=5000
-    python scripts/bench_policy.py policy=models/n2_student.pt   # an exported file (+ its .onnx)
+    python scripts/bench_policy.py policy=models/n2_student.pt2  # an exported file (+ its .onnx)
 
 Each figure is the median over ``repeats`` calls of one observation [1, D] (after ``warmup``
 calls), in microseconds, for the float model and for ONNX Runtime's dynamic int8 quantization
@@ -39,7 +39,7 @@ def _median_us(fn, x, repeats, warmup):
 def bench(actor, stem, repeats, warmup, meta):
     import onnxruntime as ort
 
-    from hybridrl.policy import export
+    from hybridrl.policy import export, load_policy
 
     paths = export(actor, stem, meta, int8=True)
     x = torch.randn(1, actor.obs_dim)
@@ -49,11 +49,11 @@ def bench(actor, stem, repeats, warmup, meta):
         with torch.inference_mode():
             return actor(o)
 
-    ts = torch.jit.load(paths["pt"])
+    prog = load_policy(paths["pt2"]).module  # the torch.export program, as loaded
 
-    def script(o):
+    def program(o):
         with torch.inference_mode():
-            return ts(o)
+            return prog(o)
 
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
@@ -71,7 +71,7 @@ def bench(actor, stem, repeats, warmup, meta):
     gap = float(np.abs(sq.run(None, {"observation": xb})[0]
                        - sess.run(None, {"observation": xb})[0]).max())
     out = {"eager_us": _median_us(eager, x, repeats, warmup),
-           "torchscript_us": _median_us(script, x, repeats, warmup),
+           "exported_program_us": _median_us(program, x, repeats, warmup),
            "onnx_us": _median_us(onnx, xn, repeats, warmup),
            "onnx_int8_us": _median_us(lambda o: sq.run(None, {"observation": o})[0], xn, repeats,
                                       warmup),
@@ -80,7 +80,7 @@ def bench(actor, stem, repeats, warmup, meta):
 
 
 def bench_files(path: Path, repeats: int, warmup: int) -> dict:
-    """TorchScript and ONNX Runtime medians of an exported policy (``.pt`` and ``.onnx``)."""
+    """torch.export and ONNX Runtime medians of an exported policy (``.pt2`` and ``.onnx``)."""
     from hybridrl.policy import load_policy
 
     meta = load_policy(path).metadata
@@ -88,14 +88,14 @@ def bench_files(path: Path, repeats: int, warmup: int) -> dict:
     x = torch.randn(1, D)
     out = {"policy": str(path), "n": n, "widths": meta["network"]["widths"], "threads": 1,
            "repeats": repeats}
-    pt, ox = path.with_suffix(".pt"), path.with_suffix(".onnx")
-    if pt.exists():
-        ts = torch.jit.load(str(pt))
+    pt2, ox = path.with_suffix(".pt2"), path.with_suffix(".onnx")
+    if pt2.exists():
+        prog = load_policy(pt2).module
 
-        def script(o):
+        def program(o):
             with torch.inference_mode():
-                return ts(o)
-        out["torchscript_us"] = _median_us(script, x, repeats, warmup)
+                return prog(o)
+        out["exported_program_us"] = _median_us(program, x, repeats, warmup)
     if ox.exists():
         lp = load_policy(ox, threads=1)
         sess = lp.session
@@ -138,7 +138,7 @@ def main(argv):
                       {"N": n, "limits": {"tau_max": presets(n).tau_max}})
             r = {"n": n, "widths": actor.widths, "encode": actor.encode, "obs_dim": actor.obs_dim,
                  "threads": 1, "repeats": repeats, **r, "target_us": TARGET_US.get(n),
-                 "best_float_us": min(r[k] for k in ("eager_us", "torchscript_us", "onnx_us")),
+                 "best_float_us": min(r[k] for k in ("eager_us", "exported_program_us", "onnx_us")),
                  "best_us": min(v for k, v in r.items() if k.endswith("_us"))}
             r["meets_target"] = r["target_us"] is None or r["best_us"] < r["target_us"]
             r["float_meets_target"] = r["target_us"] is None or r["best_float_us"] < r["target_us"]

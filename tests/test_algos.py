@@ -138,7 +138,7 @@ def _assert_run_outputs(run_dir: Path, summary: dict, ckpt: str):
     assert (run_dir / "config.yaml").exists()
     assert json.loads((run_dir / "summary.json").read_text())["algo"] == summary["algo"]
     obs = torch.randn(5, 14)
-    a_pt = load_policy(run_dir / "export" / "student.pt")(obs)
+    a_pt = load_policy(run_dir / "export" / "student.pt2")(obs)
     a_ox = load_policy(run_dir / "export" / "student.onnx")(obs)
     assert a_pt.shape == (5, 4) and torch.allclose(a_pt, a_ox, atol=1e-5)
 
@@ -246,7 +246,7 @@ def test_sac_her_joint_goals(tmp_path):
                                   "algo.utd=0.2", "algo.goal_space=joint"])
     from hybridrl.policy import load_policy
 
-    pol = load_policy(d / "export" / "student.pt")
+    pol = load_policy(d / "export" / "student.pt2")
     assert pol.metadata["goal_space"] == "joint" and pol.metadata["obs_dim"] == 14 - 3 + 4
     assert s["joint_goal_eval"]["episodes"] == 3 and "evaluation" not in s
 

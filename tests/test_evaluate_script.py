@@ -38,12 +38,12 @@ def test_evaluate_exported_student_both_formats(tmp_path):
                                                   "obs_options": {"obs_pressure": False,
                                                                   "obs_sincos": False}})
     res = {}
-    for kind in ("pt", "onnx"):
+    for kind in ("pt2", "onnx"):
         res[kind] = _main()([f"policy={files[kind]}", "episodes=2", "seed=2000"])
         assert res[kind]["meta"]["N"] == 2
     # both files are the same network: same outcomes on the same goals
-    assert res["pt"]["success"] == res["onnx"]["success"]
-    assert abs(res["pt"]["final_distance_mm"]["median"]
+    assert res["pt2"]["success"] == res["onnx"]["success"]
+    assert abs(res["pt2"]["final_distance_mm"]["median"]
                - res["onnx"]["final_distance_mm"]["median"]) < 1e-6
 
 
@@ -70,7 +70,7 @@ def test_action_gap_is_zero_for_the_teacher_itself_and_not_for_a_student(tmp_pat
         actor.head.weight.zero_()
         actor.head.bias.zero_()
     files = export(actor, tmp_path / "student", {"N": 2, "task": "raw"})
-    out = _main()([f"policy={files['pt']}", "episodes=3", "seed=1000", "diagnose=true",
+    out = _main()([f"policy={files['pt2']}", "episodes=3", "seed=1000", "diagnose=true",
                    "action_gap=true", "teacher_name=lqr"])
     assert out["diagnostic"]["action_gap"]["failures"] > 0.01
     with pytest.raises(SystemExit, match="diagnose"):

@@ -1,5 +1,6 @@
-"""Student network and export: eager, TorchScript and ONNX Runtime agree; metadata travels in
-both files and the sidecar; checkpoints round-trip; the loaded file runs in the protocol."""
+"""Student network and export: eager, the torch.export program and ONNX Runtime agree;
+metadata travels in both files and the sidecar; checkpoints round-trip; the loaded file runs in
+the protocol; a .pt2 archive that would unpickle is refused; exports raise no warnings."""
 
 from __future__ import annotations
 
@@ -30,8 +31,8 @@ def test_exports_agree_with_the_module(tmp_path, encode, goal_error):
     paths = export(a, tmp_path / "student", meta)
     obs = torch.randn(64, 14) * 2
     ref = a(obs)
-    pt, ox = load_policy(paths["pt"]), load_policy(paths["onnx"])
-    assert pt.kind == "torchscript" and ox.kind == "onnx"
+    pt, ox = load_policy(paths["pt2"]), load_policy(paths["onnx"])
+    assert pt.kind == "exported_program" and ox.kind == "onnx"
     torch.testing.assert_close(pt(obs), ref, atol=1e-6, rtol=0)
     torch.testing.assert_close(ox(obs), ref, atol=1e-5, rtol=0)
     torch.testing.assert_close(ox(obs.numpy()), ref, atol=1e-5, rtol=0)  # numpy input too
@@ -40,7 +41,11 @@ def test_exports_agree_with_the_module(tmp_path, encode, goal_error):
         assert p.metadata["config_hash"] == meta["config_hash"]
     side = json.loads((tmp_path / "student.json").read_text())
     assert side == pt.metadata == ox.metadata
-    assert load_policy(tmp_path / "student.json").kind == "torchscript"
+    assert load_policy(tmp_path / "student.json").kind == "exported_program"
+    # a batch size other than the example's (the batch dimension is dynamic in both files)
+    for b in (1, 3, 1000):
+        x = torch.randn(b, 14)
+        torch.testing.assert_close(pt(x), a(x), atol=1e-6, rtol=0)
     # batch of one gives the batch's row
     torch.testing.assert_close(ox(obs[:1]), ref[:1], atol=1e-5, rtol=0)
 
@@ -83,7 +88,7 @@ def test_bad_network_configs_name_the_value():
         StudentActor(14, 2, [256, 0])
     with pytest.raises(ValueError, match="encode"):
         StudentActor(14, 2, [8], encode="fourier")
-    with pytest.raises(ValueError, match=r"\.pt or \.onnx"):
+    with pytest.raises(ValueError, match=r"must end in one of"):
         load_policy(__file__)
 
 
@@ -135,3 +140,66 @@ def test_finetune_log_std_reset_keeps_the_cloned_mean():
     mu1, log_std = a.dist_params(obs)
     torch.testing.assert_close(mu1, mu0)
     torch.testing.assert_close(log_std, torch.full_like(log_std, -3.0))
+
+
+def test_export_and_load_raise_no_warnings(tmp_path):
+    import warnings
+
+    a = _actor("sincos", goal_error=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        paths = export(a, tmp_path / "w", {"N": 2}, int8=True)
+        for k in ("pt2", "onnx", "onnx_int8"):
+            load_policy(paths[k])(torch.randn(2, 14))
+
+
+def _rewrite_zip(src, dst, edit):
+    import zipfile
+
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for item in zin.infolist():
+            zout.writestr(item, edit(item.filename, zin.read(item.filename)))
+
+
+def test_a_pt2_archive_that_would_unpickle_is_refused(tmp_path):
+    from hybridrl.policy import UnsafePolicyFile
+
+    paths = export(_actor(), tmp_path / "s", {"N": 2})
+    load_policy(paths["pt2"])  # the file as written loads
+
+    def pickled_weights(name, data):
+        if name.endswith("_weights_config.json"):
+            cfg = json.loads(data)
+            for entry in cfg["config"].values():
+                entry["use_pickle"] = True
+            return json.dumps(cfg).encode()
+        return data
+
+    def pickled_inputs(name, data):
+        if "sample_inputs" in name:
+            import pickle
+
+            return pickle.dumps(object(), protocol=2)  # not a plain-tensor payload
+        return data
+
+    for i, edit in enumerate((pickled_weights, pickled_inputs)):
+        bad = tmp_path / f"bad{i}" / "s.pt2"
+        bad.parent.mkdir()
+        _rewrite_zip(paths["pt2"], bad, edit)
+        with pytest.raises(UnsafePolicyFile, match="s.pt2"):
+            load_policy(bad)
+    not_zip = tmp_path / "junk.pt2"
+    not_zip.write_bytes(b"not an archive")
+    with pytest.raises(UnsafePolicyFile, match="not a torch.export archive"):
+        load_policy(not_zip)
+
+
+def test_an_onnx_export_rebuilds_its_actor(tmp_path):
+    from hybridrl.policy import actor_from_onnx
+
+    a = _actor("sincos", goal_error=True)
+    paths = export(a, tmp_path / "s", {"N": 2, "task": "raw"})
+    b, meta = actor_from_onnx(paths["onnx"])
+    assert meta["task"] == "raw" and b.config() == a.config()
+    obs = torch.randn(16, 14)
+    torch.testing.assert_close(b(obs), a(obs), atol=0, rtol=0)

@@ -15,7 +15,7 @@ from hybridrl.teachers.goal_teacher import make_teacher_policy
 from scriptload import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
-STUDENT = ROOT / "models" / "n2_dagger_student.pt"
+STUDENT = ROOT / "models" / "n2_dagger_student.pt2"
 
 
 def _load():

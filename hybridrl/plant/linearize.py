@@ -92,7 +92,7 @@ def linearize_slow(p: ArmParams, q: torch.Tensor, z: torch.Tensor | None = None,
     ``method="central"`` (default, the MPC's hot path when a reference changes): central
     differences with every perturbed point in one batched call of the model, step h on rad, m
     and their rates and h * 1e4 on N m and Pa (about 15x faster than autodiff here, agreeing to
-    ~1e-8 relative); ``method="autodiff"``: forward-mode Jacobians (exact to round-off).
+    ~1e-8 relative); ``method="autodiff"``: automatic-differentiation Jacobians (exact to round-off).
     """
     if q.dim() != 1:
         raise ValueError(f"linearize_slow takes one configuration q: [2N], got shape {tuple(q.shape)}")
@@ -105,8 +105,10 @@ def linearize_slow(p: ArmParams, q: torch.Tensor, z: torch.Tensor | None = None,
     xs = xs.reshape(-1)
     us = torch.stack([tau0, P0], -1).reshape(-1)
     if method == "autodiff":
-        A = torch.func.jacfwd(lambda a: _slow_derivative(p, a, us, z))(xs)
-        B = torch.func.jacfwd(lambda b: _slow_derivative(p, xs, b, z))(us)
+        # reverse mode (torch's forward mode scripts its decompositions with TorchScript, which
+        # torch 2.13 deprecates); the Jacobians are small and square-ish, so it costs the same
+        A = torch.func.jacrev(lambda a: _slow_derivative(p, a, us, z))(xs)
+        B = torch.func.jacrev(lambda b: _slow_derivative(p, xs, b, z))(us)
         return A, B, xs, us
     nx, nu = xs.numel(), us.numel()
     w = torch.cat([xs, us])

@@ -298,7 +298,12 @@ class TwoTimescaleMPC:
         # for the affine correction: crease stiffness k* = dF_c/dL at the linearization point
         Ls = torch.as_tensor(q_ref[1::2], dtype=torch.float64)
         z0 = torch.zeros_like(Ls)
-        qp.k_star = torch.func.jacfwd(lambda v: crease_force(self.p, v, z0))(Ls).diagonal().numpy()
+        # (F_c is elementwise in L, so the gradient of its sum is the Jacobian's diagonal; reverse
+        # mode, because torch's forward-mode AD scripts its decompositions with TorchScript)
+        with torch.enable_grad():
+            Lg = Ls.clone().requires_grad_(True)
+            (k_star,) = torch.autograd.grad(crease_force(self.p, Lg, z0).sum(), Lg)
+        qp.k_star = k_star.numpy()
         qp.Bd_P = Bd[:, 1::2]  # SI columns of the pressure inputs
         if self.soft_mode == "fallback":  # the soft twin, set up on its first use
             qp.soft_twin = qp.like(**self._soft_kwargs())

@@ -5,7 +5,7 @@
     python scripts/experiments/figures.py hold --run              # run hold_test.py at its default scale first
     python scripts/experiments/figures.py distill --summary models/n2_dagger_student.run.json
     python scripts/experiments/figures.py distill --stages stages.json --teacher-k 434 --teacher-n 500
-    python scripts/experiments/figures.py rollout3d --policy models/n2_dagger_student.pt --seed 1000
+    python scripts/experiments/figures.py rollout3d --policy models/n2_dagger_student.pt2 --seed 1000
 
 * ``latency``: per-decision cost per method and N (log scale): bars at the median, whiskers up
   to the 95th percentile, the 5 ms control step and the MPC's 20 ms outer cadence as lines

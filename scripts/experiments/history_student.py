@@ -199,7 +199,7 @@ def main(argv=None):
         steps = [(run / "summary.json",
                   train_cmd(run, a.n, task, scale, h, stride, actions, plants, extra)),
                  (out / f"robustness_{name}.json",
-                  robust_cmd(run / "export" / "student.pt", a.n, task, ref, a.teacher_from,
+                  robust_cmd(run / "export" / "student.pt2", a.n, task, ref, a.teacher_from,
                              out / f"robustness_{name}.json"))]
         for marker, cmd in steps:
             if a.dry_run:

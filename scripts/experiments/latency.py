@@ -14,9 +14,9 @@ one intra-op thread, sequential).  Per N in ``--n`` (default 2 and 3):
   feedforward, deviation coordinates and bounds, *rebuilt* solves the very same problems with
   the sparse matrices assembled and ``qpsolvers.solve_qp`` set up from scratch every call.
 * **Students** (``StudentActor``), one observation [1, D]: torch eager (``inference_mode``),
-  TorchScript and ONNX Runtime, ``--repeats`` calls after ``--warmup``.  N = 2: the committed
-  export ``models/n2_dagger_student.pt`` / ``.onnx`` (eager: a ``StudentActor`` of the export's
-  config with the ONNX file's weights loaded, checked equal to the TorchScript file); N = 3: a
+  the torch.export program (``.pt2``) and ONNX Runtime, ``--repeats`` calls after ``--warmup``.  N = 2: the committed
+  export ``models/n2_dagger_student.pt2`` / ``.onnx`` (eager: a ``StudentActor`` of the export's
+  config with the ONNX file's weights loaded, checked equal to the .pt2 program); N = 3: a
   fresh ``[1024]*3`` student with the ``(sin, cos)`` encoding (D = 4N + 6 = 18) exported to a
   temporary folder.  Also ONNX Runtime's dynamic int8 quantization of the same ONNX file
   (``student_onnx_int8``; its largest action difference from the float model on 64 random
@@ -59,13 +59,13 @@ import bench_policy  # noqa: E402  (scripts/bench_policy.py: the students' laten
 
 from hybridrl.plant import presets, step  # noqa: E402
 from hybridrl.plant.linearize import equilibrium_state  # noqa: E402
-from hybridrl.policy import StudentActor, export, load_policy  # noqa: E402
+from hybridrl.policy import StudentActor, actor_from_onnx, export, load_policy  # noqa: E402
 from hybridrl.teachers.lqr import LQR  # noqa: E402
 from hybridrl.teachers.pid import DecoupledPID  # noqa: E402
 
 CONTROL_STEP_MS = 5.0
 MPC_CADENCE_MS = 20.0
-N2_EXPORT = ROOT / "models" / "n2_dagger_student.pt"
+N2_EXPORT = ROOT / "models" / "n2_dagger_student.pt2"
 PAPER = {
     "machine": "one pinned thread of an Intel i7-12700K",
     "student_ms": {"2": 0.18, "3": 0.32},
@@ -153,34 +153,21 @@ def _onnx_session(path):
 
 def eager_from_onnx(pt_path: Path) -> StudentActor:
     """A ``StudentActor`` of the export's network config with the ONNX file's weights."""
-    import onnx
-    from onnx import numpy_helper
-
-    meta = load_policy(pt_path).metadata
-    actor = StudentActor.from_config(meta["network"])
-    model = onnx.load(str(pt_path.with_suffix(".onnx")))
-    sd = {i.name.removeprefix("actor."): torch.from_numpy(numpy_helper.to_array(i).copy())
-          for i in model.graph.initializer}
-    missing, unexpected = actor.load_state_dict(sd, strict=False)
-    learned = [k for k in missing if k not in ("theta_idx", "rest_idx")]
-    if learned or unexpected:
-        raise RuntimeError(f"ONNX weights of {pt_path} do not fit the actor: missing {learned}, "
-                           f"unexpected {unexpected}")
-    return actor.eval()
+    return actor_from_onnx(pt_path.with_suffix(".onnx"))[0]
 
 
 def student_latency(actor: StudentActor, pt: Path, onnx_path: Path, repeats: int, warmup: int,
                     seed: int) -> dict:
-    """Eager / TorchScript / ONNX Runtime per-call cost on one observation [1, D]."""
+    """Eager / torch.export program / ONNX Runtime per-call cost on one observation [1, D]."""
     g = torch.Generator().manual_seed(seed)
     x = torch.randn(1, actor.obs_dim, generator=g)
-    ts = torch.jit.load(str(pt), map_location="cpu")
+    ts = load_policy(pt).module  # the .pt2 ExportedProgram's module
     sess = _onnx_session(onnx_path)
     xb = torch.randn(64, actor.obs_dim, generator=g)
     with torch.inference_mode():
         a_e, a_t = actor(xb), ts(xb)
     a_o = torch.from_numpy(sess.run(None, {"observation": xb.numpy()})[0])
-    agree = {"eager_vs_torchscript": float((a_e - a_t).abs().max()),
+    agree = {"eager_vs_exported_program": float((a_e - a_t).abs().max()),
              "eager_vs_onnx": float((a_e - a_o).abs().max())}
 
     def eager(o):
@@ -208,7 +195,7 @@ def student_latency(actor: StudentActor, pt: Path, onnx_path: Path, repeats: int
                                               - a_o.numpy()).max())
     xn = x.numpy()
     out = {}
-    for name, fn, arg in (("eager", eager, x), ("torchscript", script, x),
+    for name, fn, arg in (("eager", eager, x), ("exported_program", script, x),
                           ("onnx", lambda o: sess.run(None, {"observation": o})[0], xn),
                           ("onnx_int8", lambda o: sq.run(None, {"observation": o})[0], xn)):
         out[name] = stats(*time_calls(fn, arg, repeats, warmup))
@@ -275,7 +262,7 @@ def main(argv=None):
             tmp = tempfile.TemporaryDirectory()
             actor = StudentActor(4 * n + 6, n, [1024] * 3, "sincos").eval()
             paths = export(actor, Path(tmp.name) / "n3_student", {"N": n})
-            pt, ox, origin = Path(paths["pt"]), Path(paths["onnx"]), \
+            pt, ox, origin = Path(paths["pt2"]), Path(paths["onnx"]), \
                 "fresh StudentActor(18, 3, [1024]*3, 'sincos'), exported to a temp dir"
         st = student_latency(actor, pt, ox, a.repeats, a.warmup, a.seed)
         if tmp is not None:
@@ -302,13 +289,13 @@ def main(argv=None):
                                            "cpu_p95_ms": r["cpu"]["p95_ms"]},
             "the same outer QPs, assembled and set up through qpsolvers every call "
             "(bench_mpc 'rebuilt')")
-        for k, lab in (("eager", "student, torch eager"), ("torchscript", "student, TorchScript"),
+        for k, lab in (("eager", "student, torch eager"), ("exported_program", "student, torch.export (.pt2)"),
                        ("onnx", "student, ONNX Runtime"),
                        ("onnx_int8", "student, ONNX Runtime int8")):
             row(f"student_{k}", lab, st[k], f"{actor.widths} forward pass, one observation [1, "
                 f"{actor.obs_dim}]")
     best = {str(n): min(r_["median_ms"] for r_ in res["rows"]  # float models (int8 aside)
-                        if r_["n"] == n and r_["key"] in ("student_eager", "student_torchscript",
+                        if r_["n"] == n and r_["key"] in ("student_eager", "student_exported_program",
                                                           "student_onnx"))
             for n in a.n}
     res["student_best_float_median_ms"] = best
@@ -316,7 +303,7 @@ def main(argv=None):
                                    for k, v in best.items()}
     res["student_best_float_cpu_median_ms"] = {
         str(n): min(r_["cpu_median_ms"] for r_ in res["rows"]
-                    if r_["n"] == n and r_["key"] in ("student_eager", "student_torchscript",
+                    if r_["n"] == n and r_["key"] in ("student_eager", "student_exported_program",
                                                       "student_onnx")) for n in a.n}
     res["load_avg_end"] = list(os.getloadavg())
     res["wall_seconds"] = time.perf_counter() - t_start

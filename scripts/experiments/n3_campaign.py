@@ -85,7 +85,7 @@ def steps(out: Path, scale: str, extra: list):
                        "fit.select=success", *budget(s)], extra))
     diag = out / "widened_diagnostic.json"
     yield ("diagnostic of the widened student", diag,
-           [PY, str(ROOT / "scripts" / "evaluate.py"), f"policy={wid / 'export' / 'student.pt'}",
+           [PY, str(ROOT / "scripts" / "evaluate.py"), f"policy={wid / 'export' / 'student.pt2'}",
             "task=widened", f"episodes={s['eval_episodes']}", "seed=3000", "diagnose=true",
             f"out={diag}"])
     region = diagnosed_region(diag)
@@ -100,7 +100,7 @@ def steps(out: Path, scale: str, extra: list):
             "--episodes", str(s["eval_episodes"]), "--json", str(out / "depth_ladder.json")])
     yield ("robustness of the final student", out / "robustness_n3.json",
            [PY, str(ROOT / "scripts" / "experiments" / "robustness.py"), "--policy",
-            str(hard / "export" / "student.pt"), "--n", "3", "--task", "widened",
+            str(hard / "export" / "student.pt2"), "--n", "3", "--task", "widened",
             "--episodes", str(s["robust_episodes"]), "--seeds", "1000", "2000",
             "--out", str(out / "robustness_n3.json")])
     yield ("estimator teacher distilled into history students", out / "history_student_n3.json",
@@ -110,7 +110,7 @@ def steps(out: Path, scale: str, extra: list):
             "--json", str(out / "history_student_n3.json"), *(["--", *extra] if extra else [])])
     yield ("3-D rollout figure", out / "rollout3d_n3.png",
            [PY, str(ROOT / "scripts" / "experiments" / "figures.py"), "rollout3d", "--policy",
-            str(hard / "export" / "student.pt"), "--n", "3", "--seed", "1000",
+            str(hard / "export" / "student.pt2"), "--n", "3", "--seed", "1000",
             "--out", str(out / "rollout3d_n3")])
 
 

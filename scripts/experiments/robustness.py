@@ -13,7 +13,7 @@ Per policy, condition and seed: settled success, collisions and divergence with 
 intervals, steps to settle and the final distance; pooled over the seeds; plus the final
 distance of the misses (paper: every teacher miss ends 10 to 32 mm from the goal).
 
-    python scripts/experiments/robustness.py --policy models/n2_dagger_student.pt --n 2 \\
+    python scripts/experiments/robustness.py --policy models/n2_dagger_student.pt2 --n 2 \\
         --episodes 200 --seeds 1000 2000 --teacher-cfg ik_starts=yaw \\
         --estimator-conditions payload0.25,mass1.4 --out docs/robustness_n2.json --plot
 
