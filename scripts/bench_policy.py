@@ -2,13 +2,16 @@
 
     python scripts/bench_policy.py                       # N=2 [256, 256] and N=3 [1024]*3
     python scripts/bench_policy.py n=3 widths=1024,1024,1024 encode=sincos repeats=5000
-    python scripts/bench_policy.py policy=models/n2_student.pt2  # an exported file (+ its .onnx)
+    python scripts/bench_policy.py policy=models/n2_student.onnx  # an export: its .pt2, .onnx
+                                                                  # and every <stem>_*.onnx variant
 
 Each figure is the median over ``repeats`` calls of one observation [1, D] (after ``warmup``
-calls), in microseconds, for the float model and for ONNX Runtime's dynamic int8 quantization
-(``onnx_int8_us``, with its largest action difference on 256 random observations); targets on this machine: N = 2 [256, 256] < 15 us, N = 3 [1024]*3
-< 0.3 ms (paper, i7-12700K: 0.18 and 0.32 ms).  Prints one JSON line per configuration, the
-last line a JSON object with all of them.
+calls), in microseconds, on one thread: for a network shape, torch eager, the torch.export
+program, ONNX Runtime and its dynamic int8 quantization (``onnx_int8_us``, with its largest
+action difference on 256 random observations); for an export, every file of it (median and
+p95).  Targets (issue 13): N = 2 <= 10 us, N = 3 [1024]*3 <= 0.1 ms (paper, i7-12700K: 0.18 and
+0.32 ms).  A quantized file counts only with its closed-loop success (``scripts/quantize.py``).
+Prints one JSON line per configuration, the last line a JSON object with all of them.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-TARGET_US = {2: 15.0, 3: 300.0}
+TARGET_US = {2: 10.0, 3: 100.0}  # issue 13's goals (the paper: 180 and 320 us)
 
 
 def _median_us(fn, x, repeats, warmup):
@@ -79,29 +82,50 @@ def bench(actor, stem, repeats, warmup, meta):
     return out
 
 
+def _stats_us(fn, x, repeats, warmup) -> dict:
+    for _ in range(warmup):
+        fn(x)
+    ts = np.empty(repeats)
+    for i in range(repeats):
+        t0 = time.perf_counter_ns()
+        fn(x)
+        ts[i] = time.perf_counter_ns() - t0
+    return {"median_us": float(np.median(ts) / 1e3), "p95_us": float(np.percentile(ts, 95) / 1e3)}
+
+
 def bench_files(path: Path, repeats: int, warmup: int) -> dict:
-    """torch.export and ONNX Runtime medians of an exported policy (``.pt2`` and ``.onnx``)."""
+    """Median and p95 of every file of an export on one thread: the ``.pt2`` program, the
+    ``.onnx`` file and each variant beside it (``<stem>_*.onnx``, e.g. the quantized ones of
+    ``scripts/quantize.py``), on the same observation [1, D]."""
     from hybridrl.policy import load_policy
 
+    path = Path(path)
+    stem = path.with_suffix("")
     meta = load_policy(path).metadata
     D, n = int(meta["network"]["obs_dim"]), int(meta["network"]["n"])
     x = torch.randn(1, D)
     out = {"policy": str(path), "n": n, "widths": meta["network"]["widths"], "threads": 1,
-           "repeats": repeats}
-    pt2, ox = path.with_suffix(".pt2"), path.with_suffix(".onnx")
-    if pt2.exists():
-        prog = load_policy(pt2).module
+           "repeats": repeats, "files": {}}
+    files = [stem.with_suffix(".pt2"), stem.with_suffix(".onnx"),
+             *sorted(stem.parent.glob(f"{stem.name}_*.onnx"))]
+    for f in files:
+        if not f.exists():
+            continue
+        lp = load_policy(f, threads=1)
+        if lp.kind == "onnx":
+            sess, name = lp.session, lp.input_name
+            r = _stats_us(lambda o: sess.run(None, {name: o})[0], x.numpy(), repeats, warmup)
+        else:
+            prog = lp.module
 
-        def program(o):
-            with torch.inference_mode():
-                return prog(o)
-        out["exported_program_us"] = _median_us(program, x, repeats, warmup)
-    if ox.exists():
-        lp = load_policy(ox, threads=1)
-        sess = lp.session
-        out["onnx_us"] = _median_us(lambda o: sess.run(None, {"observation": o})[0], x.numpy(),
-                                    repeats, warmup)
-    best = min(v for k, v in out.items() if k.endswith("_us"))
+            def program(o):
+                with torch.inference_mode():
+                    return prog(o)
+            r = _stats_us(program, x, repeats, warmup)
+        r["kind"] = lp.kind
+        r["quantization"] = (lp.metadata.get("quantization") or {}).get("variant")
+        out["files"][f.name] = r
+    best = min(r["median_us"] for r in out["files"].values())
     out.update(target_us=TARGET_US.get(n), best_us=best,
                meets_target=TARGET_US.get(n) is None or best < TARGET_US[n])
     return out
