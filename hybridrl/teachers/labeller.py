@@ -17,19 +17,76 @@ sees runs of the same reference.  Labels come back in input order.  Backends:
 
 A worker that dies mid-batch is replaced and only its unfinished chunks are relabelled:
 nothing is lost and nothing is labelled twice (completed chunks are kept by chunk id).
+
+Interruption: local workers start with SIGINT ignored, so a Ctrl-C in a terminal (sent to the
+whole process group) reaches only the main process; its ``KeyboardInterrupt`` unwinds to
+``close()`` (a ``with`` block or a ``finally``), which shuts the pool down and releases its
+semaphores.  A script that wants the same on SIGTERM turns it into ``KeyboardInterrupt``
+(``scripts/train.py`` does).
 """
 
 from __future__ import annotations
 
+import multiprocessing
+import multiprocessing.context
 import os
+import signal
+import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
 
 _TEACHER = None  # the per-process teacher of a local worker
+
+
+@contextmanager
+def _sigint_ignored():
+    """SIGINT ignored in this process for the block (main thread only; elsewhere a no-op)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+class _SpawnWorker(multiprocessing.context.SpawnProcess):
+    """A spawned worker that inherits SIGINT ignored (through exec; Python then installs no
+    KeyboardInterrupt handler), so that it is not interrupted while importing."""
+
+    def start(self):
+        with _sigint_ignored():
+            super().start()
+
+
+class _ForkWorker(multiprocessing.context.ForkProcess):
+    def start(self):
+        with _sigint_ignored():
+            super().start()
+
+
+class _SpawnContext(multiprocessing.context.SpawnContext):
+    Process = _SpawnWorker
+
+
+class _ForkContext(multiprocessing.context.ForkContext):
+    Process = _ForkWorker
+
+
+def _worker_context():
+    """The default start method's context, its workers started with SIGINT ignored."""
+    ctx = multiprocessing.get_context()  # what ProcessPoolExecutor takes by default
+    if isinstance(ctx, multiprocessing.context.SpawnContext):
+        return _SpawnContext()
+    if isinstance(ctx, multiprocessing.context.ForkContext):
+        return _ForkContext()
+    return ctx
 
 
 def _init_worker(factory):
@@ -195,8 +252,8 @@ class Labeller:
         return done, 0
 
     def _new_pool(self):
-        return ProcessPoolExecutor(max_workers=self.workers, initializer=_init_worker,
-                                   initargs=(self.factory,))
+        return ProcessPoolExecutor(max_workers=self.workers, mp_context=_worker_context(),
+                                   initializer=_init_worker, initargs=(self.factory,))
 
     def _run_local(self, x, qg, d, chunks):
         done, restarts = {}, 0
