@@ -1,11 +1,11 @@
 """Score a policy with the goal-reaching protocol (paper, "Problem Setting").
 
     python scripts/evaluate.py policy=teacher arm=n2 task=raw episodes=500 seed=1000
-    python scripts/evaluate.py policy=models/n2_student.pt episodes=500 seed=2000
+    python scripts/evaluate.py policy=models/n2_dagger_student.pt2 episodes=500 seed=2000
 
 Keys (Hydra-style ``key=value`` overrides):
   policy     ``teacher`` (the MPC teacher, or ``teacher_name=lqr``) or a path to an exported
-             ``.pt`` / ``.onnx`` / ``.json`` student (its metadata fixes N and the observation)
+             ``.pt2`` / ``.onnx`` / ``.json`` student (its metadata fixes N and the observation)
   arm        n1 | n2 | n3 (default: the export's N, else n2)
   task       raw | narrow | widened (default: the export's task, else raw)
   episodes   number of goals (500 per evaluation seed in the paper)
@@ -18,20 +18,25 @@ Keys (Hydra-style ``key=value`` overrides):
              diagnostic reports the action gap |a - a*| on failures and successes (slow: one
              MPC solve per env and step)
   out        optional path of a JSON file for the result
+The keys' types and ranges are ``hybridrl.config.EvaluateConfig``: bad input (a key, a value, a
+missing or unreadable policy file) is refused before any work, in one line, exit status 2.
 Prints a short table and, last, one JSON object.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 from omegaconf import OmegaConf
 from tqdm import tqdm
 
+from hybridrl.config import BadInput, ConfigError, EvaluateConfig, check, refuse_bad_input
 from hybridrl.envs.goals import GOAL_SAMPLERS
 from hybridrl.eval.diagnostic import diagnose
 from hybridrl.eval.protocol import PolicyAdapter, evaluate
@@ -39,29 +44,55 @@ from hybridrl.plant import presets
 from hybridrl.teachers.goal_teacher import (FreshLabels, canonicalize, default_canon,
                                             make_teacher_policy)
 
-DEFAULTS = dict(policy="teacher", arm=None, task=None, episodes=500, seed=1000, batch=None,
-                mass_scale=1.0, payload=0.0, teacher_name="mpc", estimator=False,
-                gate_radius=0.03, ik_starts="yaw", diagnose=False, action_gap=False, out=None,
-                threads=1)
+DEFAULTS = dataclasses.asdict(EvaluateConfig())  # the keys, their types and ranges: the schema
 ARMS = {"n1": 1, "n2": 2, "n3": 3}
+PROG = "evaluate.py"
 
 
 def parse(argv) -> dict:
-    bad = [a for a in argv if "=" not in a]
-    if bad:
-        raise SystemExit(f"arguments must be key=value, got {bad}; keys: {sorted(DEFAULTS)}")
-    over = OmegaConf.from_dotlist(argv)
-    unknown = set(over) - set(DEFAULTS)
-    if unknown:
-        raise SystemExit(f"unknown key(s) {sorted(unknown)}; allowed: {sorted(DEFAULTS)}")
-    cfg = {**DEFAULTS, **OmegaConf.to_container(over)}
-    if cfg["arm"] is not None and cfg["arm"] not in ARMS:
-        raise SystemExit(f"arm={cfg['arm']!r}; allowed: {sorted(ARMS)}")
-    if cfg["task"] is not None and cfg["task"] not in ("raw", "narrow", "widened"):
-        raise SystemExit(f"task={cfg['task']!r}; allowed: raw, narrow, widened")
-    if int(cfg["episodes"]) < 1:
-        raise SystemExit(f"episodes={cfg['episodes']!r} must be >= 1")
+    """``key=value`` arguments -> the checked config (``ConfigError`` naming the key)."""
+    over = {}
+    for a in argv:
+        if "=" not in a:
+            raise ConfigError(f"argument {a!r} is not key=value; keys: {', '.join(DEFAULTS)}")
+        try:
+            over.update(OmegaConf.to_container(OmegaConf.from_dotlist([a])))
+        except yaml.YAMLError as err:
+            raise ConfigError(f"cannot parse {a!r}: {str(err).splitlines()[0]}") from None
+    cfg = {**DEFAULTS, **over}
+    check(EvaluateConfig, cfg)
+    if cfg["action_gap"] and not cfg["diagnose"]:
+        raise ConfigError("action_gap=true is part of the diagnostic: add diagnose=true")
     return cfg
+
+
+def _load_errors() -> tuple:
+    """What loading a file that is not an export raises (torch.jit, JSON, ONNX Runtime)."""
+    errs = [RuntimeError, ValueError, OSError]
+    try:
+        from onnxruntime.capi import onnxruntime_pybind11_state as ort_state
+    except ImportError:
+        return tuple(errs)
+    return tuple(errs + [v for v in vars(ort_state).values()
+                         if isinstance(v, type) and issubclass(v, Exception)])
+
+
+def load(cfg: dict):
+    """The exported policy of ``cfg["policy"]``; a missing or unreadable file is a
+    ``ConfigError`` naming it."""
+    from hybridrl.policy import load_policy
+
+    path = Path(cfg["policy"])
+    if not path.is_file():
+        raise ConfigError(f"policy={str(path)!r}: no such file")
+    try:
+        return load_policy(path, threads=int(cfg["threads"]))
+    except FileNotFoundError as err:  # e.g. the export a .json sidecar points to
+        raise ConfigError(f"policy={str(path)!r}: {err}") from None
+    except _load_errors() as err:
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        raise ConfigError(f"policy={str(path)!r}: not a readable exported policy "
+                          f"({first})") from None
 
 
 def build(cfg: dict):
@@ -75,14 +106,13 @@ def build(cfg: dict):
                                       "ik_starts": cfg["ik_starts"]}, task)
         meta = {"policy": "teacher", "teacher": cfg["teacher_name"]}
     else:
-        from hybridrl.policy import load_policy
-
         path = Path(cfg["policy"])
-        lp = load_policy(path, threads=int(cfg["threads"]))
+        lp = load(cfg)
         meta = dict(lp.metadata)
         n = int(meta.get("N", ARMS.get(cfg["arm"] or "n2")))
         if cfg["arm"] is not None and ARMS[cfg["arm"]] != n:
-            raise SystemExit(f"arm={cfg['arm']} but the export {path} is for N={n}")
+            raise ConfigError(f"arm={cfg['arm']} but the export {path} is for N={n}; allowed: "
+                              f"n{n} or no arm")
         task = cfg["task"] or meta.get("task") or "raw"
         env_kwargs = dict(meta.get("obs_options", {}))
         p = presets(n)
@@ -95,14 +125,15 @@ def build(cfg: dict):
 
 
 def main(argv=None):
-    cfg = parse(sys.argv[1:] if argv is None else argv)
-    torch.set_num_threads(int(cfg["threads"]))
-    p, plant, task, pol, sampler, env_kwargs, meta = build(cfg)
+    """Bad input (a key, a value, the policy file) raises ``BadInput`` before any work: exit
+    status 2 and one line naming it (``HYBRIDRL_DEBUG=1``: the traceback instead)."""
+    with refuse_bad_input(PROG):
+        cfg = parse(sys.argv[1:] if argv is None else argv)
+        torch.set_num_threads(int(cfg["threads"]))
+        p, plant, task, pol, sampler, env_kwargs, meta = build(cfg)
     eps = int(cfg["episodes"])
     label_fn = None
     if cfg["action_gap"]:
-        if not cfg["diagnose"]:
-            raise SystemExit("action_gap=true is part of the diagnostic: add diagnose=true")
         label_fn = FreshLabels(p, {"name": cfg["teacher_name"], "ik_starts": cfg["ik_starts"]},
                                task)
     with tqdm(total=eps * 500, desc=f"evaluate seed {cfg['seed']}", unit="step", mininterval=2.0,
@@ -129,4 +160,8 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except BadInput as err:
+        print(err, file=sys.stderr)
+        raise SystemExit(err.code) from None

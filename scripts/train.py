@@ -1,10 +1,12 @@
 """Train a policy: ``python scripts/train.py algo=dagger`` (Hydra; groups algo/, arm/, task/,
 teacher/, profile/ under conf/; e.g. ``teacher=lqr profile=paper run_dir=runs/x resume=true``).
 
-Wires the parts together: validates the config (a bad value fails at start, naming its key),
-builds the arm, the task's goal sampler, the teacher (policy and labeller pool), the TensorBoard
-writer and the run directory, runs ``hybridrl.algos.ALGOS[algo.name]``, evaluates the result
-with the protocol, exports it (TorchScript + ONNX + JSON) and prints one JSON summary last.
+Wires the parts together: checks the command line's config against the schema
+(``hybridrl.config``) and the cross-field rules before Hydra starts (bad input: one line naming
+the key, exit status 2, nothing created), builds the arm, the task's goal sampler, the teacher
+(policy and labeller pool), the TensorBoard writer and the run directory, runs
+``hybridrl.algos.ALGOS[algo.name]``, evaluates the result with the protocol, exports it and
+prints one JSON summary last.  SIGINT / SIGTERM stop the run with the labeller pool closed.
 
 Run directory: ``config.yaml`` (resolved), ``tb/`` (TensorBoard events), ``checkpoints/``,
 ``data/`` (schema datasets), ``export/``, ``summary.json``.
@@ -12,7 +14,10 @@ Run directory: ``config.yaml`` (resolved), ``tb/`` (TensorBoard events), ``check
 
 from __future__ import annotations
 
+import importlib.util
 import json
+import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -20,123 +25,48 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from hybridrl.config import (BadInput, ConfigError, check_train, compose, debug,
+                             refuse_bad_input)
+
 CONF = str(Path(__file__).resolve().parent.parent / "conf")
 
 
-class ConfigError(ValueError):
-    """A config value outside its allowed range (the message names the key)."""
-
-
 def validate(cfg: dict) -> None:
-    """Fail at start on bad configs, naming the key."""
-    from hybridrl.algos import ALGOS
-    from hybridrl.envs.goals import GOAL_SAMPLERS
-    from hybridrl.policy import ENCODINGS
-
-    name = cfg.get("algo", {}).get("name")
-    if name not in ALGOS:
-        raise ConfigError(f"algo.name={name!r} is not a known algorithm; allowed: {sorted(ALGOS)}")
-    n = cfg.get("arm", {}).get("n")
-    if not isinstance(n, int) or not 1 <= n <= 5:
-        raise ConfigError(f"arm.n={n!r} must be an integer in 1..5")
-    t = cfg.get("teacher", {})
-    if t.get("name") not in ("mpc", "lqr"):
-        raise ConfigError(f"teacher.name={t.get('name')!r}; allowed: 'mpc', 'lqr'")
-    sup = list(t.get("supported_n", [1, 2, 3]))
-    if n not in sup:
-        raise ConfigError(f"arm.n={n} is not supported by teacher {t.get('name')!r} "
-                          f"(teacher.supported_n={sup})")
-    s = cfg.get("student", {})
-    w = s.get("widths")
-    if (not isinstance(w, list) or not 1 <= len(w) <= 8
-            or not all(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 8192
-                       for v in w)):
-        raise ConfigError(f"student.widths={w!r} must be a list of 1..8 integers in [1, 8192]")
-    if s.get("encode", "none") not in ENCODINGS:
-        raise ConfigError(f"student.encode={s.get('encode')!r}; allowed: {ENCODINGS}")
-    if s.get("encode") == "sincos" and cfg.get("env", {}).get("obs_sincos"):
+    """Fail at start on a bad config, naming the key: every key, its type and its range by the
+    schema (``hybridrl.config``), then the rules that tie keys together and to this machine."""
+    check_train(cfg)
+    a, e, f, s, t = (cfg[k] for k in ("algo", "env", "fit", "student", "teacher"))
+    n = cfg["arm"]["n"]
+    if n not in t["supported_n"]:
+        raise ConfigError(f"arm.n={n} is not supported by teacher {t['name']!r} "
+                          f"(teacher.supported_n={t['supported_n']})")
+    if s["encode"] == "sincos" and e["obs_sincos"]:
         raise ConfigError("student.encode=sincos with env.obs_sincos=true would encode twice")
-    if s.get("goal_error") and cfg.get("env", {}).get("obs_sincos"):
+    if s["goal_error"] and e["obs_sincos"]:
         raise ConfigError("student.goal_error=true needs the [x_slow, p_ee, p_goal] layout; "
                           "env.obs_sincos=true changes it (use student.encode=sincos)")
-    e = cfg.get("env", {})
-    for k in ("history", "history_stride"):
-        v = e.get(k, 1)
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ConfigError(f"env.{k}={v!r} must be an integer >= 1")
-    from hybridrl.teachers.perturb import parse_condition
-
-    plants = e.get("train_plants") or ["nominal"]
-    if not isinstance(plants, list):
-        raise ConfigError(f"env.train_plants={plants!r} must be a list of conditions")
-    for c in plants:
-        try:
-            parse_condition(c)
-        except ValueError as err:
-            raise ConfigError(f"env.train_plants: {err}") from None
-    gr = t.get("gate_radius", 0.03)
-    if t.get("estimator") and not (isinstance(gr, (int, float)) and gr > 0):
-        raise ConfigError(f"teacher.gate_radius={gr!r} must be a positive number (m)")
-    pm = cfg.get("env", {}).get("pressure_model", "dynamic")
-    if pm not in ("dynamic", "ideal"):
-        raise ConfigError(f"env.pressure_model={pm!r}; allowed: dynamic, ideal")
-    sampler = cfg.get("task", {}).get("sampler")
-    if sampler not in GOAL_SAMPLERS:
-        raise ConfigError(f"task.sampler={sampler!r} is not a goal sampler; allowed: "
-                          f"{sorted(GOAL_SAMPLERS)}")
-    f = cfg.get("fit", {})
-    if f.get("select") not in ("val_mse", "success", "last"):
-        raise ConfigError(f"fit.select={f.get('select')!r}; allowed: val_mse, success, last")
-    if f.get("lr_schedule", "constant") not in ("constant", "cosine"):
-        raise ConfigError(f"fit.lr_schedule={f.get('lr_schedule')!r}; allowed: constant, cosine")
-    if f.get("precision", "auto") not in ("auto", "bf16", "fp32"):
-        raise ConfigError(f"fit.precision={f.get('precision')!r}; allowed: auto, bf16, fp32")
-    ft = f.get("threads")
-    if ft is not None and (isinstance(ft, bool) or not isinstance(ft, int) or ft < 1):
-        raise ConfigError(f"fit.threads={ft!r} must be a positive integer or null (every core)")
-    for k in ("tube_radius", "tube_weight"):
-        v = f.get(k, 0.0)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 10:
-            raise ConfigError(f"fit.{k}={v!r} must be a number in [0, 10]")
-    if f.get("tube_radius", 0) and not cfg.get("algo", {}).get("label_jacobian", False):
+    if f["tube_radius"] and not a.get("label_jacobian", False):
         raise ConfigError(f"fit.tube_radius={f['tube_radius']} needs algo.label_jacobian=true "
                           "(labels with their Jacobians)")
-    ik = t.get("ik_starts")
-    if ik is not None and ik not in ("home", "yaw"):
-        raise ConfigError(f"teacher.ik_starts={ik!r}; allowed: home, yaw, null")
-    if not 0 <= float(f.get("val_frac", 0)) < 1:
-        raise ConfigError(f"fit.val_frac={f.get('val_frac')!r} must be in [0, 1)")
-    for k in ("epochs", "batch_size"):
-        if not isinstance(f.get(k), int) or f[k] < 1:
-            raise ConfigError(f"fit.{k}={f.get(k)!r} must be a positive integer")
-    dl = cfg.get("algo", {}).get("demo_labels", "relabel")
-    if dl not in ("executed", "relabel", "fresh"):
-        raise ConfigError(f"algo.demo_labels={dl!r}; allowed: executed, relabel, fresh")
-    dn = cfg.get("algo", {}).get("demo_noise", 0.0) or 0.0
-    if isinstance(dn, bool) or not isinstance(dn, (int, float)) or not 0 <= dn <= 1:
-        raise ConfigError(f"algo.demo_noise={dn!r} must be a number in [0, 1]")
+    dl, dn = a.get("demo_labels"), a.get("demo_noise") or 0.0
     if dn > 0 and dl != "fresh":
         raise ConfigError(f"algo.demo_noise={dn} needs algo.demo_labels=fresh")
-    if dl == "fresh" and t.get("estimator") and name in ("bc", "dagger") \
-            and not cfg.get("algo", {}).get("dataset_in"):
+    if dl == "fresh" and t["estimator"] and a["name"] in ("bc", "dagger") \
+            and not a.get("dataset_in"):
         raise ConfigError("algo.demo_labels=fresh does not support teacher.estimator=true (its "
                           "labels need the estimate of a closed-loop trajectory): set "
                           "algo.demo_labels=relabel algo.demo_noise=0")
-    dms = cfg.get("budget", {}).get("demo_max_steps")
-    if dms is not None and (isinstance(dms, bool) or not isinstance(dms, int) or dms < 1):
-        raise ConfigError(f"budget.demo_max_steps={dms!r} must be a positive integer or null")
-    lb = cfg.get("labeller", {}).get("backend")
-    if lb not in ("serial", "local", "ray"):
-        raise ConfigError(f"labeller.backend={lb!r}; allowed: serial, local, ray")
-    b = cfg.get("budget", {})
-    for k in ("demo_episodes", "dagger_episodes", "eval_episodes", "round_eval_episodes",
-              "rollout_batch"):
-        if not isinstance(b.get(k), int) or b[k] < 1:
-            raise ConfigError(f"budget.{k}={b.get(k)!r} must be a positive integer")
-    if not isinstance(b.get("dagger_rounds"), int) or b["dagger_rounds"] < 0:
-        raise ConfigError(f"budget.dagger_rounds={b.get('dagger_rounds')!r} must be >= 0")
-    if cfg.get("resume") and not cfg.get("run_dir"):
+    if cfg["resume"] and not cfg["run_dir"]:
         raise ConfigError("resume=true needs run_dir=<the run to continue>")
+    if f["device"] == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ConfigError("fit.device=cuda but no CUDA device is available; allowed here: "
+                              "auto, cpu")
+    if cfg["labeller"]["backend"] == "ray" and importlib.util.find_spec("ray") is None:
+        raise ConfigError("labeller.backend=ray needs Ray (pip install 'hybridrl[ray]'); "
+                          "allowed here: serial, local")
 
 
 def _progress(enabled: bool):
@@ -264,18 +194,48 @@ def _headline(summary):
     return {k: v["success"]["rate"] for k, v in ev.items()}
 
 
+PROG = "train.py"
+
+
+def main(argv=None) -> None:
+    """``python scripts/train.py [overrides]``.  The command line is composed and checked first,
+    before Hydra creates its output directory: bad input raises ``BadInput`` (exit status 2, one
+    line naming the key, nothing created; ``HYBRIDRL_DEBUG=1`` shows the traceback instead).
+    With Hydra's own flags (``--help``, ``--cfg``, ``-m``, ...) Hydra parses the command line and
+    the run checks its config before any work."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not any(a.startswith("-") for a in argv):
+        with refuse_bad_input(PROG):
+            validate(compose(CONF, argv))
+    if debug():
+        os.environ.setdefault("HYDRA_FULL_ERROR", "1")
+    sys.argv = [sys.argv[0], *argv]
+    hydra_main()
+
+
+def _interrupt(signum, frame):
+    """SIGTERM stops the run like Ctrl-C: the ``finally`` blocks close the labeller pool."""
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
-def main(dcfg: DictConfig) -> None:
+def hydra_main(dcfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
     cfg = OmegaConf.to_container(dcfg, resolve=True)
+    with refuse_bad_input(PROG):
+        validate(cfg)  # as given: resume=true needs an explicit run_dir, not Hydra's new one
     run_dir = cfg.get("run_dir") or HydraConfig.get().runtime.output_dir
     cfg["run_dir"] = str(run_dir)
+    signal.signal(signal.SIGTERM, _interrupt)
     try:
-        summary = run_pipeline(cfg, run_dir)
-    except ConfigError as e:
-        print(f"config error: {e}", file=sys.stderr)
-        sys.exit(2)
+        with refuse_bad_input(PROG):
+            summary = run_pipeline(cfg, run_dir)
+    except KeyboardInterrupt as err:
+        name = str(err) or "SIGINT"
+        print(f"{PROG}: interrupted by {name} (labeller pool closed); continue with "
+              f"run_dir={run_dir} resume=true", file=sys.stderr)
+        raise SystemExit(128 + int(getattr(signal, name, signal.SIGINT))) from None
     print(human_summary(summary))
     print(json.dumps(summary, default=str, allow_nan=False))
 
@@ -311,4 +271,8 @@ def human_summary(summary: dict) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except BadInput as err:
+        print(err, file=sys.stderr)
+        raise SystemExit(err.code) from None
