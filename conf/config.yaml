@@ -57,7 +57,7 @@ labeller:              # hybridrl.teachers.labeller.Labeller
 eval:
   teacher: true        # evaluate the teacher on the same goals as the student (final evaluation)
   final: true          # run the final evaluation at budget.eval_seeds
-  export: true         # export TorchScript + ONNX to run_dir/export
+  export: true         # export torch.export (.pt2) + ONNX to run_dir/export
 
 hydra:
   run:

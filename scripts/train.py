@@ -265,7 +265,7 @@ def human_summary(summary: dict) -> str:
         lines.append(f"  wall time {int(w // 60)} min {int(w % 60)} s")
     ex = summary.get("export") or {}
     if ex.get("onnx"):
-        lines.append(f"  export: {ex.get('onnx')} (and {ex.get('pt')}, {ex.get('json')})")
+        lines.append(f"  export: {ex.get('onnx')} (and {ex.get('pt2')}, {ex.get('json')})")
     lines.append(f"  run directory: {summary.get('run_dir')}")
     return "\n".join(lines)
 

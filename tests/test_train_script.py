@@ -122,7 +122,7 @@ def test_human_summary_pools_seeds_with_an_interval():
           "student_seed2000": {"success": rate(80, 100), "collision": rate(0, 100)}}
     text = train.human_summary({"algo": "dagger", "arm": 2, "task": "raw", "profile": "default",
                                 "seed": 0, "evaluation": ev, "wall_seconds": 125.0,
-                                "export": {"onnx": "e/student.onnx", "pt": "e/student.pt",
+                                "export": {"onnx": "e/student.onnx", "pt2": "e/student.pt2",
                                            "json": "e/student.json"}, "run_dir": "r"})
     lo, hi = rate(170, 200)["low"], rate(170, 200)["high"]
     assert f"settled 85.0 % [{100 * lo:.1f}, {100 * hi:.1f}] on 200 goals" in text
