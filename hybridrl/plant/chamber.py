@@ -1,12 +1,15 @@
 """Polytropic lumped chamber (eq. 4), V_i(L_i) = V_dead + A L_i, single-acting bellows.
 
-P is gauge pressure (Pa), mdot the valve mass flow into the chamber (kg/s).  Batched.
+P is gauge pressure (Pa), mdot the valve mass flow into the chamber (kg/s).  Batched;
+``volume`` and ``feedback_linearizing_flow`` also take Python floats (the controllers' batch-1
+path).
 """
 
 from __future__ import annotations
 
 import torch
 
+from .arrays import clip
 from .params import ArmParams
 
 
@@ -59,4 +62,4 @@ def feedback_linearizing_flow(p: ArmParams, L, Ld, P, P_cmd, lambda_P: float = 5
     """
     V = volume(p, L)
     m = (V * lambda_P * (P_cmd - P) + p.kappa * (P + p.P_atm) * p.area * Ld) / (p.kappa * p.RgT)
-    return m.clamp(-p.mdot_max, p.mdot_max)
+    return clip(m, -p.mdot_max, p.mdot_max)

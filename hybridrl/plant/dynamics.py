@@ -9,11 +9,14 @@ M, C and G are computed from body Jacobians of the rigid chain ``kinematics.bodi
     G = sum_b m_b g Jv_b[z, :]
 
 State x: [..., 6N], per segment [theta, theta', L, L', P, z]; input u: [..., 2N], per segment
-[tau, mdot].  Everything is batched and follows the dtype/device of its inputs.
+[tau, mdot].  Everything is batched and follows the dtype/device of its inputs.  ``split_state``
+and ``gravity`` also take one state or configuration as a list of Python floats (the
+controllers' batch-1 path; ``gravity`` then runs the chain recursion ``_gravity_floats``).
 """
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
@@ -29,7 +32,12 @@ from .params import ArmParams
 # state layout helpers
 # ---------------------------------------------------------------------------------------------
 def split_state(p: ArmParams, x: torch.Tensor):
-    """x: [..., 6N] -> (q [..., 2N], qd [..., 2N], P [..., N], z [..., N])."""
+    """x: [..., 6N] -> (q [..., 2N], qd [..., 2N], P [..., N], z [..., N]); a list of 6N floats
+    gives lists."""
+    if isinstance(x, list):
+        q, qd = [0.0] * p.nq, [0.0] * p.nq
+        q[0::2], q[1::2], qd[0::2], qd[1::2] = x[0::6], x[2::6], x[1::6], x[3::6]
+        return q, qd, x[4::6], x[5::6]
     if x.shape[-1] != p.nx:
         raise ValueError(f"x has last dimension {x.shape[-1]}, expected 6N = {p.nx}")
     s = x.unflatten(-1, (p.n, 6))
@@ -111,8 +119,71 @@ def mass_matrix(p: ArmParams, q: torch.Tensor) -> torch.Tensor:
 
 
 def gravity(p: ArmParams, q: torch.Tensor) -> torch.Tensor:
-    """G(q) = dU_g/dq of eq. (5).  q: [..., 2N] -> [..., 2N] (N m on theta, N on L)."""
+    """G(q) = dU_g/dq of eq. (5).  q: [..., 2N] -> [..., 2N] (N m on theta, N on L).
+
+    A list of 2N floats gives a list, by the chain recursion ``_gravity_floats``.
+    """
+    if isinstance(q, list):
+        return _gravity_floats(p, q)
     return _gravity(p, _kin(p, q))
+
+
+@lru_cache(maxsize=64)
+def _gravity_chain(p: ArmParams) -> tuple:
+    """Per segment for ``_gravity_floats``: (pitch, l_i, housing and plate as (m_b, COM in the
+    body frame), m_2i, m_2i+1), where m_j is the mass that joint j (q order) moves, that of
+    the bodies j, j+1, ..., 2N-1 (kg)."""
+    segs = _chain_constants(p)
+    m = [sg[key]["m"] for sg in segs for key in ("h", "p")]
+    return tuple((sg["pitch"], sg["l"], (sg["h"]["m"], sg["h"]["com"]),
+                  (sg["p"]["m"], sg["p"]["com"]), sum(m[2 * i:]), sum(m[2 * i + 1:]))
+                 for i, sg in enumerate(segs))
+
+
+def _lin(u, a, v, b):
+    """a u + b v for 3-vectors u, v (tuples of floats)."""
+    return (a * u[0] + b * v[0], a * u[1] + b * v[1], a * u[2] + b * v[2])
+
+
+def _gravity_floats(p: ArmParams, q: list) -> list:
+    """G(q) of eq. (5) for one configuration q (2N floats): U_g = g sum_b m_b c_b,z
+    differentiated joint by joint.  Joint j moves the bodies j, j+1, ... (mass m_j, first moment
+    h_j = sum m_b c_b); a revolute joint turns them about the line (o_rev_i, a_i), a prismatic
+    one shifts them along Z_i:
+
+        G_theta_i = g [a_i x (h_2i - m_2i o_rev_i)]_z,     G_L_i = g m_2i+1 Z_i,z.
+
+    Frames (the columns X, Y, Z of R_i, ``kinematics.segment_frames``) by one pass up the
+    chain, h by one pass down it.  The same G as ``_gravity`` on the body Jacobians to
+    round-off (tests).
+    """
+    X, Y, Z = (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)
+    o = (0.0, 0.0, 0.0)  # o_rev_i, the base for i = 0
+    chain = _gravity_chain(p)
+    frames = []
+    for i, (pitch, l, (m_h, com_h), (m_p, com_p), _, _) in enumerate(chain):
+        c, s = math.cos(q[2 * i]), math.sin(q[2 * i])
+        if pitch:  # R_i = R_i-1 Rot(y, theta_i)
+            X, Z = _lin(X, c, Z, -s), _lin(X, s, Z, c)
+            a = Y
+        else:  # R_i = R_i-1 Rot(z, theta_i)
+            X, Y = _lin(X, c, Y, s), _lin(Y, c, X, -s)
+            a = Z
+        o_plate = _lin(o, 1.0, Z, l + q[2 * i + 1])
+        c_h, c_p = (_lin(_lin(origin, 1.0, X, com[0]), 1.0, _lin(Y, com[1], Z, com[2]), 1.0)
+                    for origin, com in ((o, com_h), (o_plate, com_p)))  # COMs o + R com
+        frames.append((a, Z, o, m_h, c_h, m_p, c_p))
+        o = o_plate
+    G = [0.0] * p.nq
+    h = (0.0, 0.0, 0.0)
+    for i in reversed(range(p.n)):
+        (a, Z, o, m_h, c_h, m_p, c_p), (m_rev, m_pri) = frames[i], chain[i][4:]
+        h = _lin(h, 1.0, c_p, m_p)
+        G[2 * i + 1] = p.g * m_pri * Z[2]
+        h = _lin(h, 1.0, c_h, m_h)
+        r = _lin(h, 1.0, o, -m_rev)
+        G[2 * i] = p.g * (a[0] * r[1] - a[1] * r[0])
+    return G
 
 
 def coriolis_matrix(p: ArmParams, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:

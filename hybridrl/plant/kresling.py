@@ -1,6 +1,8 @@
 """Kresling bellows: geometry (eq. 1) and crease torque with Bouc-Wen hysteresis (eqs. 2-3).
 
-All functions are batched over leading dimensions and follow the dtype/device of their inputs.
+All functions are batched over leading dimensions and follow the dtype/device of their inputs;
+``phi_of_length``, ``dphi_dL``, ``crease_torque`` and ``crease_force`` also take Python floats
+(``arrays.xp``; the controllers' batch-1 path).
 Symbols follow the paper: ``phi`` twist angle (rad), ``L`` axial length (m), ``z`` Bouc-Wen state
 (rad), ``K_phi`` crease stiffness, ``alpha`` elastic fraction, ``beta`` (= gamma, A = 2 beta).
 """
@@ -11,6 +13,7 @@ import math
 
 import torch
 
+from .arrays import clip, xp
 from .params import ArmParams
 
 
@@ -22,7 +25,7 @@ def length_of_phi(p: ArmParams, phi: torch.Tensor) -> torch.Tensor:
 def phi_of_length(p: ArmParams, L: torch.Tensor) -> torch.Tensor:
     """Inverse of eq. (1) on the branch delta + phi in [0, pi].  L: [...] (m) -> phi: [...] (rad)."""
     c = 1 - (p.b_crease**2 - L * L) / (2 * p.R_plate**2)
-    return torch.arccos(c.clamp(-1.0, 1.0)) - p.delta
+    return xp(L).arccos(clip(c, -1.0, 1.0)) - p.delta
 
 
 def dphi_dL(p: ArmParams, L: torch.Tensor) -> torch.Tensor:
@@ -32,7 +35,7 @@ def dphi_dL(p: ArmParams, L: torch.Tensor) -> torch.Tensor:
     ``ArmParams`` checks lies strictly inside the geometry's reach.
     """
     c = 1 - (p.b_crease**2 - L * L) / (2 * p.R_plate**2)
-    s = torch.sqrt((1 - c * c).clamp_min(1e-12))
+    s = xp(L).sqrt(clip(1 - c * c, 1e-12))
     return -L / (p.R_plate**2 * s)
 
 

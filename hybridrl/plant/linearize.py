@@ -18,6 +18,7 @@ from __future__ import annotations
 import torch
 
 from .dynamics import derivative, elastic_force, gravity, join_state
+from .kresling import crease_force
 from .params import ArmParams
 
 
@@ -25,8 +26,13 @@ def holding_inputs(p: ArmParams, q: torch.Tensor, z: torch.Tensor | None = None)
     """Gravity + elastic feedforward holding q at rest.  q: [..., 2N], z: [..., N] (default 0).
 
     Returns (tau_0 [..., N] in N m, P_0 [..., N] in Pa gauge).  P_0 may exceed P_max or be
-    negative (a load the single-acting bellows cannot hold); callers check feasibility.
+    negative (a load the single-acting bellows cannot hold); callers check feasibility.  One
+    configuration as a list of 2N floats (z: N floats) gives lists (the batch-1 controllers).
     """
+    if isinstance(q, list):
+        G, z = gravity(p, q), [0.0] * p.n if z is None else z
+        return G[0::2], [(G_L + crease_force(p, L, z_i)) / p.area
+                         for G_L, L, z_i in zip(G[1::2], q[1::2], z)]
     if z is None:
         z = torch.zeros(*q.shape[:-1], p.n, dtype=q.dtype, device=q.device)
     Q = gravity(p, q) + elastic_force(p, q, z)
