@@ -20,10 +20,13 @@ from __future__ import annotations
 import torch
 
 from ..plant.params import ArmParams
+from .state import Kept, floats
 
 
 class DisturbanceEstimator:
     """Integral-action estimator; ``update`` returns the current d_hat [B, 2N] (zeros if disabled)."""
+
+    _d = Kept()  # d_hat: a tensor, or a list on the batch-1 path (``state``)
 
     def __init__(self, p: ArmParams, K_theta: float = 5.0, K_L: float = 5000.0,
                  enabled: bool = True, dt: float = 0.005):
@@ -32,6 +35,7 @@ class DisturbanceEstimator:
         self.p, self.enabled, self.dt = p, bool(enabled), float(dt)
         self.K_theta, self.K_L = float(K_theta), float(K_L)
         self._K = torch.tensor([K_theta, K_L] * p.n, dtype=torch.float64)
+        self._K_floats = self._K.tolist()
         self._d = None
 
     def reset(self, batch: int) -> None:
@@ -44,7 +48,21 @@ class DisturbanceEstimator:
         return self._d
 
     def update(self, q: torch.Tensor, q_d: torch.Tensor) -> torch.Tensor:
-        """q, q_d: [B, 2N] -> d_hat [B, 2N] after one step d_hat += dt K_I (q - q_d)."""
+        """q, q_d: [B, 2N] -> d_hat [B, 2N] after one step d_hat += dt K_I (q - q_d).
+
+        Lists of 2N floats (one rollout, the controllers' batch-1 path) give a list."""
+        if isinstance(q, list):
+            if len(q) != self.p.nq or len(q_d) != self.p.nq:
+                raise ValueError(f"q and q_d need 2N = {self.p.nq} floats, got {len(q)} and "
+                                 f"{len(q_d)}")
+            d = floats(self, "_d")
+            if d is None or len(d) != len(q):
+                d = [0.0] * len(q)
+            if self.enabled:
+                d = [d_i + self.dt * K * (q_i - qd_i)
+                     for d_i, K, q_i, qd_i in zip(d, self._K_floats, q, q_d)]
+            self._d = d
+            return d
         if q.shape[-1] != self.p.nq or q_d.shape[-1] != self.p.nq:
             raise ValueError(f"q and q_d need last dimension 2N = {self.p.nq}, got "
                              f"{q.shape[-1]} and {q_d.shape[-1]}")

@@ -20,6 +20,12 @@ from ..plant.linearize import holding_inputs
 from ..plant.params import ArmParams
 
 
+def hysteresis_pressure(p: ArmParams, z, L):
+    """(1 - alpha) K_phi z dphi/dL(L) / A (Pa): the Bouc-Wen part of the crease torque (eq. 2)
+    as a pressure through eq. (1).  z, L: [..., N] tensors, or one bellows' floats."""
+    return (1 - p.alpha) * p.K_phi * z * dphi_dL(p, L) / p.area
+
+
 def feedforward(p: ArmParams, q_ref: torch.Tensor, z: torch.Tensor | None = None,
                 hysteresis_comp: bool = False, L: torch.Tensor | None = None):
     """q_ref: [B, 2N], z: [B, N] or None, L: [B, N] current lengths (default q_ref's lengths).
@@ -33,5 +39,5 @@ def feedforward(p: ArmParams, q_ref: torch.Tensor, z: torch.Tensor | None = None
         if z is None:
             raise ValueError("hysteresis_comp=True needs the Bouc-Wen state z [B, N]")
         Lc = q_ref[..., 1::2] if L is None else L
-        P0 = P0 + (1 - p.alpha) * p.K_phi * z * dphi_dL(p, Lc) / p.area
+        P0 = P0 + hysteresis_pressure(p, z, Lc)
     return tau0, P0

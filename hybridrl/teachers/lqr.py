@@ -30,9 +30,14 @@ Design (paper, "Controller suite"; weights from "Two-timescale MPC"):
 * **Re-linearization.** A gain is computed per reference and cached; the cache key is the
   reference rounded to ``lin_quantum`` = (0.05 rad, 2 mm), so a ramp re-linearizes every few
   centimetres/degrees instead of every step (one linearization + Riccati costs ~40 ms).
+* **Batch one.**  One float64 CPU rollout runs on Python floats (``commands_floats``, see
+  ``PressureCommanding``), the holding inputs and the gain's rows kept while the target is
+  unchanged; ``fast=False`` keeps the torch path.
 """
 
 from __future__ import annotations
+
+import operator
 
 import numpy as np
 import scipy.linalg
@@ -42,8 +47,9 @@ from ..plant.dynamics import derivative, split_state
 from ..plant.linearize import discretize, holding_inputs, slow_state_indices
 from ..plant.params import ArmParams
 from .estimator import DisturbanceEstimator
-from .feedforward import feedforward
+from .feedforward import feedforward, hysteresis_pressure
 from .pressure import PressureCommanding, resolve_pressure_loop
+from .state import Kept, floats
 
 Q_SLOW = (5e4, 500.0, 1e5, 100.0)  # per segment on [theta, theta', L, L'] (paper)
 R_SLOW = (500.0, 1e-4)  # per segment on [tau, P_cmd] (paper)
@@ -117,7 +123,14 @@ def reference_velocity(prev: torch.Tensor | None, target: torch.Tensor, dt: floa
     """Finite-difference q_d' [B, 2N]; zero where there is no previous target or it jumped.
 
     A jump is a change faster than ``max_rate`` (rad/s, m/s): a step target, not a trajectory.
+    Lists of 2N floats (one rollout, the batch-1 path) give a list.
     """
+    if isinstance(target, list):
+        if prev is None or len(prev) != len(target):
+            return [0.0] * len(target)
+        v = [(t - t_prev) / dt for t, t_prev in zip(target, prev)]
+        lim = max_rate * (len(target) // 2)
+        return [0.0 if abs(v_i) > lim_i else v_i for v_i, lim_i in zip(v, lim)]
     if prev is None or prev.shape != target.shape:
         return torch.zeros_like(target)
     v = (target - prev) / dt
@@ -140,11 +153,14 @@ class LQR(PressureCommanding):
     p_model: the controller's (nominal) model.  pressure_loop: "modeled" | "naive_pi" | "ideal"
     or a loop object.  estimator: bool or a ``DisturbanceEstimator``.  decoupled: block-diagonal
     gain.  hysteresis_comp: add the Bouc-Wen crease torque to the pressure feedforward.
+    fast: run single float64 CPU rollouts on Python floats (``PressureCommanding``).
     """
+
+    _prev_target = Kept()  # [B, 2N] (a list of floats on the batch-1 path: ``state``)
 
     def __init__(self, p_model: ArmParams, pressure_loop="modeled", estimator=None,
                  hysteresis_comp: bool = False, decoupled: bool = False, Q=Q_SLOW, R=R_SLOW,
-                 dt: float = 0.005, lin_quantum=(0.05, 0.002)):
+                 dt: float = 0.005, lin_quantum=(0.05, 0.002), fast: bool = True):
         self.p = p_model
         self.pressure_loop = resolve_pressure_loop(pressure_loop)
         self.estimator = make_estimator(p_model, estimator, dt)
@@ -154,6 +170,9 @@ class LQR(PressureCommanding):
         self.lin_quantum = np.array(list(lin_quantum) * p_model.n, float)
         self._gains: dict = {}
         self._slow = slow_state_indices(p_model)
+        self._at = None  # commands_floats: (target, tau_0, P_0 at z = 0, rows of K), last target
+        self._K_rows: dict = {}  # commands_floats: the gains as lists of rows, same keys
+        self.fast = bool(fast)
         self.name = "LQR (decoupled gain)" if decoupled else "LQR"
         self.reset(1)
 
@@ -186,3 +205,31 @@ class LQR(PressureCommanding):
         K = torch.stack([torch.from_numpy(self.gain(t)) for t in target]).to(x.dtype)
         du = -(K @ (xs - xs_ref).unsqueeze(-1)).squeeze(-1)
         return tau0 + du[..., 0::2], P0 + du[..., 1::2]
+
+    def commands_floats(self, x: list, target: list):
+        """``commands`` for one rollout on Python floats (x: 6N, target: 2N; the batch-1 path of
+        ``PressureCommanding``): the same law, u = u_0(q_d) - d_hat - K (x_s - x_s,d).  The
+        holding part of u_0 and the rows of K are kept while the target is unchanged."""
+        p = self.p
+        q, qd, P, z = split_state(p, x)
+        qd_ref = reference_velocity(floats(self, "_prev_target"), target, self.dt)
+        self._prev_target = target
+        d = self.estimator.update(q, target)
+        if self._at is None or self._at[0] != target:
+            # the gain's key as in ``gain`` (round is numpy's round half to even)
+            key = tuple(round(t / s) for t, s in zip(target, self.lin_quantum.tolist()))
+            if key not in self._K_rows:
+                self._K_rows[key] = self.gain(torch.tensor(target, dtype=torch.float64)).tolist()
+            self._at = (target, *holding_inputs(p, target), self._K_rows[key])
+        _, tau0, P0, K = self._at
+        if self.hysteresis_comp:  # u_0 of ``feedforward`` at the plant's z and L
+            P0 = [P0_i + hysteresis_pressure(p, z_i, L) for P0_i, z_i, L in zip(P0, z, q[1::2])]
+        tau0 = [t - d_i for t, d_i in zip(tau0, d[0::2])]
+        P0 = [P0_i - d_i / p.area for P0_i, d_i in zip(P0, d[1::2])]
+        xs = [x[k] for k in self._slow]
+        xs_ref = [v for k in range(0, p.nq, 2)  # [theta_d, theta_d', L_d, L_d'] per segment
+                  for v in (target[k], qd_ref[k], target[k + 1], qd_ref[k + 1])]
+        dxs = [a - b for a, b in zip(xs, xs_ref)]
+        du = [-sum(map(operator.mul, K_row, dxs)) for K_row in K]
+        return [t + du_i for t, du_i in zip(tau0, du[0::2])], \
+            [P0_i + du_i for P0_i, du_i in zip(P0, du[1::2])]

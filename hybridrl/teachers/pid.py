@@ -20,8 +20,10 @@ Optional, as for LQR/MPC: ``estimator`` (its d_hat is subtracted from tau and A 
 ``hysteresis_comp`` (adds (1 - alpha) K_phi z dphi/dL / A to P_cmd, eqs. 1-2).
 
 Gains may be floats or tensors broadcastable to [B, N] (one gain set per rollout), which is how
-``tune_pid`` searches a grid in one batched rollout.  ``PID_GAINS`` holds the tuned defaults;
-how they were found is recorded in ``PID_TUNING`` and ``docs/results_tracking.md``.
+``tune_pid`` searches a grid in one batched rollout.  One rollout with one gain set runs on
+Python floats (``commands_floats``, see ``PressureCommanding``; ``fast=False`` keeps torch).
+``PID_GAINS`` holds the tuned defaults; how they were found is recorded in ``PID_TUNING`` and
+``docs/results_tracking.md``.
 """
 
 from __future__ import annotations
@@ -30,11 +32,13 @@ import itertools
 
 import torch
 
+from ..plant.arrays import clip, xp
 from ..plant.dynamics import split_state
-from ..plant.kresling import dphi_dL
 from ..plant.params import ArmParams
+from .feedforward import hysteresis_pressure
 from .lqr import make_estimator, reference_velocity
 from .pressure import NaivePILoop, PressureCommanding, resolve_pressure_loop
+from .state import Kept, floats
 
 # Tuned by ``tune_pid`` (coordinate grid search, N = 3, single-target benchmark, nominal plant;
 # see PID_TUNING).  Units: kp_th N m/rad, ki_th N m/(rad s), kd_th N m s/rad, kp_L Pa/m,
@@ -60,8 +64,13 @@ the N = 3 per-segment values (untuned)."""
 class DecoupledPID(PressureCommanding):
     """Decoupled PID with anti-windup (module docstring).  Batched over B."""
 
+    I_th = Kept()  # integrators [B, N] (a list of floats on the batch-1 path: ``state``)
+    I_L = Kept()
+    _prev_target = Kept()
+
     def __init__(self, p_model: ArmParams, gains: dict | None = None, pressure_loop=None,
-                 estimator=None, hysteresis_comp: bool = False, dt: float = 0.005):
+                 estimator=None, hysteresis_comp: bool = False, dt: float = 0.005,
+                 fast: bool = True):
         self.p = p_model
         g = {k: tuple(_per_dof(v, p_model.n)) for k, v in PID_GAINS.items()}
         if gains:
@@ -75,6 +84,7 @@ class DecoupledPID(PressureCommanding):
         self.estimator = make_estimator(p_model, estimator, dt)
         self.hysteresis_comp = bool(hysteresis_comp)
         self.dt = float(dt)
+        self.fast = bool(fast)
         self.name = "PID (decoupled)"
         self.reset(1)
 
@@ -84,6 +94,7 @@ class DecoupledPID(PressureCommanding):
         self.I_th = self.I_L = None
         self._prev_target = None
         self.last_tau = self.last_P_cmd = None
+        self._seg_gains = None  # per segment for commands_floats, read at its first call
 
     def _g(self, name, like):
         """Gain as a tensor broadcastable to [B, N] (floats, per-DOF tuples or [B, N] tensors)."""
@@ -97,15 +108,23 @@ class DecoupledPID(PressureCommanding):
         """Conditional integration: where the output would pass a limit with e pushing outward,
         the integrator advances only up to the value that puts the output on the limit (and never
         moves backwards); elsewhere it integrates e.  The integral term is clipped to [lo, hi]."""
+        X = xp(e)  # torch, or Python floats on the batch-1 path
         I_new = I + dt * e
-        ki_safe = torch.where(ki > 0, ki, torch.ones_like(ki))
-        I_new = torch.where(ki > 0, I_new.clamp(min=lo / ki_safe, max=hi / ki_safe), I_new)
+        ki_safe = X.where(ki > 0, ki, X.ones_like(ki))
+        I_new = X.where(ki > 0, clip(I_new, lo / ki_safe, hi / ki_safe), I_new)
         u_try = pd + ki * I_new
         up = (u_try > hi) & (e > 0)
         down = (u_try < lo) & (e < 0)
-        I_up = torch.minimum(torch.maximum((hi - pd) / ki_safe, I), I_new)
-        I_dn = torch.maximum(torch.minimum((lo - pd) / ki_safe, I), I_new)
-        return torch.where(up, I_up, torch.where(down, I_dn, I_new))
+        I_up = X.minimum(X.maximum((hi - pd) / ki_safe, I), I_new)
+        I_dn = X.maximum(X.minimum((lo - pd) / ki_safe, I), I_new)
+        return X.where(up, I_up, X.where(down, I_dn, I_new))
+
+    @staticmethod
+    def _bumpless(P, e_L, de_L, kpL, kiL, kdL):
+        """Bellows integrator at the start: the value that makes the first P_cmd equal P."""
+        X = xp(P)
+        kiL_safe = X.where(kiL > 0, kiL, X.ones_like(kiL))
+        return X.where(kiL > 0, (P - kpL * e_L - kdL * de_L) / kiL_safe, X.zeros_like(P))
 
     def commands(self, x: torch.Tensor, target: torch.Tensor):
         p = self.p
@@ -121,15 +140,12 @@ class DecoupledPID(PressureCommanding):
                                      for g in (kp, ki, kd, kpL, kiL, kdL))
         if self.I_th is None or self.I_th.shape != e_th.shape:
             self.I_th = torch.zeros_like(e_th)
-            # bumpless start: first P_cmd equals the measured pressure
-            kiL_safe = torch.where(kiL > 0, kiL, torch.ones_like(kiL))
-            self.I_L = torch.where(kiL > 0, (P - kpL * e_L - kdL * de_L) / kiL_safe,
-                                   torch.zeros_like(P))
+            self.I_L = self._bumpless(P, e_L, de_L, kpL, kiL, kdL)
         d = self.estimator.update(q, target)
         off_tau = -d[..., 0::2]
         off_P = -d[..., 1::2] / p.area
         if self.hysteresis_comp:
-            off_P = off_P + (1 - p.alpha) * p.K_phi * z * dphi_dL(p, q[..., 1::2]) / p.area
+            off_P = off_P + hysteresis_pressure(p, z, q[..., 1::2])
         pd_tau = kp * e_th + kd * de_th + off_tau
         pd_P = kpL * e_L + kdL * de_L + off_P
         tm = torch.full_like(e_th, p.tau_max)
@@ -137,6 +153,50 @@ class DecoupledPID(PressureCommanding):
         self.I_L = self._integrate(self.I_L, e_L, kiL, pd_P, torch.zeros_like(e_L),
                                    torch.full_like(e_L, p.P_max), self.dt)
         return pd_tau + ki * self.I_th, pd_P + kiL * self.I_L
+
+    def floats_ready(self) -> bool:
+        """One gain set (floats, per-DOF tuples or tensors broadcastable to [1, N])."""
+        if self._seg_gains is None:
+            one = torch.zeros(1, self.p.n, dtype=torch.float64)
+            names = ("kp_th", "ki_th", "kd_th", "kp_L", "ki_L", "kd_L")
+            try:
+                g = [torch.broadcast_to(self._g(k, one), (1, self.p.n))[0].tolist() for k in names]
+            except RuntimeError:  # several gain sets ([C, N], C > 1): one per rollout
+                g = None
+            self._seg_gains = list(zip(*g)) if g is not None else False
+        return self._seg_gains is not False
+
+    def commands_floats(self, x: list, target: list):
+        """``commands`` for one rollout on Python floats (x: 6N, target: 2N; the batch-1 path of
+        ``PressureCommanding``): the same law, segment by segment.  Returns (tau, P_cmd) lists."""
+        p, dt = self.p, self.dt
+        q, qd, P, z = split_state(p, x)
+        qd_ref = reference_velocity(floats(self, "_prev_target"), target, dt)
+        self._prev_target = target
+        I_th, I_L = floats(self, "I_th"), floats(self, "I_L")
+        start = I_th is None or I_L is None or len(I_th) != p.n
+        d = self.estimator.update(q, target)
+        tau, P_cmd, I_th_new, I_L_new = [], [], [], []
+        for i, (kp, ki, kd, kpL, kiL, kdL) in enumerate(self._seg_gains):
+            th, L = 2 * i, 2 * i + 1
+            e_th, e_L = target[th] - q[th], target[L] - q[L]
+            de_th, de_L = qd_ref[th] - qd[th], qd_ref[L] - qd[L]
+            Ith, IL = (0.0, self._bumpless(P[i], e_L, de_L, kpL, kiL, kdL)) if start else \
+                (I_th[i], I_L[i])
+            off_tau = -d[th]
+            off_P = -d[L] / p.area
+            if self.hysteresis_comp:
+                off_P = off_P + hysteresis_pressure(p, z[i], q[L])
+            pd_tau = kp * e_th + kd * de_th + off_tau
+            pd_P = kpL * e_L + kdL * de_L + off_P
+            Ith = self._integrate(Ith, e_th, ki, pd_tau, -p.tau_max, p.tau_max, dt)
+            IL = self._integrate(IL, e_L, kiL, pd_P, 0.0, p.P_max, dt)
+            tau.append(pd_tau + ki * Ith)
+            P_cmd.append(pd_P + kiL * IL)
+            I_th_new.append(Ith)
+            I_L_new.append(IL)
+        self.I_th, self.I_L = I_th_new, I_L_new
+        return tau, P_cmd
 
 
 def gain_grid(**axes) -> list:

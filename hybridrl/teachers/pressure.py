@@ -12,19 +12,24 @@ Every loop has ``reset(batch)``, ``flow(p, x, P_cmd) -> mdot`` and a bool attrib
   step only the adiabatic volume term moves P.
 
 Shapes: x [B, 6N], P_cmd [B, N] (Pa gauge, clipped to [0, P_max]) -> mdot [B, N] (kg/s).
+``flow_floats(p, x, P_cmd)`` is the same flow for one rollout as lists of floats (x: 6N, P_cmd:
+N), the controllers' batch-1 path (``PressureCommanding``).
 """
 
 from __future__ import annotations
 
 import torch
 
+from ..plant.arrays import clip, xp
 from ..plant.chamber import feedback_linearizing_flow
 from ..plant.dynamics import split_state
 from ..plant.params import ArmParams
+from .estimator import DisturbanceEstimator
+from .state import Kept, floats, row
 
 
 def _clip_cmd(p: ArmParams, P_cmd: torch.Tensor) -> torch.Tensor:
-    return P_cmd.clamp(0.0, p.P_max)
+    return clip(P_cmd, 0.0, p.P_max)
 
 
 class FeedbackLinearizingLoop:
@@ -50,6 +55,12 @@ class FeedbackLinearizingLoop:
         return feedback_linearizing_flow(p, q[..., 1::2], qd[..., 1::2], P, _clip_cmd(p, P_cmd),
                                          self.lambda_P)
 
+    def flow_floats(self, p: ArmParams, x: list, P_cmd: list) -> list:
+        """``flow`` for one rollout: x 6N floats, P_cmd N floats -> mdot N floats."""
+        q, qd, P, _ = split_state(p, x)
+        return [feedback_linearizing_flow(p, L, Ld, P_i, _clip_cmd(p, c), self.lambda_P)
+                for L, Ld, P_i, c in zip(q[1::2], qd[1::2], P, P_cmd)]
+
 
 class NaivePILoop:
     """PI on the pressure error e = P_cmd - P: mdot = kp e + ki I, I' = e (discrete, step dt).
@@ -66,6 +77,7 @@ class NaivePILoop:
     """
 
     ideal = False
+    I = Kept()  # the integrators: a tensor [B, N], or a list on the batch-1 path (``state``)
 
     def __init__(self, kp: float = 1e-7, ki: float = 1e-6, dt: float = 0.005):
         if not (kp >= 0 and ki >= 0 and dt > 0):
@@ -82,14 +94,29 @@ class NaivePILoop:
         e = _clip_cmd(p, P_cmd) - P
         if self.I is None or self.I.shape != e.shape:
             self.I = torch.zeros_like(e)
-        I_new = self.I + self.dt * e
+        self.I, mdot = self._pi(p, e, self.I)
+        return mdot
+
+    def flow_floats(self, p: ArmParams, x: list, P_cmd: list) -> list:
+        """``flow`` for one rollout: x 6N floats, P_cmd N floats -> mdot N floats."""
+        _, _, P, _ = split_state(p, x)
+        I = floats(self, "I")
+        if I is None or len(I) != p.n:
+            I = [0.0] * p.n
+        out = [self._pi(p, _clip_cmd(p, c) - P_i, I_i) for c, P_i, I_i in zip(P_cmd, P, I)]
+        self.I = [I_i for I_i, _ in out]
+        return [m for _, m in out]
+
+    def _pi(self, p: ArmParams, e, I):
+        """One step of the PI with conditional integration (class docstring) -> (I, mdot)."""
+        I_new = I + self.dt * e
         if self.ki > 0:
             lim = p.mdot_max / self.ki
-            I_new = I_new.clamp(-lim, lim)
+            I_new = clip(I_new, -lim, lim)
         m_try = self.kp * e + self.ki * I_new
         wind = ((m_try > p.mdot_max) & (e > 0)) | ((m_try < -p.mdot_max) & (e < 0))
-        self.I = torch.where(wind, self.I, I_new)
-        return (self.kp * e + self.ki * self.I).clamp(-p.mdot_max, p.mdot_max)
+        I = xp(e).where(wind, I, I_new)
+        return I, clip(self.kp * e + self.ki * I, -p.mdot_max, p.mdot_max)
 
 
 class IdealLoop:
@@ -104,8 +131,13 @@ class IdealLoop:
         """x: [B, 6N], P_cmd: [B, N] -> zeros [B, N]."""
         return torch.zeros_like(P_cmd)
 
+    def flow_floats(self, p: ArmParams, x: list, P_cmd: list) -> list:
+        """``flow`` for one rollout: N zeros."""
+        return [0.0] * len(P_cmd)
+
 
 PRESSURE_LOOPS = {"modeled": FeedbackLinearizingLoop, "naive_pi": NaivePILoop, "ideal": IdealLoop}
+_FLOAT_LOOPS = tuple(PRESSURE_LOOPS.values())  # the loops with a ``flow_floats`` (exact types)
 
 
 def make_pressure_loop(name: str, **kwargs):
@@ -133,12 +165,24 @@ class PressureCommanding:
     them (|tau| <= tau_max, 0 <= P_cmd <= P_max), stores ``last_tau``/``last_P_cmd`` and returns
     u = [tau, mdot] with mdot from the inner loop; ``act_normalized`` maps the same commands
     through ``hybridrl.actions.commands_to_action``.
+
+    **Batch one.**  A torch op costs microseconds of dispatch, and one step of these controllers
+    is some hundred of them.  When ``fast`` is true (the default) and a call is one float64 CPU
+    rollout without autograd (x [1, 6N], target [1, 2N]), ``act`` runs the step on Python floats
+    instead: the subclass's ``commands_floats`` (the same law, channel by channel) with the same
+    estimator, loop and model functions, which take floats.  Its actions equal the torch path's
+    to round-off (tests/test_fast_controllers.py).  The state (integrators, previous target,
+    d_hat, ``last_tau``/``last_P_cmd``) is kept in the same attributes (``state.Kept``), so the
+    paths may alternate.  Every other call (B > 1, float32, CUDA, autograd, an estimator or
+    loop of another class, ``fast=False``) takes the torch path, which is unchanged.
     """
 
     p = None
     pressure_loop = None
-    last_tau = None
-    last_P_cmd = None
+    estimator = None
+    last_tau = Kept()
+    last_P_cmd = Kept()
+    fast = True
 
     def act(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """x: [B, 6N], target: [B, 2N] -> u [B, 2N] = [tau_i, mdot_i]."""
@@ -146,12 +190,37 @@ class PressureCommanding:
         if x.shape[-1] != p.nx or target.shape[-1] != p.nq:
             raise ValueError(f"need x [B, {p.nx}] and target [B, {p.nq}], got {tuple(x.shape)} "
                              f"and {tuple(target.shape)}")
+        if self._float_step(x, target):
+            return self._act_floats(x.tolist()[0], target.tolist()[0])
         tau, P_cmd = self.commands(x, target.to(x.dtype))
         tau = tau.clamp(-p.tau_max, p.tau_max)
         P_cmd = P_cmd.clamp(0.0, p.P_max)
         self.last_tau, self.last_P_cmd = tau, P_cmd
         mdot = self.pressure_loop.flow(p, x, P_cmd)
         return torch.stack([tau, mdot], -1).flatten(-2)
+
+    def _act_floats(self, x: list, target: list) -> torch.Tensor:
+        """``act`` on the batch-1 path: x 6N floats, target 2N floats -> u [1, 2N]."""
+        p = self.p
+        tau, P_cmd = self.commands_floats(x, target)
+        tau = [clip(t, -p.tau_max, p.tau_max) for t in tau]
+        P_cmd = [clip(c, 0.0, p.P_max) for c in P_cmd]
+        self.last_tau, self.last_P_cmd = tau, P_cmd
+        mdot = self.pressure_loop.flow_floats(p, x, P_cmd)
+        return row([v for pair in zip(tau, mdot) for v in pair])
+
+    def _float_step(self, x: torch.Tensor, target: torch.Tensor) -> bool:
+        """Whether this call takes the batch-1 path (class docstring)."""
+        return (self.fast and x.ndim == 2 and x.shape[0] == 1 and target.ndim == 2
+                and target.shape[0] == 1 and x.dtype is torch.float64
+                and target.is_floating_point() and x.is_cpu and target.is_cpu
+                and not (x.requires_grad or target.requires_grad)
+                and type(self.pressure_loop) in _FLOAT_LOOPS
+                and type(self.estimator) is DisturbanceEstimator and self.floats_ready())
+
+    def floats_ready(self) -> bool:
+        """Whether the controller's own settings allow the batch-1 path (subclasses refine)."""
+        return hasattr(self, "commands_floats")
 
     def act_normalized(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """Normalized action [B, 2N] = commands_to_action(tau, P_cmd) of this step's commands."""
