@@ -172,9 +172,10 @@ def test_a_killed_run_closes_the_labeller_pool(tmp_path, sig, group, status):
     """Ctrl-C in a terminal (SIGINT to the whole process group) or SIGTERM to the main process
     while the local labeller pool works: one line, the pool shut down, no leaked-semaphore
     warning, no worker left behind."""
+    # a demonstration budget far beyond what runs before the kill: the run must not finish first
     cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), "algo=bc", "teacher=lqr",
            "labeller.backend=local", "labeller.workers=1", "progress=false",
-           f"run_dir={tmp_path}/run", "budget.demo_episodes=400", "budget.rollout_batch=400",
+           f"run_dir={tmp_path}/run", "budget.demo_episodes=40000", "budget.rollout_batch=400",
            "env.max_steps=200", "student.widths=[16]", "eval.final=false", "eval.export=false"]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          cwd=tmp_path, env={**os.environ, "OMP_NUM_THREADS": "1"},
