@@ -45,15 +45,25 @@ _TEACHER = None  # the per-process teacher of a local worker
 
 @contextmanager
 def _sigint_ignored():
-    """SIGINT ignored in this process for the block (main thread only; elsewhere a no-op)."""
+    """SIGINT ignored for the block (main thread only; elsewhere a no-op), so that a process
+    started inside inherits SIG_IGN through exec; and blocked, so that a Ctrl-C arriving
+    meanwhile is not lost but stays pending (a blocked signal is never discarded as ignored on
+    Linux) and reaches this process when the block ends.  Starting a spawn worker can take
+    seconds (the parent writes the worker's preparation data into a pipe the child reads only
+    after its interpreter has started): a SIGINT in that window used to be dropped, and the run
+    went on (measured from a fresh clone by tests/test_bad_input.py)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT}) \
+        if hasattr(signal, "pthread_sigmask") else None
     old = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         yield
     finally:
         signal.signal(signal.SIGINT, old)
+        if mask is not None:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # a pending SIGINT arrives here
 
 
 class _SpawnWorker(multiprocessing.context.SpawnProcess):
