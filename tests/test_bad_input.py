@@ -177,9 +177,17 @@ def test_a_killed_run_closes_the_labeller_pool(tmp_path, sig, group, status):
            "labeller.backend=local", "labeller.workers=1", "progress=false",
            f"run_dir={tmp_path}/run", "budget.demo_episodes=40000", "budget.rollout_batch=400",
            "env.max_steps=200", "student.widths=[16]", "eval.final=false", "eval.export=false"]
+    def as_from_a_terminal():
+        # the run starts as a shell in a terminal starts it: SIGINT at its default.  A test run
+        # that was itself started in the background by a non-interactive shell (``make test &``)
+        # inherits SIGINT ignored (POSIX), and a process that starts with SIGINT ignored
+        # rightly keeps ignoring it, which is not the case under test
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          cwd=tmp_path, env={**os.environ, "OMP_NUM_THREADS": "1"},
-                         start_new_session=True)
+                         start_new_session=True, preexec_fn=as_from_a_terminal)
     try:
         t0 = time.monotonic()
         while len(_children(p.pid)) < 2 and time.monotonic() - t0 < 90:  # tracker + worker
