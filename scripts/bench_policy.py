@@ -29,14 +29,7 @@ TARGET_US = {2: 10.0, 3: 100.0}  # issue 13's goals (the paper: 180 and 320 us)
 
 
 def _median_us(fn, x, repeats, warmup):
-    for _ in range(warmup):
-        fn(x)
-    ts = np.empty(repeats)
-    for i in range(repeats):
-        t0 = time.perf_counter_ns()
-        fn(x)
-        ts[i] = time.perf_counter_ns() - t0
-    return float(np.median(ts) / 1e3)
+    return _stats_us(fn, x, repeats, warmup)["median_us"]
 
 
 def bench(actor, stem, repeats, warmup, meta):
