@@ -18,9 +18,13 @@ the module, so that an exported file takes the env's *raw* observation:
 ExportedProgram, metadata in the archive's ``extra/metadata.json``), ``student.onnx`` (metadata
 in ``metadata_props``) and ``student.json``; ``load_policy(path)`` returns a callable
 obs [B, D] -> action [B, 2N] for either file (ONNX Runtime for .onnx), which
-``hybridrl.eval.protocol.PolicyAdapter`` wraps.  Loading never unpickles: checkpoints load with
+``hybridrl.eval.protocol.PolicyAdapter`` wraps (an ONNX file's batch of one through
+preallocated, bound buffers: ``LoadedPolicy.run_one``).
+``export_folded(actor, "out/student_folded.onnx")`` writes the same network as a deployment
+graph (normalization folded into the first layer, the head cut to mu).  Loading never unpickles: checkpoints load with
 ``weights_only=True`` and a .pt2 archive is checked for pickled payloads before
-``torch.export.load`` (``check_pt2_archive``).
+``torch.export.load`` (``check_pt2_archive``); an archive holding compiled code (an
+AOTInductor package) is refused, since loading it would run that code.
 """
 
 from __future__ import annotations
@@ -290,6 +294,70 @@ def export(actor: StudentActor, path_stem, metadata: dict | None = None,
     return out
 
 
+class _FoldedDeterministic(nn.Module):
+    """tanh(mu) of a ``StudentActor`` as a deployment graph: the input normalization folded into
+    the first linear layer (W' = W / std, b' = b - W' mean, computed in float64) and the head cut
+    to its 2N mean rows, so ONNX Runtime runs three fused Gemm nodes for a two-layer trunk
+    instead of Sub, Div, three Gemm, Split and Tanh.  The encoding stages (sin/cos, goal error)
+    stay in front, unchanged."""
+
+    def __init__(self, actor: StudentActor):
+        super().__init__()
+        self.actor = StudentActor.from_config(actor.config())
+        self.actor.load_state_dict(actor.state_dict())
+        lin0 = self.actor.trunk[0]
+        with torch.no_grad():
+            W, m, sd = lin0.weight.double(), actor.obs_mean.double(), actor.obs_std.double()
+            W_f = W / sd
+            lin0.weight.copy_(W_f)
+            lin0.bias.copy_(lin0.bias.double() - W_f @ m)
+        A = actor.act_dim
+        head = nn.Linear(actor.head.in_features, A)
+        with torch.no_grad():
+            head.weight.copy_(actor.head.weight[:A])
+            head.bias.copy_(actor.head.bias[:A])
+        self.head = head
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.head(self.actor.trunk(self.actor.encode_obs(obs))))
+
+
+FOLDED_GRAPH = ("input normalization folded into the first linear layer (float64 fold, "
+                "stored fp32), head cut to the action mean; same network, same weights")
+
+
+def export_folded(actor: StudentActor, path, metadata: dict | None = None,
+                  source: str | None = None) -> dict:
+    """Write ``path`` (an ``.onnx``): the deployment graph of ``actor`` (``_FoldedDeterministic``,
+    made by torch's dynamo exporter from a ``torch.export`` program, opset 18), with
+    ``metadata`` plus the network config and a ``"variant"`` record embedded.  Its actions
+    equal the plain export's to float rounding (the fold reorders the arithmetic), so score it
+    in closed loop like any variant.  The file cannot be read back into a ``StudentActor``
+    (``actor_from_onnx``): re-export from the plain ``.onnx``.  source: the name of the file the
+    actor was read from (recorded).  Returns the variant record."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    record = {"variant": "fp32_folded", "weights": "fp32", "graph": FOLDED_GRAPH,
+              "runtime": "onnxruntime", **({"source": source} if source else {})}
+    meta = {**(metadata or {}), "network": actor.config(), "input": "observation",
+            "output": "action", "action_mode": "normalized", "variant": record}
+    meta.pop("quantization", None)
+    folded = _FoldedDeterministic(actor.eval()).eval()
+    batch = torch.export.Dim("B", min=1, max=_MAX_BATCH)
+
+    def write(p):
+        with torch.no_grad(), _quiet_export():
+            ep = torch.export.export(folded, (torch.zeros(2, actor.obs_dim),),
+                                     dynamic_shapes=({0: batch},))
+            torch.onnx.export(ep, f=str(p), dynamo=True, input_names=["observation"],
+                              output_names=["action"], opset_version=18, external_data=False,
+                              verbose=False)
+        _write_onnx_metadata(p, json.dumps(meta, sort_keys=True, default=str))
+
+    _atomic_file(path, write)
+    return record
+
+
 class UnsafePolicyFile(ValueError):
     """A policy file whose loading would unpickle (run code from) part of it."""
 
@@ -364,7 +432,15 @@ class LoadedPolicy:
     """Callable obs [B, D] (torch or numpy) -> action [B, 2N] (torch float32) of an exported
     file; ``metadata`` holds the embedded metadata, ``kind`` is ``"exported_program"`` (.pt2)
     or ``"onnx"``.  TorchScript exports (``.pt``, written before torch deprecated TorchScript)
-    are refused with the command that re-exports the ``.onnx`` beside them."""
+    are refused with the command that re-exports the ``.onnx`` beside them.
+
+    ONNX files: a batch of one (one decision of one arm) runs through an ``IOBinding`` of
+    preallocated [1, D] input and [1, 2N] output buffers (``run_one``), which skips the
+    per-call validation, feed dictionary and output allocation of ``InferenceSession.run``
+    (about 3 us of a 4.5 us empty call here; ``scripts/bench_policy.py``); other batch sizes use
+    ``run``.  The buffers are shared, so ``run_one`` holds a lock: calls from several threads
+    are serialized, not mixed.  ``threads``: ONNX Runtime intra-op threads (None: its default),
+    with sequential execution; graph optimizations are always all on."""
 
     def __init__(self, path, threads: int | None = None):
         path = Path(path)
@@ -381,6 +457,7 @@ class LoadedPolicy:
             import onnxruntime as ort
 
             so = ort.SessionOptions()
+            so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
             if threads is not None:
                 so.intra_op_num_threads = int(threads)
                 so.inter_op_num_threads = 1
@@ -391,15 +468,50 @@ class LoadedPolicy:
             self.metadata = json.loads(meta.get("metadata.json", "{}"))
             self.input_name = self.session.get_inputs()[0].name
             self.kind = "onnx"
+            self._bind_one()
         else:
             raise ValueError(f"policy file {path} must end in one of {POLICY_SUFFIXES}")
         self.action_mode = self.metadata.get("action_mode", "normalized")
+
+    def _bind_one(self) -> None:
+        """The batch-of-one binding: input [1, D] and output [1, A] numpy buffers bound as
+        ``OrtValue``s (which share their memory) to the session's first input and output."""
+        import threading
+
+        import onnxruntime as ort
+
+        inp, outp = self.session.get_inputs()[0], self.session.get_outputs()[0]
+        net = self.metadata.get("network", {})
+        d, a = inp.shape[-1], outp.shape[-1]
+        d = d if isinstance(d, int) else net.get("obs_dim")
+        a = a if isinstance(a, int) else (2 * int(net["n"]) if "n" in net else None)
+        self._binding = self._x1 = self._y1 = None
+        if inp.type != "tensor(float)" or outp.type != "tensor(float)" or not d or not a:
+            return  # not a float [B, D] -> [B, A] file: every call goes through run
+        self._x1 = np.zeros((1, int(d)), np.float32)
+        self._y1 = np.zeros((1, int(a)), np.float32)
+        b = self.session.io_binding()
+        b.bind_ortvalue_input(inp.name, ort.OrtValue.ortvalue_from_numpy(self._x1))
+        b.bind_ortvalue_output(outp.name, ort.OrtValue.ortvalue_from_numpy(self._y1))
+        self._binding, self._lock = b, threading.Lock()
+
+    def run_one(self, x: np.ndarray) -> np.ndarray:
+        """ONNX files: obs [1, D] (numpy, any float dtype) -> action [1, 2N] (a new float32
+        array) through the preallocated binding."""
+        if self._binding is None or x.shape != self._x1.shape:
+            return self.session.run(None, {self.input_name: x.astype(np.float32, copy=False)})[0]
+        with self._lock:
+            self._x1[...] = x
+            self.session.run_with_iobinding(self._binding)
+            return self._y1.copy()
 
     def __call__(self, obs) -> torch.Tensor:
         if self.kind != "onnx":
             with torch.no_grad():
                 return self.module(torch.as_tensor(obs, dtype=torch.float32))
         x = obs.detach().cpu().numpy() if hasattr(obs, "detach") else np.asarray(obs)
+        if x.ndim == 2 and x.shape[0] == 1:
+            return torch.from_numpy(self.run_one(x))
         out = self.session.run(None, {self.input_name: x.astype(np.float32, copy=False)})[0]
         return torch.from_numpy(out)
 
@@ -422,6 +534,7 @@ def load_policy(path, threads: int | None = None) -> LoadedPolicy:
     return LoadedPolicy(path, threads)
 
 
-__all__ = ["ENCODINGS", "POLICY_SUFFIXES", "LoadedPolicy", "StudentActor", "UnsafePolicyFile",
-           "actor_from_onnx", "check_pt2_archive", "config_hash", "export", "exported_program",
-           "load_checkpoint", "load_policy", "save_checkpoint"]
+__all__ = ["ENCODINGS", "FOLDED_GRAPH", "POLICY_SUFFIXES", "LoadedPolicy", "StudentActor",
+           "UnsafePolicyFile", "actor_from_onnx", "check_pt2_archive", "config_hash", "export",
+           "export_folded", "exported_program", "load_checkpoint", "load_policy",
+           "save_checkpoint"]

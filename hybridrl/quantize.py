@@ -13,6 +13,11 @@ Variants (``VARIANTS``):
   the linear layers are quantized: the input normalization, the (sin, cos) encoding, the goal
   error and the output tanh stay fp32.
 
+* ``fp32_folded``: not a quantization: the same fp32 network as a deployment graph, the input
+  normalization folded into the first linear layer and the head cut to the action mean
+  (``hybridrl.policy.export_folded``), which saves ONNX Runtime about 1.5 us of per-node cost
+  per call on a small student (N = 2, [256, 256]: 7.5 against 9.1 us).
+
 ``keep_fp32=("first", "last")`` keeps the first linear layer (the one that sees the
 millimetre-scale goal error) and the last (whose error is the action's) in float: the inner,
 hidden-to-hidden layers hold nearly all the multiply-adds of a wide student ([1024] x 3: 98 %),
@@ -34,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-VARIANTS = ("int8_dynamic", "int8_static")
+VARIANTS = ("int8_dynamic", "int8_static", "fp32_folded")
 CALIB_METHODS = ("minmax", "percentile")
 
 
@@ -65,8 +70,8 @@ def quantize(onnx_in, onnx_out, variant: str, calib_obs: np.ndarray | None = Non
     """Write the ``variant`` of the float ONNX export ``onnx_in`` to ``onnx_out``.
 
     calib_obs: [M, D] float32 observations (``int8_static`` only; M >= 64).  keep_fp32: any of
-    ``"first"``, ``"last"``: linear layers left in float.  Returns the ``quantization`` record
-    embedded in the file's metadata.
+    ``"first"``, ``"last"``: linear layers left in float (int8 variants).  Returns the record
+    embedded in the file's metadata (``quantization`` for int8, ``variant`` for fp32_folded).
     """
     import onnx
     from onnxruntime.quantization import (CalibrationMethod, QuantFormat, QuantType,
@@ -90,6 +95,17 @@ def quantize(onnx_in, onnx_out, variant: str, calib_obs: np.ndarray | None = Non
     bad = set(keep_fp32) - {"first", "last"}
     if bad:
         raise ValueError(f"keep_fp32={tuple(keep_fp32)!r}; allowed entries: 'first', 'last'")
+    if meta.get("quantization") or meta.get("variant"):
+        raise ValueError(f"{onnx_in} is already a variant; give the float export")
+    if variant == "fp32_folded":
+        if keep_fp32:
+            raise ValueError(f"keep_fp32={tuple(keep_fp32)!r} applies to the int8 variants only")
+        from .policy import actor_from_onnx, export_folded
+
+        actor, _ = actor_from_onnx(onnx_in)
+        onnx_out.parent.mkdir(parents=True, exist_ok=True)
+        return export_folded(actor, onnx_out, {k: v for k, v in meta.items() if k != "network"},
+                             source=onnx_in.name)
     exclude = sorted(({linear[0]} if "first" in keep_fp32 else set())
                      | ({linear[-1]} if "last" in keep_fp32 else set()))
     record = {"variant": variant, "weights": "int8 per channel", "source": onnx_in.name,

@@ -5,18 +5,26 @@
     python scripts/bench_policy.py policy=models/n2_student.onnx  # an export: its .pt2, .onnx
                                                                   # and every <stem>_*.onnx variant
 
+    python scripts/bench_policy.py policy=models/n2_dagger_student.onnx repeats=6000 rounds=3 \
+        aoti=true out=/tmp/bench.json                             # + AOTInductor, JSON file
+
 Each figure is the median over ``repeats`` calls of one observation [1, D] (after ``warmup``
 calls), in microseconds, on one thread: for a network shape, torch eager, the torch.export
 program, ONNX Runtime and its dynamic int8 quantization (``onnx_int8_us``, with its largest
 action difference on 256 random observations); for an export, every file of it (median and
-p95).  Targets (issue 13): N = 2 <= 10 us, N = 3 [1024]*3 <= 0.1 ms (paper, i7-12700K: 0.18 and
-0.32 ms).  A quantized file counts only with its closed-loop success (``scripts/quantize.py``).
-Prints one JSON line per configuration, the last line a JSON object with all of them.
+p95, ``bench_files``), interleaved over ``rounds`` rounds (default 3), with ratios to the float
+``.onnx`` file, ONNX Runtime's per-call floor (a model that only slices its input), the float
+file's arithmetic in numpy and, with ``aoti=true``, the ``.pt2`` compiled by AOTInductor (for
+reference only: ``load_policy`` does not load compiled code).  Targets (issue 13): N = 2
+<= 10 us, N = 3 [1024]*3 <= 0.1 ms (paper, i7-12700K: 0.18 and 0.32 ms).  A variant counts only
+with its closed-loop success (``scripts/quantize.py``).  Prints a table (stderr, for an export)
+and JSON: one line per configuration, the last line a JSON object with all of them.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import tempfile
 import time
@@ -76,52 +84,225 @@ def bench(actor, stem, repeats, warmup, meta):
 
 
 def _stats_us(fn, x, repeats, warmup) -> dict:
-    for _ in range(warmup):
-        fn(x)
-    ts = np.empty(repeats)
-    for i in range(repeats):
-        t0 = time.perf_counter_ns()
-        fn(x)
-        ts[i] = time.perf_counter_ns() - t0
+    ts = _samples_ns(lambda: fn(x), repeats, warmup)
     return {"median_us": float(np.median(ts) / 1e3), "p95_us": float(np.percentile(ts, 95) / 1e3)}
 
 
-def bench_files(path: Path, repeats: int, warmup: int) -> dict:
+def _samples_ns(fn, repeats, warmup) -> np.ndarray:
+    """ns of ``repeats`` calls fn() after ``warmup`` calls."""
+    for _ in range(warmup):
+        fn()
+    ts = np.empty(repeats)
+    for i in range(repeats):
+        t0 = time.perf_counter_ns()
+        fn()
+        ts[i] = time.perf_counter_ns() - t0
+    return ts
+
+
+def _identity_onnx(path: Path, d: int, a: int) -> Path:
+    """An ONNX model [B, d] -> [B, a] that only slices its input: ONNX Runtime's per-call floor."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    inits = [numpy_helper.from_array(np.array(v, np.int64), k)
+             for k, v in (("starts", [0]), ("ends", [a]), ("axes", [1]))]
+    io = [helper.make_tensor_value_info(k, TensorProto.FLOAT, ["B", w])
+          for k, w in (("observation", d), ("action", a))]
+    g = helper.make_graph([helper.make_node("Slice", ["observation", "starts", "ends", "axes"],
+                                            ["action"])], "identity", io[:1], io[1:], inits)
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 18)])
+    m.ir_version = 9
+    onnx.save(m, str(path))
+    return path
+
+
+def _numpy_forward(onnx_path: Path):
+    """obs [1, D] -> action [1, 2N] in numpy (OpenBLAS) from the export's weights, the
+    normalization folded into the first layer and the head cut to mu, into preallocated
+    buffers: a reference for the cost of the arithmetic itself (encode="none" students)."""
+    from hybridrl.policy import actor_from_onnx
+
+    actor, _ = actor_from_onnx(onnx_path)
+    if actor.encode != "none" or actor.goal_error:
+        return None
+    lin = [m for m in actor.trunk if isinstance(m, torch.nn.Linear)] + [actor.head]
+    Ws = [m.weight.detach().double().numpy() for m in lin]
+    bs = [m.bias.detach().double().numpy() for m in lin]
+    mean, std = actor.obs_mean.double().numpy(), actor.obs_std.double().numpy()
+    Ws[0], bs[0] = Ws[0] / std, bs[0] - (Ws[0] / std) @ mean
+    Ws[-1], bs[-1] = Ws[-1][:actor.act_dim], bs[-1][:actor.act_dim]
+    Wt = [np.ascontiguousarray(W.T, np.float32) for W in Ws]
+    bs = [b.astype(np.float32) for b in bs]
+    hs = [np.empty((1, W.shape[1]), np.float32) for W in Wt]
+    relu = actor.activation == "relu"
+
+    def fwd(x):
+        h = x
+        for i, (W, b, out) in enumerate(zip(Wt, bs, hs)):
+            np.matmul(h, W, out=out)
+            out += b
+            if i < len(Wt) - 1:
+                np.maximum(out, 0, out=out) if relu else np.tanh(out, out=out)
+            h = out
+        return np.tanh(h)
+
+    return fwd if actor.activation in ("relu", "tanh") else None
+
+
+def _aoti_runner(pt2: Path, tmp: Path):
+    """AOTInductor: the .pt2's ExportedProgram compiled ahead of time into a package holding a
+    native library (``torch._inductor.aoti_compile_and_package``), loaded by
+    ``aoti_load_package``.  For timing only: such a package is compiled code, which
+    ``load_policy`` never loads (``check_pt2_archive`` refuses it).  -> (runner, compile s)."""
+    from hybridrl.policy import load_policy
+
+    ep = load_policy(pt2).program
+    t0 = time.perf_counter()
+    import contextlib
+    import io
+    import warnings
+
+    with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
+        warnings.simplefilter("ignore")
+        pkg = torch._inductor.aoti_compile_and_package(ep, package_path=str(tmp / "aoti.pt2"))
+    return torch._inductor.aoti_load_package(pkg), time.perf_counter() - t0
+
+
+def bench_files(path: Path, repeats: int, warmup: int, rounds: int = 3, aoti: bool = False,
+                progress=None) -> dict:
     """Median and p95 of every file of an export on one thread: the ``.pt2`` program, the
-    ``.onnx`` file and each variant beside it (``<stem>_*.onnx``, e.g. the quantized ones of
-    ``scripts/quantize.py``), on the same observation [1, D]."""
+    ``.onnx`` file and each ONNX file beside it whose name extends the stem (``<stem>_*.onnx``:
+    the variants of ``scripts/quantize.py``, a smaller student exported as ``<stem>_small``),
+    on the same observation [1, D], interleaved: ``rounds`` rounds, each timing every entry
+    for ``repeats // rounds`` calls, so that a change of load hits all of them alike.
+
+    ONNX files are timed three ways: ``LoadedPolicy.run_one`` (the bound batch-of-one call,
+    numpy in and out: the decision's cost, ``median_us``), the same through ``LoadedPolicy``'s
+    torch call (``torch_call``) and a plain ``InferenceSession.run`` with a feed dict
+    (``session_run``).  Floors and references: an ONNX model that only slices its input
+    (ONNX Runtime's per-call cost), the float file's arithmetic in numpy, and (``aoti``) the
+    .pt2 compiled by AOTInductor (not loadable by ``load_policy``: compiled code)."""
+    import onnxruntime as ort
+
     from hybridrl.policy import load_policy
 
     path = Path(path)
     stem = path.with_suffix("")
     meta = load_policy(path).metadata
     D, n = int(meta["network"]["obs_dim"]), int(meta["network"]["n"])
-    x = torch.randn(1, D)
-    out = {"policy": str(path), "n": n, "widths": meta["network"]["widths"], "threads": 1,
-           "repeats": repeats, "files": {}}
+    x = torch.randn(1, D, generator=torch.Generator().manual_seed(0))
+    xn = x.numpy()
     files = [stem.with_suffix(".pt2"), stem.with_suffix(".onnx"),
              *sorted(stem.parent.glob(f"{stem.name}_*.onnx"))]
+    entries, info = {}, {}  # name -> fn(); name -> description
     for f in files:
         if not f.exists():
             continue
         lp = load_policy(f, threads=1)
+        q = (lp.metadata.get("quantization") or lp.metadata.get("variant") or {}).get("variant")
+        info[f.name] = {"kind": lp.kind, "widths": lp.metadata["network"]["widths"],
+                        "variant": q}
         if lp.kind == "onnx":
             sess, name = lp.session, lp.input_name
-            r = _stats_us(lambda o: sess.run(None, {name: o})[0], x.numpy(), repeats, warmup)
+            entries[f.name] = lambda lp=lp: lp.run_one(xn)
+            entries[f"{f.name} torch_call"] = lambda lp=lp: lp(x)
+            entries[f"{f.name} session_run"] = lambda s=sess, k=name: s.run(None, {k: xn})[0]
         else:
             prog = lp.module
 
-            def program(o):
+            def program(prog=prog):
                 with torch.inference_mode():
-                    return prog(o)
-            r = _stats_us(program, x, repeats, warmup)
-        r["kind"] = lp.kind
-        r["quantization"] = (lp.metadata.get("quantization") or {}).get("variant")
-        out["files"][f.name] = r
+                    return prog(x)
+            entries[f.name] = program
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        A = 2 * n
+        so = ort.SessionOptions()
+        so.intra_op_num_threads, so.inter_op_num_threads = 1, 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        ident = ort.InferenceSession(str(_identity_onnx(tmp / "identity.onnx", D, A)),
+                                     sess_options=so, providers=["CPUExecutionProvider"])
+        xb, yb = np.zeros((1, D), np.float32), np.zeros((1, A), np.float32)
+        bind = ident.io_binding()
+        bind.bind_ortvalue_input("observation", ort.OrtValue.ortvalue_from_numpy(xb))
+        bind.bind_ortvalue_output("action", ort.OrtValue.ortvalue_from_numpy(yb))
+
+        def ident_bound():
+            xb[...] = xn
+            ident.run_with_iobinding(bind)
+            return yb.copy()
+        entries["floor: identity ONNX, bound"] = ident_bound
+        entries["floor: identity ONNX, session_run"] = lambda: ident.run(None, {"observation": xn})
+        fwd = _numpy_forward(stem.with_suffix(".onnx")) if stem.with_suffix(".onnx").exists() \
+            else None
+        if fwd is not None:
+            ref = load_policy(stem.with_suffix(".onnx"))(xn).numpy()
+            info["numpy_diff"] = float(np.abs(fwd(xn) - ref).max())
+            entries[f"reference: numpy forward of {stem.name}.onnx"] = lambda: fwd(xn)
+        if aoti and stem.with_suffix(".pt2").exists():
+            runner, secs = _aoti_runner(stem.with_suffix(".pt2"), tmp)
+            info["aoti_compile_seconds"] = secs
+
+            def aoti_call():
+                with torch.inference_mode():
+                    return runner(x)
+            entries[f"reference: AOTInductor package of {stem.name}.pt2"] = aoti_call
+        per = max(1, repeats // rounds)
+        samples = {k: [] for k in entries}
+        round_medians = {k: [] for k in entries}
+        for _ in range(rounds):
+            for k, fn in entries.items():
+                ts = _samples_ns(fn, per, warmup)
+                samples[k].append(ts)
+                round_medians[k].append(float(np.median(ts) / 1e3))
+                if progress is not None:
+                    progress(1)
+    out = {"policy": str(path), "n": n, "widths": meta["network"]["widths"], "threads": 1,
+           "repeats": per * rounds, "rounds": rounds, "files": {}, "floors": {}}
+    base = samples.get(stem.with_suffix(".onnx").name)
+    base_med = float(np.median(np.concatenate(base)) / 1e3) if base else None
+    for k in entries:
+        ts = np.concatenate(samples[k])
+        r = {"median_us": float(np.median(ts) / 1e3), "p95_us": float(np.percentile(ts, 95) / 1e3),
+             "round_medians_us": round_medians[k]}
+        if base_med:
+            r["speedup_vs_float_onnx"] = base_med / r["median_us"]
+        fname = k.split(" ")[0]
+        if k in info:
+            out["files"][k] = {**info[k], **r}
+        elif fname in out["files"]:
+            out["files"][fname][k.split(" ", 1)[1]] = r
+        else:
+            out["floors"][k] = r
+    for k in ("numpy_diff", "aoti_compile_seconds"):
+        if k in info:
+            out[k] = info[k]
     best = min(r["median_us"] for r in out["files"].values())
     out.update(target_us=TARGET_US.get(n), best_us=best,
-               meets_target=TARGET_US.get(n) is None or best < TARGET_US[n])
+               best_file=min(out["files"], key=lambda f: out["files"][f]["median_us"]),
+               meets_target=TARGET_US.get(n) is None or best <= TARGET_US[n],
+               load_avg=list(os.getloadavg()))
     return out
+
+
+def _print_files(r: dict) -> None:
+    """The table of ``bench_files``'s result, on stderr."""
+    print(f"{'file / entry':<58}{'median us':>10}{'p95 us':>9}{'x float':>8}", file=sys.stderr)
+
+    def line(name, v):
+        x = v.get("speedup_vs_float_onnx")
+        print(f"{name:<58}{v['median_us']:>10.2f}{v['p95_us']:>9.2f}"
+              f"{(f'{x:.2f}' if x else '-'):>8}", file=sys.stderr)
+    for f, v in r["files"].items():
+        line(f"{f} {v['widths']}", v)
+        for k in ("torch_call", "session_run"):
+            if k in v:
+                line(f"  {k}", v[k])
+    for k, v in r["floors"].items():
+        line(k, v)
+    print(f"load average {r['load_avg']}; best {r['best_file']} {r['best_us']:.2f} us, target "
+          f"{r['target_us']} us: {'met' if r['meets_target'] else 'not met'}", file=sys.stderr)
 
 
 def main(argv):
@@ -138,7 +319,19 @@ def main(argv):
             actor, _ = load_checkpoint(p)
             configs.append((actor.n, actor))
         else:  # an exported file: bench the files themselves (no eager module)
-            print(json.dumps({"bench_policy": [bench_files(p, repeats, warmup)]}))
+            from tqdm import tqdm
+
+            rounds = int(args.get("rounds", 3))
+            aoti = args.get("aoti", "false").lower() == "true"
+            with tqdm(desc="bench_policy rounds x entries", unit="entry", file=sys.stderr,
+                      mininterval=2.0) as bar:
+                r = bench_files(p, repeats, warmup, rounds, aoti, progress=bar.update)
+            _print_files(r)
+            out = {"bench_policy": [r], "command": "python scripts/bench_policy.py "
+                   + " ".join(argv)}
+            if "out" in args:
+                Path(args["out"]).write_text(json.dumps(out, indent=1) + "\n")
+            print(json.dumps(out))
             return
     else:
         specs = [(int(args["n"]), [int(w) for w in args["widths"].split(",")],

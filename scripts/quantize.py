@@ -8,7 +8,9 @@ Keys (``key=value``):
   policy        the float ONNX export (``hybridrl.policy.export``)
   variants      comma list of ``int8_dynamic``, ``int8_static`` (``hybridrl.quantize.VARIANTS``)
                 and their ``_inner`` forms (only the hidden-to-hidden layers quantized, the
-                first and last linear layers kept in float); default: all four
+                first and last linear layers kept in float), and ``fp32_folded`` (the same
+                fp32 network with its input normalization folded into the first layer and
+                the head cut to the action mean); default: the four int8 ones
   calib_goals   goals of the calibration rollouts (default 256): the float policy is rolled out
                 from home and the observations it meets calibrate the static variants' ranges
   calib_seed    their goal seed (default 70000: disjoint from the evaluation seeds 1000 / 2000
@@ -24,7 +26,8 @@ Keys (``key=value``):
   repeats       single-decision timings per file (one thread, default 3000)
 
 Every variant and the float file are evaluated on the same goals (same seeds), timed on one
-thread on observations from the calibration rollouts (median and p95), and compared on their
+thread on observations from the calibration rollouts (median and p95 of ``LoadedPolicy.run_one``,
+the bound batch-of-one call a decision makes), and compared on their
 actions there (max and RMS difference).  The recommended variant is the fastest one whose pooled
 settled success is within ``max_drop`` points of the float file's and whose collisions do not
 rise; none is recommended otherwise.  Prints a table and, last, one JSON object.
@@ -47,7 +50,8 @@ DEFAULTS = {"policy": None, "variants": "int8_dynamic,int8_dynamic_inner,int8_st
             "calib_goals": 256, "calib_seed": 70000, "calib_method": "minmax",
             "calib_obs": 4096, "episodes": 500, "seeds": "1000,2000", "max_drop": 0.5,
             "out_dir": None, "out": None, "repeats": 3000}
-ALL_VARIANTS = ("int8_dynamic", "int8_dynamic_inner", "int8_static", "int8_static_inner")
+ALL_VARIANTS = ("int8_dynamic", "int8_dynamic_inner", "int8_static", "int8_static_inner",
+                "fp32_folded")
 
 
 def _refuse(msg):
@@ -112,12 +116,12 @@ class _Recorder:
 def _timing(lp, obs: np.ndarray, repeats: int) -> dict:
     x = obs[:1]
     for _ in range(min(300, repeats)):
-        lp.session.run(None, {lp.input_name: x})
+        lp.run_one(x)
     ts = np.empty(repeats)
     for i in range(repeats):
         x = obs[i % len(obs)][None]
         t0 = time.perf_counter_ns()
-        lp.session.run(None, {lp.input_name: x})
+        lp.run_one(x)
         ts[i] = time.perf_counter_ns() - t0
     return {"median_us": float(np.median(ts) / 1e3), "p95_us": float(np.percentile(ts, 95) / 1e3)}
 
@@ -170,8 +174,10 @@ def main(argv=None):
         records[v] = quantize(src, dst, base, calib_obs=calib if base == "int8_static" else None,
                               calib_method=cfg["calib_method"],
                               keep_fp32=("first", "last") if v.endswith("_inner") else ())
-        records[v]["calibration"] = (f"{len(calib)} observations of the float policy's rollouts "
-                                     f"on {cfg['calib_goals']} goals of seed {cfg['calib_seed']}")
+        if base == "int8_static":
+            records[v]["calibration"] = (f"{len(calib)} observations of the float policy's "
+                                         f"rollouts on {cfg['calib_goals']} goals of seed "
+                                         f"{cfg['calib_seed']}")
         files[v] = dst
 
     # 3. actions, timing and closed-loop success of every file on the same goals

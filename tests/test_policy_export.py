@@ -203,3 +203,70 @@ def test_an_onnx_export_rebuilds_its_actor(tmp_path):
     assert meta["task"] == "raw" and b.config() == a.config()
     obs = torch.randn(16, 14)
     torch.testing.assert_close(b(obs), a(obs), atol=0, rtol=0)
+
+
+def test_batch_of_one_runs_through_the_bound_buffers_and_matches_run(tmp_path):
+    a = _actor(widths=(32, 32))
+    lp = load_policy(export(a, tmp_path / "s", {"N": 2})["onnx"], threads=1)
+    assert lp._binding is not None
+    xs = torch.randn(5, 14) * 2
+    for x in xs:  # successive calls on different observations: no stale buffer
+        x1 = x[None]
+        ref = lp.session.run(None, {lp.input_name: x1.numpy()})[0]
+        y = lp.run_one(x1.numpy())
+        np.testing.assert_array_equal(y, ref)
+        torch.testing.assert_close(lp(x1), a(x1), atol=1e-5, rtol=0)
+        np.testing.assert_array_equal(lp.run_one(x1.numpy().astype(np.float64)), ref)
+    y0 = lp.run_one(xs[:1].numpy())
+    lp.run_one(xs[1:2].numpy())
+    np.testing.assert_array_equal(y0, lp.session.run(None, {lp.input_name: xs[:1].numpy()})[0])
+    # other batch sizes go through run
+    torch.testing.assert_close(lp(xs), a(xs), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("encode,goal_error", [("none", False), ("sincos", True)])
+def test_folded_export_acts_as_the_module_with_three_linear_nodes(tmp_path, encode, goal_error):
+    import onnx
+
+    from hybridrl.policy import actor_from_onnx, export_folded
+
+    a = _actor(encode, goal_error=goal_error)
+    rec = export_folded(a, tmp_path / "s_folded.onnx", {"N": 2, "task": "raw"})
+    lp = load_policy(tmp_path / "s_folded.onnx", threads=1)
+    ops = [n.op_type for n in onnx.load(str(tmp_path / "s_folded.onnx")).graph.node]
+    if goal_error:  # the encoding stays in front; its Div is the goal error's saturation
+        assert ops.count("Gemm") == 3 and "Split" not in ops and ops[-6:] == [
+            "Gemm", "Relu", "Gemm", "Relu", "Gemm", "Tanh"]
+    else:
+        assert ops == ["Gemm", "Relu", "Gemm", "Relu", "Gemm", "Tanh"]
+    assert lp.metadata["variant"] == rec and rec["variant"] == "fp32_folded"
+    assert lp.metadata["network"] == a.config() and lp.metadata["task"] == "raw"
+    obs = torch.randn(256, 14) * 2
+    torch.testing.assert_close(lp(obs), a(obs), atol=1e-5, rtol=0)
+    torch.testing.assert_close(lp(obs[:1]), a(obs[:1]), atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="initializers do not match"):
+        actor_from_onnx(tmp_path / "s_folded.onnx")
+
+
+def test_bench_files_times_every_file_of_an_export_and_the_floors(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    from hybridrl.policy import export_folded
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_policy", Path(__file__).resolve().parents[1] / "scripts" / "bench_policy.py")
+    bp = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bp)
+    a = _actor(widths=(16, 16))
+    paths = export(a, tmp_path / "s", {"N": 2})
+    export_folded(a, tmp_path / "s_folded.onnx", {"N": 2})
+    r = bp.bench_files(Path(paths["onnx"]), repeats=20, warmup=2, rounds=2)
+    assert set(r["files"]) == {"s.pt2", "s.onnx", "s_folded.onnx"}
+    assert r["files"]["s_folded.onnx"]["variant"] == "fp32_folded"
+    for v in r["files"].values():
+        assert v["median_us"] > 0 and len(v["round_medians_us"]) == 2
+    assert {"torch_call", "session_run"} <= set(r["files"]["s.onnx"])
+    assert any(k.startswith("floor: identity") for k in r["floors"])
+    assert r["numpy_diff"] < 1e-5  # the numpy reference computes the same actions
+    assert r["best_file"] in r["files"] and r["target_us"] == 10.0

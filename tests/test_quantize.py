@@ -69,3 +69,19 @@ def test_bad_requests_are_refused_by_name(float_export):
         quantize(src, d / "x.onnx", "int8_static", calib_obs=np.zeros((100, 9), np.float32))
     with pytest.raises(ValueError, match="keep_fp32"):
         quantize(src, d / "x.onnx", "int8_dynamic", keep_fp32=("middle",))
+
+
+def test_the_folded_variant_is_the_float_network_in_three_gemm_nodes(float_export):
+    a, src, obs, d = float_export
+    out = d / "folded.onnx"
+    rec = quantize(src, out, "fp32_folded")
+    q, f = load_policy(out), load_policy(src)
+    assert q.metadata["variant"] == rec and rec["variant"] == "fp32_folded"
+    assert "quantization" not in q.metadata and q.metadata["network"] == f.metadata["network"]
+    assert _ops(out) == ["Gemm", "Relu"] * 3 + ["Gemm", "Tanh"]
+    x = torch.from_numpy(obs[512:])
+    torch.testing.assert_close(q(x), f(x), atol=2e-6, rtol=0)
+    with pytest.raises(ValueError, match="int8 variants only"):
+        quantize(src, d / "x.onnx", "fp32_folded", keep_fp32=("first",))
+    with pytest.raises(ValueError, match="already a variant"):
+        quantize(out, d / "x.onnx", "int8_dynamic")
