@@ -34,6 +34,7 @@ import torch
 from ..plant.kinematics import forward_kinematics
 from ..plant.params import ArmParams
 from .estimator import DisturbanceEstimator
+from .observer import DisturbanceObserver
 from .ik import (IKConfig, canonicalize_first, canonicalize_pressure_aware, home,
                  yaw_start_configs)
 from .sensitivity import affine_term_jacobian, command_jacobian, feedforward_jacobian
@@ -69,6 +70,9 @@ def make_controller(p: ArmParams, cfg: dict, estimator=None):
         kw = {}
         if "horizon" in cfg:
             kw["horizon"] = int(cfg["horizon"])
+        if cfg.get("observer", True):
+            kw["observer"] = DisturbanceObserver(p, T_o=float(cfg.get("observer_T", 0.01)),
+                                                 channels=cfg.get("observer_channels", "all"))
         return TwoTimescaleMPC(p, estimator=estimator,
                                hysteresis_comp=bool(cfg.get("hysteresis_comp", False)), **kw)
     from .lqr import LQR

@@ -147,7 +147,7 @@ class TwoTimescaleMPC:
                  solver_settings: dict | None = None, reference_preview: bool = False,
                  max_ref_rate=(8.0, 0.2), soft_state="fallback",
                  soft_linear=SOFT_LINEAR, soft_quadratic=None, slack_tol=SLACK_TOL,
-                 affine_correction: bool = True):
+                 affine_correction: bool = True, observer=None):
         if backend not in BACKENDS:
             raise ValueError(f"backend={backend!r}; allowed: {BACKENDS}")
         if not (isinstance(horizon, int) and horizon >= 1):
@@ -168,6 +168,7 @@ class TwoTimescaleMPC:
         self.horizon, self.Ts, self.dt, self.every = horizon, float(Ts), float(dt), every
         self.pressure_loop = FeedbackLinearizingLoop(50.0) if pressure_loop is None else pressure_loop
         self.estimator = estimator
+        self.observer = observer  # teachers.observer.DisturbanceObserver or None (the paper's)
         self.hysteresis_comp = bool(hysteresis_comp)
         self.collision_margin = float(collision_margin)
         self.backend, self.qp_solver, self.terminal = backend, qp_solver, terminal
@@ -261,6 +262,9 @@ class TwoTimescaleMPC:
         self.pressure_loop.reset(batch)
         if self.estimator is not None:
             self.estimator.reset(batch)
+        if self.observer is not None:
+            self.observer.reset(batch)
+        self._u_prev = None  # the input applied over the last step (the observer's)
 
     @property
     def n_failures(self) -> int:
@@ -491,6 +495,9 @@ class TwoTimescaleMPC:
             s = xd.unflatten(-1, (p.n, 6))
             q = torch.stack([s[..., 0], s[..., 2]], -1).flatten(-2)
             d_hat = self.estimator.update(q, td)
+        if self.observer is not None:
+            d_obs = self.observer.update(xd, self._u_prev)
+            d_hat = d_obs if d_hat is None else d_hat + d_obs
         vel = self._reference_velocity(td)
         if self._k % self.every == 0:
             self._ref_vel = vel
@@ -505,6 +512,8 @@ class TwoTimescaleMPC:
         self._k += 1
         mdot = self.pressure_loop.flow(p, xd, self.last_P_cmd)
         u = torch.stack([self.last_tau, mdot], -1).flatten(-2)
+        if self.observer is not None:
+            self._u_prev = u
         return u.to(dtype=x.dtype, device=x.device)
 
     def act_normalized(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

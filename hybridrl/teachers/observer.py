@@ -1,0 +1,132 @@
+"""Model-based generalized disturbance observer (offset-free MPC; not in the paper's nominal MPC).
+
+The paper's nominal controllers carry no integral action ("Disturbance estimator"); a constant
+unmodelled tip load then leaves the pitch joint where the MPC's proportional stiffness balances
+it (docs/model.md, "Payload rejection").  This observer estimates that load from the motion the
+controller's own nominal model does not explain, and the controller subtracts it from its
+feedforward exactly as it subtracts the paper's estimate d_hat (``tau_0 - d_hat``): the input-
+disturbance model of offset-free MPC, whose steady-state target is then u_ss = u_ff - d_hat.
+
+Eq. (5) with an unknown generalized force tau_ext on the right-hand side,
+
+    M(q) q'' + C(q, q') q' + G(q) + F_elastic + B_damp q' = tau_gen + tau_ext,
+
+is integrated by the controller's nominal model over one control step from the previous
+measured state x_{k-1} with the input u_{k-1} the controller applied (``plant.integrate.step``,
+the plant's own scheme); the velocity the model predicts, q'_pred, misses the measured q'_k by
+dt M^{-1} tau_ext to first order, so
+
+    tau_ext,k = M(q_k) (q'_k - q'_pred,k) / dt                     (eq. 5, one step)
+    d_hat_k   = d_hat_{k-1} + (dt / T_o) (tau_ext,k - d_hat_{k-1})  (first-order filter, T_o)
+
+on the chosen channels (default: the revolute joints; the bellows' pressure loop and the MPC's
+length weight already hold the lengths to under a millimetre under payload).  d_hat follows the
+estimator's sign convention: a load that pulls a joint down gives tau_ext < 0 and d_hat < 0, and
+tau_0 - d_hat lifts it.  Because the prediction is the controller's own model, the observer reads
+zero (to float rounding of the plant state) whenever the plant *is* the nominal model: it leaves
+the nominal closed loop as it is and acts only on model error (payload, mass scale).
+
+Guards: an env whose previous state or input is unknown (first call after ``reset``), or whose
+raw estimate is not finite or exceeds ``jump_limit`` (a state that jumped: a diverged plant step
+held by the env, a new episode), skips the update; d_hat is clipped to +-tau_max on joint
+channels (a load beyond the actuator cannot be rejected) and +-A P_max on bellows channels.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..plant.dynamics import mass_matrix
+from ..plant.integrate import step as plant_step
+from ..plant.params import ArmParams
+
+CHANNELS = ("joints", "all")
+
+
+class DisturbanceObserver:
+    """Generalized disturbance observer on the nominal model ``p`` (module docstring).
+
+    ``update(x, u_prev)`` at every control step with the measured plant state x [B, 6N] and the
+    input u [B, 2N] = [tau_i, mdot_i] applied over the previous step (None on the first call):
+    returns d_hat [B, 2N] (q order; N m on joints, N on bellows), which the controller subtracts
+    from its feedforward.
+    """
+
+    def __init__(self, p: ArmParams, T_o: float = 0.01, channels: str = "all",
+                 dt: float | None = None, jump_limit: float = 20.0):
+        if not (T_o > 0):
+            raise ValueError(f"T_o={T_o!r} must be > 0 s")
+        if channels not in CHANNELS:
+            raise ValueError(f"channels={channels!r}; allowed: {CHANNELS}")
+        self.p = p
+        self.dt = float(p.dt if dt is None else dt)
+        if not (self.dt > 0):
+            raise ValueError(f"dt={dt!r} must be > 0 s")
+        if not (T_o >= self.dt):
+            raise ValueError(f"T_o={T_o!r} s must be >= dt={self.dt} s (the filter's step)")
+        self.T_o, self.channels = float(T_o), channels
+        if not (jump_limit > 0):
+            raise ValueError(f"jump_limit={jump_limit!r} must be > 0 (multiples of the limits)")
+        self.jump_limit = float(jump_limit)
+        n = p.n
+        mask = torch.zeros(p.nq, dtype=torch.float64)
+        mask[0::2] = 1.0  # joints
+        if channels == "all":
+            mask[1::2] = 1.0
+        self._mask = mask
+        # per channel: the largest admissible estimate (actuator limits)
+        lim = torch.tensor([p.tau_max, p.area * p.P_max] * n, dtype=torch.float64)
+        self._lim = lim
+        self._d = None
+        self._x_prev = None
+
+    def reset(self, batch: int) -> None:
+        self._batch = int(batch)
+        self._d = torch.zeros(self._batch, self.p.nq, dtype=torch.float64)
+        self._x_prev = None
+
+    @property
+    def value(self):
+        """The current estimate d_hat [B, 2N] (zeros after ``reset``)."""
+        return self._d
+
+    def update(self, x: torch.Tensor, u_prev: torch.Tensor | None) -> torch.Tensor:
+        """x: [B, 6N] measured state, u_prev: [B, 2N] input applied since the previous call's
+        state (None: unknown) -> d_hat [B, 2N] (float64)."""
+        p = self.p
+        if x.dim() != 2 or x.shape[-1] != p.nx:
+            raise ValueError(f"x must be [B, {p.nx}], got {tuple(x.shape)}")
+        if self._d is None or self._d.shape[0] != x.shape[0]:
+            self.reset(x.shape[0])
+        xd = x.detach().to(torch.float64)
+        if self._x_prev is not None and u_prev is not None:
+            # the prediction carries the current estimate (joints: added to the torque input;
+            # bellows: as the pressure A^-1 d_hat_L that exerts it, eq. 5's A_i P_i), so that
+            # the residual is the estimate's error and vanishes at the true constant load: a
+            # plain one-step residual is biased (about half the load on the bellows, through
+            # their crease and air-spring modes, and the channels leak into one another through
+            # M).  The plant saturates the torque input at tau_max (``plant.integrate.step``)
+            # where a load does not: the part of tau + d_hat beyond the limit is added back to
+            # the residual to first order, so the estimate does not wind up at the limit
+            d = self._d * self._mask
+            x0 = self._x_prev.clone()
+            x0[:, 4::6] += d[:, 1::2] / p.area
+            u0 = u_prev.detach().to(torch.float64).clone()
+            tau_aug = u0[:, 0::2] + d[:, 0::2]
+            u0[:, 0::2] = tau_aug.clamp(-p.tau_max, p.tau_max)
+            x_pred = plant_step(p, x0, u0)
+            s, sp = xd.unflatten(-1, (p.n, 6)), x_pred.unflatten(-1, (p.n, 6))
+            qd = torch.stack([s[..., 1], s[..., 3]], -1).flatten(-2)       # measured q'_k
+            qd_pred = torch.stack([sp[..., 1], sp[..., 3]], -1).flatten(-2)  # nominal model's
+            q = torch.stack([s[..., 0], s[..., 2]], -1).flatten(-2)
+            M = mass_matrix(p, q)  # eq. (5)
+            r = (M @ (qd - qd_pred).unsqueeze(-1)).squeeze(-1) / self.dt
+            r[:, 0::2] += tau_aug - u0[:, 0::2]
+            innov = r * self._mask  # tau_ext - d_hat to first order
+            ok = torch.isfinite(r).all(-1) & (r.abs() <= self.jump_limit * self._lim).all(-1)
+            step = (self.dt / self.T_o) * torch.where(ok.unsqueeze(-1), innov,
+                                                      torch.zeros_like(innov))
+            d = self._d + step
+            self._d = torch.maximum(torch.minimum(d, self._lim), -self._lim)
+        self._x_prev = xd.clone()
+        return self._d
