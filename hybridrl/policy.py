@@ -509,7 +509,11 @@ class LoadedPolicy:
         if self.kind != "onnx":
             with torch.no_grad():
                 return self.module(torch.as_tensor(obs, dtype=torch.float32))
-        x = obs.detach().cpu().numpy() if hasattr(obs, "detach") else np.asarray(obs)
+        if isinstance(obs, torch.Tensor):  # a CPU tensor without grad shares its memory
+            x = obs.numpy() if obs.device.type == "cpu" and not obs.requires_grad \
+                else obs.detach().cpu().numpy()
+        else:
+            x = np.asarray(obs)
         if x.ndim == 2 and x.shape[0] == 1:
             return torch.from_numpy(self.run_one(x))
         out = self.session.run(None, {self.input_name: x.astype(np.float32, copy=False)})[0]

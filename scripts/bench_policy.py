@@ -13,7 +13,7 @@ calls), in microseconds, on one thread: for a network shape, torch eager, the to
 program, ONNX Runtime and its dynamic int8 quantization (``onnx_int8_us``, with its largest
 action difference on 256 random observations); for an export, every file of it (median and
 p95, ``bench_files``), interleaved over ``rounds`` rounds (default 3), with ratios to the float
-``.onnx`` file, ONNX Runtime's per-call floor (a model that only slices its input), the float
+``.onnx`` file, ONNX Runtime's per-call floor (a model of one Identity node), the float
 file's arithmetic in numpy and, with ``aoti=true``, the ``.pt2`` compiled by AOTInductor (for
 reference only: ``load_policy`` does not load compiled code).  Targets (issue 13): N = 2
 <= 10 us, N = 3 [1024]*3 <= 0.1 ms (paper, i7-12700K: 0.18 and 0.32 ms).  A variant counts only
@@ -100,17 +100,15 @@ def _samples_ns(fn, repeats, warmup) -> np.ndarray:
     return ts
 
 
-def _identity_onnx(path: Path, d: int, a: int) -> Path:
-    """An ONNX model [B, d] -> [B, a] that only slices its input: ONNX Runtime's per-call floor."""
+def _identity_onnx(path: Path, d: int) -> Path:
+    """An ONNX model [B, d] -> [B, d], one Identity node: ONNX Runtime's per-call floor."""
     import onnx
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import TensorProto, helper
 
-    inits = [numpy_helper.from_array(np.array(v, np.int64), k)
-             for k, v in (("starts", [0]), ("ends", [a]), ("axes", [1]))]
-    io = [helper.make_tensor_value_info(k, TensorProto.FLOAT, ["B", w])
-          for k, w in (("observation", d), ("action", a))]
-    g = helper.make_graph([helper.make_node("Slice", ["observation", "starts", "ends", "axes"],
-                                            ["action"])], "identity", io[:1], io[1:], inits)
+    io = [helper.make_tensor_value_info(k, TensorProto.FLOAT, ["B", d])
+          for k in ("observation", "action")]
+    g = helper.make_graph([helper.make_node("Identity", ["observation"], ["action"])],
+                          "identity", io[:1], io[1:])
     m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 18)])
     m.ir_version = 9
     onnx.save(m, str(path))
@@ -180,7 +178,7 @@ def bench_files(path: Path, repeats: int, warmup: int, rounds: int = 3, aoti: bo
     ONNX files are timed three ways: ``LoadedPolicy.run_one`` (the bound batch-of-one call,
     numpy in and out: the decision's cost, ``median_us``), the same through ``LoadedPolicy``'s
     torch call (``torch_call``) and a plain ``InferenceSession.run`` with a feed dict
-    (``session_run``).  Floors and references: an ONNX model that only slices its input
+    (``session_run``).  Floors and references: an ONNX model of one Identity node
     (ONNX Runtime's per-call cost), the float file's arithmetic in numpy, and (``aoti``) the
     .pt2 compiled by AOTInductor (not loadable by ``load_policy``: compiled code)."""
     import onnxruntime as ort
@@ -217,13 +215,12 @@ def bench_files(path: Path, repeats: int, warmup: int, rounds: int = 3, aoti: bo
             entries[f.name] = program
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        A = 2 * n
         so = ort.SessionOptions()
         so.intra_op_num_threads, so.inter_op_num_threads = 1, 1
         so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        ident = ort.InferenceSession(str(_identity_onnx(tmp / "identity.onnx", D, A)),
+        ident = ort.InferenceSession(str(_identity_onnx(tmp / "identity.onnx", D)),
                                      sess_options=so, providers=["CPUExecutionProvider"])
-        xb, yb = np.zeros((1, D), np.float32), np.zeros((1, A), np.float32)
+        xb, yb = np.zeros((1, D), np.float32), np.zeros((1, D), np.float32)
         bind = ident.io_binding()
         bind.bind_ortvalue_input("observation", ort.OrtValue.ortvalue_from_numpy(xb))
         bind.bind_ortvalue_output("action", ort.OrtValue.ortvalue_from_numpy(yb))

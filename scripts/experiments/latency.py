@@ -18,11 +18,16 @@ one intra-op thread, sequential).  Per N in ``--n`` (default 2 and 3):
   export ``models/n2_dagger_student.pt2`` / ``.onnx`` (eager: a ``StudentActor`` of the export's
   config with the ONNX file's weights loaded, checked equal to the .pt2 program); N = 3: a
   fresh ``[1024]*3`` student with the ``(sin, cos)`` encoding (D = 4N + 6 = 18) exported to a
-  temporary folder.  Also ONNX Runtime's dynamic int8 quantization of the same ONNX file
-  (``student_onnx_int8``; its largest action difference from the float model on 64 random
-  observations is recorded: score it with the protocol before using it).  A dense MLP's cost
-  does not depend on its weights, so the untrained N = 3 network times the same as a trained
-  one of the same shape.
+  temporary folder.  ONNX Runtime is timed as ``load_policy`` runs a decision
+  (``LoadedPolicy.run_one``: the batch of one through bound, preallocated buffers) and through
+  a plain ``InferenceSession.run`` with a feed dict (``student_onnx_session_run``).  Also ONNX
+  Runtime's dynamic int8 quantization of the same ONNX file (``student_onnx_int8``; its
+  largest action difference from the float model on 64 random observations is recorded: score
+  it with the protocol before using it).  A dense MLP's cost does not depend on its weights,
+  so the untrained N = 3 network times the same as a trained one of the same shape.
+* **The recommended deployment file** per N (``RECOMMENDED``: the fastest variant scored within
+  0.5 points of the fp32 export in ``docs/results.md`` section 8), loaded by ``load_policy``
+  and timed through ``run_one`` (``student_recommended``).
 
 Every row gives the median and the 95th percentile, wall clock and thread CPU time (the latter
 robust to preemption on a shared machine); the machine's load average is recorded before and
@@ -66,6 +71,8 @@ from hybridrl.teachers.pid import DecoupledPID  # noqa: E402
 CONTROL_STEP_MS = 5.0
 MPC_CADENCE_MS = 20.0
 N2_EXPORT = ROOT / "models" / "n2_dagger_student.pt2"
+RECOMMENDED = {2: ROOT / "models" / "n2_dagger_student_small_fp32_folded.onnx",
+               3: ROOT / "models" / "n3_widened_student_small_int8.onnx"}
 PAPER = {
     "machine": "one pinned thread of an Intel i7-12700K",
     "student_ms": {"2": 0.18, "3": 0.32},
@@ -162,6 +169,7 @@ def student_latency(actor: StudentActor, pt: Path, onnx_path: Path, repeats: int
     g = torch.Generator().manual_seed(seed)
     x = torch.randn(1, actor.obs_dim, generator=g)
     ts = load_policy(pt).module  # the .pt2 ExportedProgram's module
+    lp = load_policy(onnx_path, threads=1)
     sess = _onnx_session(onnx_path)
     xb = torch.randn(64, actor.obs_dim, generator=g)
     with torch.inference_mode():
@@ -195,8 +203,11 @@ def student_latency(actor: StudentActor, pt: Path, onnx_path: Path, repeats: int
                                               - a_o.numpy()).max())
     xn = x.numpy()
     out = {}
+    agree["run_one_vs_onnx"] = float(np.abs(lp.run_one(xn) - sess.run(None, {
+        "observation": xn})[0]).max())
     for name, fn, arg in (("eager", eager, x), ("exported_program", script, x),
-                          ("onnx", lambda o: sess.run(None, {"observation": o})[0], xn),
+                          ("onnx", lp.run_one, xn),
+                          ("onnx_session_run", lambda o: sess.run(None, {"observation": o})[0], xn),
                           ("onnx_int8", lambda o: sq.run(None, {"observation": o})[0], xn)):
         out[name] = stats(*time_calls(fn, arg, repeats, warmup))
     out["max_action_diff"] = agree
@@ -291,16 +302,33 @@ def main(argv=None):
             "(bench_mpc 'rebuilt')")
         for k, lab in (("eager", "student, torch eager"), ("exported_program", "student, torch.export (.pt2)"),
                        ("onnx", "student, ONNX Runtime"),
+                       ("onnx_session_run", "student, ONNX Runtime session.run"),
                        ("onnx_int8", "student, ONNX Runtime int8")):
             row(f"student_{k}", lab, st[k], f"{actor.widths} forward pass, one observation [1, "
                 f"{actor.obs_dim}]")
+        rec = RECOMMENDED.get(n)
+        if rec is not None and rec.exists():
+            lp = load_policy(rec, threads=1)
+            xr = torch.randn(1, actor.obs_dim, generator=gen).numpy()
+            s_rec = stats(*time_calls(lp.run_one, xr, a.repeats, a.warmup))
+            net = lp.metadata["network"]
+            det["student_recommended"] = {"file": str(rec.relative_to(ROOT)),
+                                          "widths": net["widths"],
+                                          "variant": (lp.metadata.get("quantization")
+                                                      or lp.metadata.get("variant") or {}).get(
+                                              "variant"), **s_rec}
+            row("student_recommended", "student, recommended file (ONNX Runtime)", s_rec,
+                f"{rec.name} ({net['widths']}), load_policy(...).run_one, one observation")
     best = {str(n): min(r_["median_ms"] for r_ in res["rows"]  # float models (int8 aside)
                         if r_["n"] == n and r_["key"] in ("student_eager", "student_exported_program",
                                                           "student_onnx"))
             for n in a.n}
     res["student_best_float_median_ms"] = best
-    res["student_meets_target"] = {k: v * 1e3 < bench_policy.TARGET_US[int(k)]
+    res["student_meets_target"] = {k: v * 1e3 <= bench_policy.TARGET_US[int(k)]
                                    for k, v in best.items()}
+    res["student_recommended_meets_target"] = {
+        str(r_["n"]): r_["median_ms"] * 1e3 <= bench_policy.TARGET_US[int(r_["n"])]
+        for r_ in res["rows"] if r_["key"] == "student_recommended"}
     res["student_best_float_cpu_median_ms"] = {
         str(n): min(r_["cpu_median_ms"] for r_ in res["rows"]
                     if r_["n"] == n and r_["key"] in ("student_eager", "student_exported_program",
