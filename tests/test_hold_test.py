@@ -9,3 +9,22 @@ def test_hold_test_runs_tiny(tmp_path):
         assert r["goals"] == 1 and 0 <= r["held"] <= 1
         assert all(v >= 0 for v in r["ring_after_1mm_kick_mm"])
     assert "30 kPa" in (tmp_path / "t.md").read_text()
+
+
+def test_linear_loops_are_stable_and_the_bellows_mode_is_found():
+    import torch
+
+    from hybridrl.plant import presets
+
+    mod = load_script("scripts/experiments/hold_test.py")
+    p = presets(2, P_max=100e3)
+    q = torch.tensor([0.3, 0.07, 0.6, 0.072], dtype=torch.float64)
+    s = mod.summarize_modes(mod.linear_loops(p, q))
+    # neutral modes (lam = 1): the Bouc-Wen memory per bellows, and with the valves closed also
+    # the trapped air mass per bellows (eq. 4 with mdot = 0 conserves (P + P_atm) V^kappa)
+    for loop, neutral in (("open", 2 * p.n), ("ring", p.n), ("mpc", p.n)):
+        assert s[f"{loop}_neutral_modes"] == neutral
+        assert s[f"{loop}_spectral_radius"] < 1.0
+    # the bare bellows mode is lightly damped (damp_L: zeta ~ 2 %) and the inner loop damps it
+    assert 0.0 < s["open_bellows_mode_zeta"] < 0.1
+    assert s["ring_bellows_mode_zeta"] > s["open_bellows_mode_zeta"]

@@ -21,7 +21,9 @@ function"):  pi*(o) = u_MPC(x, q_goal = Canon(p_goal)).
 ``"pressure_aware"``; default by task: pressure_aware on the widened task, first otherwise),
 ``ik_starts`` ("home" | "yaw" | None: the first rule's IK starts; None is the paper's, home only
 at N <= 2 and the base-yaw starts at N >= 3), ``estimator`` (bool), ``gate_radius`` (m, default 0.03), ``hysteresis_comp`` (bool),
-``horizon`` (MPC stages).
+``horizon`` (MPC stages), ``observer`` (bool, default true: the MPC's model-based disturbance
+observer, ``teachers.observer``; false gives the paper's MPC), ``observer_T`` (s, its filter
+time constant, default 0.01) and ``observer_channels`` ("all" default | "joints").
 """
 
 from __future__ import annotations

@@ -76,6 +76,17 @@ is the paper's linear MPC (``affine_correction=False`` gives the plain lineariza
 equivalence test uses it).  Only the crease force is corrected: holding the full slow model's
 residual (rigid-body terms included) constant over the horizon destabilized the loop.
 
+Disturbance observer (``observer``, default None here: the paper's MPC; the goal teacher of
+``teachers.goal_teacher`` sets one up by default).  A ``teachers.observer.DisturbanceObserver``
+estimates, every dt, the generalized force the controller's nominal model does not explain
+(from a one-step prediction with that model and the input applied) and its estimate is
+subtracted from the feedforward exactly like the paper's estimator's d_hat (the two add when
+both are present): the input-disturbance model of offset-free MPC, whose target input is then
+u_ff - d_hat.  On the nominal plant it reads zero (the model is the plant), so the paper's
+controller is unchanged there; under a tip payload it removes the pitch sag that the MPC's
+proportional stiffness (1.6-2.0 N m/rad with the paper's weights on this model) leaves
+(docs/model.md, "Payload rejection").  Not in the paper.
+
 Moving references (``reference_preview``, default off).  The reference velocity q_d' is the
 finite difference of successive targets (zero on the first call and across jumps faster than
 ``max_ref_rate`` = (8 rad/s, 0.2 m/s), i.e. new goals).  When it is nonzero the QP tracks the

@@ -26,6 +26,12 @@ tau_0 - d_hat lifts it.  Because the prediction is the controller's own model, t
 zero (to float rounding of the plant state) whenever the plant *is* the nominal model: it leaves
 the nominal closed loop as it is and acts only on model error (payload, mass scale).
 
+T_o = 10 ms (default): the observer also sees the payload's inertial and Coriolis reaction
+during the teacher's saturated swings (|tau| = tau_max), and a slow filter compensates it too late
+for the pitch to stop inside its collision margin; on the 200 goals of seed 1000 at 0.25 kg
+(docs/results.md, section 6) T_o = 100 / 20 / 10 / 5 ms settled 84.5 / 96.0 / 97.5 / 97.0 % with
+13.5 / 2.0 / 0.0 / 0.5 % collisions.
+
 Guards: an env whose previous state or input is unknown (first call after ``reset``), or whose
 raw estimate is not finite or exceeds ``jump_limit`` (a state that jumped: a diverged plant step
 held by the env, a new episode), skips the update; d_hat is clipped to +-tau_max on joint

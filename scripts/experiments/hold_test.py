@@ -7,6 +7,12 @@ Second column: the ring after a 1 mm bellows kick without the outer QP (feedforw
 the holding pressures as P_cmd through the inner loop; the kicked bellows is the one with the
 highest holding pressure): the peak end-effector excursion over 500 steps.
 
+Linear analysis (``linear_loops``, ``summarize_modes``; off with ``--no-modes``): at each goal's
+equilibrium, the bellows mode with the valves closed, the ring loop's poles (inner loop, no outer
+QP) and the poles of the MPC's closed loop (its DARE gain at Ts, the inner loop at dt, lifted
+over Ts): frequency and damping ratio of the least-damped modes and the spectral radius, i.e.
+whether the loops the paper's limit cycle would need are unstable or marginal in this model.
+
 The pressure bound of the controller (and of the action map) is raised to ``--p-max-kpa``
 (default 100 kPa) so that postures holding at 70 kPa are admissible, as in the paper.
 
@@ -26,7 +32,9 @@ from tqdm import tqdm
 
 from hybridrl.plant import collision_report, forward_kinematics, mass_matrix, presets, step
 from hybridrl.plant.chamber import feedback_linearizing_flow
-from hybridrl.plant.linearize import equilibrium_state, holding_inputs
+from hybridrl.plant.linearize import (discretize, equilibrium_state, holding_inputs,
+                                      linearize_full, linearize_slow, slow_state_indices)
+from hybridrl.teachers.qp import terminal_weight
 from hybridrl.teachers.ik import feasibility_box
 from hybridrl.teachers.mpc import TwoTimescaleMPC
 
@@ -94,6 +102,123 @@ def ring(p, q, steps: int, kick: float = 1e-3, omega: float = 20.0, zeta: float 
     return 1e3 * peak
 
 
+# per-segment state scale [theta, theta', L, L', P, z] (rad, rad/s, m, m/s, Pa, rad): a 1 mrad,
+# 1 mm, 1 kPa deviation (and the ~1 rad of Bouc-Wen z that a 1 mm stroke winds up, eq. 3) weigh
+# alike when an eigenvector's share on a group of states is measured
+STATE_SCALE = (1e-3, 1e-2, 1e-3, 1e-2, 1e3, 1.0)
+
+
+def _modes(lam: np.ndarray, T: float, W: np.ndarray, rows) -> list:
+    """Discrete eigenvalues lam [m] (eigenvectors W [6N, m]) at step T -> continuous
+    s = ln(lam) / T as rows (frequency Hz, damping ratio, |lam|, share of the scaled
+    eigenvector on the states ``rows``, share on the Bouc-Wen states z, lam itself)."""
+    s = np.log(lam.astype(complex)) / T
+    n = W.shape[0] // 6
+    V = np.abs(W / np.tile(STATE_SCALE, n)[:, None]) ** 2
+    out = []
+    for j, sj in enumerate(s):
+        w = abs(sj)
+        out.append((w / (2 * np.pi), -sj.real / w if w > 0 else 1.0, abs(lam[j]),
+                    float(V[rows, j].sum() / V[:, j].sum()),
+                    float(V[5::6, j].sum() / V[:, j].sum()), complex(lam[j])))
+    return out
+
+
+def linear_loops(p, q, omega: float = 20.0, zeta: float = 1.0, lambda_P: float = 50.0):
+    """The hold test's two loops, linearized at the static equilibrium of q [2N] (float64).
+
+    Plant: ``linearize_full`` at (x*, u* = [tau_0, 0]) (eq. 5 with eq. 4, 6N states), zero-order
+    hold at dt.  Inner loop: the feedback-linearizing flow (``feedback_linearizing_flow``,
+    lambda_P) linearized in (x, P_cmd), evaluated at the start of each dt step as the plant
+    does, so that per step x+ = Phi_in x + Gam_tau dtau + Gam_P dP_cmd.
+
+    * ``open``: valves closed (mdot = 0), joints on the inertia-scaled PD of ``ring``: the
+      bare bellows mode (mass on crease spring + air spring, eqs. 2 and 4); poles per dt step.
+    * ``ring``: the ring test's loop (outer QP removed): P_cmd = P_0, joints on the
+      inertia-scaled PD of ``ring``; poles per dt step.
+    * ``mpc``: the MPC's linear law where no box binds: the DARE gain K of its own
+      (Ad, Bd, Q, R) on the slow model (``linearize_slow``, Ts, Q_f = DARE, so the receding-
+      horizon first move equals the LQ law; the affine correction is second order at the
+      reference), du = -K x_slow every Ts, held, the inner loop closed every dt; the lifted
+      map over one outer period Ts, Phi_mpc = Phi_in^m - sum_j Phi_in^j Gam K C_slow.
+
+    Returns {"open", "ring", "mpc": modes, "holding_kpa": peak P_0}: modes as ``_modes`` rows,
+    the share counted on the bellows' [L, L', P] states.
+    """
+    n, dt = p.n, p.dt
+    qd = q.to(torch.float64)
+    x0, u0 = equilibrium_state(p, qd)
+    tau0, P0 = holding_inputs(p, qd)
+    A, B = linearize_full(p, x0, u0)
+    Ad, Bd = (t.numpy() for t in discretize(A, B, dt))
+
+    def flow(x, P_cmd):
+        s = x.unflatten(-1, (n, 6))
+        return feedback_linearizing_flow(p, s[..., 2], s[..., 3], s[..., 4], P_cmd, lambda_P)
+
+    F_x, F_c = (t.numpy() for t in torch.func.jacrev(flow, argnums=(0, 1))(x0, P0))
+    B_tau, B_m = Bd[:, 0::2], Bd[:, 1::2]
+    Phi_in = Ad + B_m @ F_x
+    G_tau, G_P = B_tau, B_m @ F_c
+    bell = [6 * i + k for i in range(n) for k in (2, 3, 4)]  # the bellows' L, L', P
+    # ring: joint PD scaled by M_ii (as ``ring``)
+    Mii = torch.diagonal(mass_matrix(p, qd), dim1=-2, dim2=-1)[0::2].numpy()
+    Kr = np.zeros((n, p.nx))
+    for i in range(n):
+        Kr[i, 6 * i] = omega**2 * Mii[i]
+        Kr[i, 6 * i + 1] = 2 * zeta * omega * Mii[i]
+    Phi_ring = Phi_in - G_tau @ Kr
+    lam, W = np.linalg.eig(Phi_ring)
+    ring_modes = _modes(lam, dt, W, bell)
+    lam, W = np.linalg.eig(Ad - G_tau @ Kr)  # valves closed (mdot = 0): the bare bellows mode
+    open_modes = _modes(lam, dt, W, bell)
+    # MPC: the outer LQ law at Ts on the slow model
+    mpc = TwoTimescaleMPC(p)
+    As, Bs, _, _ = linearize_slow(p, qd)
+    Ads, Bds = (t.numpy() for t in discretize(As, Bs, mpc.Ts))
+    S = np.diag(mpc._p_scale)
+    Pf, _ = terminal_weight(Ads, Bds @ S, mpc.Q, S @ mpc.R @ S, "dare")
+    Bss, Rs = Bds @ S, S @ mpc.R @ S
+    K = S @ np.linalg.solve(Rs + Bss.T @ Pf @ Bss, Bss.T @ Pf @ Ads)  # [2N, 4N] SI
+    C = np.zeros((4 * n, p.nx))
+    C[np.arange(4 * n), slow_state_indices(p)] = 1.0
+    G = np.zeros((p.nx, p.nq))
+    G[:, 0::2], G[:, 1::2] = G_tau, G_P
+    m = mpc.every
+    Phi_m, Acc = np.eye(p.nx), np.zeros((p.nx, p.nx))
+    for _ in range(m):
+        Acc = Phi_in @ Acc + np.eye(p.nx)
+        Phi_m = Phi_in @ Phi_m
+    Phi_mpc = Phi_m - Acc @ G @ K @ C
+    lam, W = np.linalg.eig(Phi_mpc)
+    return {"open": open_modes, "ring": ring_modes, "mpc": _modes(lam, mpc.Ts, W, bell),
+            "holding_kpa": float(P0.max() / 1e3)}
+
+
+def summarize_modes(lin: dict) -> dict:
+    """Per loop: the least-damped oscillatory mode (above 0.5 Hz) -- frequency, damping ratio,
+    its share on the bellows' [L, L', P] --, the least-damped *bellows* mode (share > 50 %) and
+    the largest |lam| of the modes other than the
+    neutral ones (|lam - 1| < 1e-6: z integrates the twist rate, eq. 3, so at rest z - c L is
+    conserved per bellows and the linearization has N modes at lam = 1, the hysteresis
+    memory, which carry no oscillation; with the valves closed N more, the trapped air mass,
+    eq. 4 with mdot = 0).  A loop that could sustain a ring about the
+    equilibrium in its linear range has a mode on or beyond the unit circle; a well-damped loop
+    settles any small one."""
+    out = {"holding_kpa": lin["holding_kpa"]}
+    for name in ("open", "ring", "mpc"):
+        rows = [r for r in lin[name] if abs(r[5] - 1.0) >= 1e-6]
+        osc = [r for r in rows if r[0] > 0.5]
+        r = min(osc, key=lambda r: r[1])
+        b = min([m for m in osc if m[3] > 0.5] or osc, key=lambda r: r[1])
+        out.update({f"{name}_least_damped_hz": float(r[0]), f"{name}_least_damped_zeta": float(r[1]),
+                    f"{name}_least_damped_bellows_share": float(r[3]),
+                    f"{name}_bellows_mode_hz": float(b[0]), f"{name}_bellows_mode_zeta": float(b[1]),
+                    f"{name}_neutral_modes": len(lin[name]) - len(rows),
+                    f"{name}_spectral_radius": float(max(m[2] for m in rows))})
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=3)
@@ -102,18 +227,26 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--p-max-kpa", type=float, default=100.0)
     ap.add_argument("--table", type=str, default=None, help="write the markdown table here")
+    ap.add_argument("--damp-L", type=float, default=None,
+                    help="bellows viscous damping B_damp on L (N s/m) of plant and controller "
+                         "model alike (study; default the preset's)")
+    ap.add_argument("--no-modes", dest="modes", action="store_false",
+                    help="skip the linear analysis (bellows mode, closed-loop poles per goal)")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
-    p = presets(a.n, P_max=a.p_max_kpa * 1e3)
+    over = {} if a.damp_L is None else {"damp_L": a.damp_L}
+    p = presets(a.n, P_max=a.p_max_kpa * 1e3, **over)
     goals = pick_goals(p, a.per_bin, a.seed)
     rows = []
     for b in tqdm(BINS_KPA, desc="hold test", file=sys.stderr):
         q = goals[b]
         held, peak, fails = hold(p, q, a.steps, 0.010)
         rg = ring(p, q, a.steps)
+        modes = [summarize_modes(linear_loops(p, qi)) for qi in q] if a.modes else []
         rows.append({"bin_kpa": b, "held": int(held.sum()), "goals": int(q.shape[0]),
                      "peak_excursion_mm": [round(float(v), 2) for v in peak],
                      "ring_after_1mm_kick_mm": [round(float(v), 2) for v in rg],
+                     "modes": modes,
                      "qp_failures": int(fails)})
     lines = ["| Holding pressure | Held (paper) | Held (ours) | Peak excursion (mm) | "
              "Ring after 1 mm kick (mm), paper | ours |", "|---|---|---|---|---|---|"]
@@ -123,11 +256,31 @@ def main(argv=None):
         lines.append(f"| {r['bin_kpa']:.0f} kPa | {paper[r['bin_kpa']][0]} | {r['held']}/{r['goals']} | "
                      f"{min(pk):.1f}-{max(pk):.1f} | {paper[r['bin_kpa']][1]} | "
                      f"{min(rg):.1f}-{max(rg):.1f} |")
+    if a.modes:
+        lines += ["", "| Holding pressure | goals' peak P_0 (kPa) | bellows mode, valves closed: Hz, zeta | "
+                  "ring loop (inner loop, no QP): bellows mode Hz, zeta; max abs(lam) per dt | "
+                  "MPC loop (linear law, lifted at Ts): least-damped Hz, zeta; max abs(lam) per Ts |",
+                  "|---|---|---|---|---|"]
+
+        def rng(ms, key, fmt):
+            v = [m[key] for m in ms]
+            return f"{fmt.format(min(v))}-{fmt.format(max(v))}"
+
+        for r in rows:
+            ms = r["modes"]
+            lines.append(
+                f"| {r['bin_kpa']:.0f} kPa | {rng(ms, 'holding_kpa', '{:.1f}')} | "
+                f"{rng(ms, 'open_bellows_mode_hz', '{:.1f}')} Hz, {rng(ms, 'open_bellows_mode_zeta', '{:.3f}')} | "
+                f"{rng(ms, 'ring_bellows_mode_hz', '{:.1f}')} Hz, {rng(ms, 'ring_bellows_mode_zeta', '{:.3f}')}; "
+                f"{rng(ms, 'ring_spectral_radius', '{:.4f}')} | "
+                f"{rng(ms, 'mpc_least_damped_hz', '{:.1f}')} Hz, {rng(ms, 'mpc_least_damped_zeta', '{:.3f}')}; "
+                f"{rng(ms, 'mpc_spectral_radius', '{:.4f}')} |")
     table = "\n".join(lines)
     print(table, file=sys.stderr)
     if a.table:
         Path(a.table).write_text(table + "\n")
-    out = {"n": a.n, "p_max_kpa": a.p_max_kpa, "steps": a.steps, "rows": rows}
+    out = {"n": a.n, "p_max_kpa": a.p_max_kpa, "damp_L": p.damp_L, "steps": a.steps,
+           "rows": rows, "table_md": table}
     print(json.dumps(out))
     return out
 
