@@ -39,6 +39,7 @@ import torch
 from tqdm import tqdm
 
 from hybridrl.plant import bodies, gravity, presets, split_state, step
+from hybridrl.plant.integrate import compiled_step
 from hybridrl.plant.linearize import equilibrium_state
 
 MUJOCO_DT = 1e-3  # s, MuJoCo timestep (the reference's substep)
@@ -75,23 +76,24 @@ def _steps_per_block(B):
     return max(3, min(200, 20000 // B))
 
 
-def _plant_fn(p, x0, u):
+def _plant_fn(p, x0, u, compiled=False):
     state = {"x": x0}
+    fstep = compiled_step(p) if compiled else (lambda x, u: step(p, x, u))
 
     def fn():
-        state["x"] = step(p, state["x"], u)
+        state["x"] = fstep(state["x"], u)
     return fn
 
 
-def bench_plant(p, B, dtype, repeats, g):
+def bench_plant(p, B, dtype, repeats, g, compiled=False):
     x0, u = _states(p, B, dtype, g)
-    return _best_rate(_plant_fn(p, x0, u), B, _steps_per_block(B), repeats)
+    return _best_rate(_plant_fn(p, x0, u, compiled), B, _steps_per_block(B), repeats)
 
 
-def bench_env(p, B, dtype, repeats):
+def bench_env(p, B, dtype, repeats, compiled=False):
     from hybridrl.envs import make_env
 
-    env = make_env("goal", params=p, batch_size=B, seed=0, dtype=dtype)
+    env = make_env("goal", params=p, batch_size=B, seed=0, dtype=dtype, compile_plant=compiled)
     td = env.reset()
     a = env.home_action()
     holder = {"td": td}
@@ -214,12 +216,16 @@ def _summary(blocks, B, steps):
                 cpu_per_wall=sum(c for _, c in blocks) / sum(walls))
 
 
-def compare(p, B, dtype, repeats, g, threads, mujoco=None):
-    """Plant and (if ``mujoco``) MuJoCo-rigid blocks interleaved, the order alternating per
-    repeat: dict of the comparison keys."""
+def compare(p, B, dtype, repeats, g, threads, mujoco=None, plants=("compiled", "eager")):
+    """Plant (compiled: keys ``plant_*``; eager: ``plant_eager_*``) and (if ``mujoco``)
+    MuJoCo-rigid blocks interleaved, the order alternating per repeat: dict of the keys."""
     steps = _steps_per_block(B)
     x0, u = _states(p, B, dtype, g)
-    fns = {"plant": _plant_fn(p, x0, u)}
+    fns = {}
+    if "compiled" in plants:
+        fns["plant"] = _plant_fn(p, x0, u, compiled=True)
+    if "eager" in plants:
+        fns["plant_eager"] = _plant_fn(p, x0, u)
     out = {}
     if mujoco is not None:
         fns["mujoco_rigid"], k, _, _ = _mujoco_fn(mujoco, p, x0, u, threads)
@@ -238,13 +244,20 @@ def compare(p, B, dtype, repeats, g, threads, mujoco=None):
     if mujoco is not None:
         from mujoco import rollout
         rollout.shutdown_persistent_pool()
-        out["ratio_plant_over_mujoco"] = round(
-            out["plant_steps_per_s"] / out["mujoco_rigid_steps_per_s"], 3)
-        out["ratio_plant_over_mujoco_median"] = round(
-            out["plant_steps_per_s_median"] / out["mujoco_rigid_steps_per_s_median"], 3)
-        # per CPU second (all threads): steadier than wall clock on a shared machine
-        out["ratio_plant_over_mujoco_cpu"] = round(
-            out["mujoco_rigid_cpu_us_per_step"] / out["plant_cpu_us_per_step"], 3)
+        for name in ("plant", "plant_eager"):
+            if name not in fns:
+                continue
+            tag = name.replace("plant", "", 1)  # "" or "_eager"
+            out[f"ratio_plant{tag}_over_mujoco"] = round(
+                out[f"{name}_steps_per_s"] / out["mujoco_rigid_steps_per_s"], 3)
+            out[f"ratio_plant{tag}_over_mujoco_median"] = round(
+                out[f"{name}_steps_per_s_median"] / out["mujoco_rigid_steps_per_s_median"], 3)
+            # per CPU second (all threads): steadier than wall clock on a shared machine
+            out[f"ratio_plant{tag}_over_mujoco_cpu"] = round(
+                out["mujoco_rigid_cpu_us_per_step"] / out[f"{name}_cpu_us_per_step"], 3)
+    if "plant" in fns and "plant_eager" in fns:
+        out["ratio_compiled_over_eager"] = round(
+            out["plant_steps_per_s"] / out["plant_eager_steps_per_s"], 3)
     return out
 
 
@@ -256,12 +269,24 @@ def main():
     ap.add_argument("--dtype", choices=("float32", "float64"), default="float32")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--no-env", action="store_true", help="time the plant only")
+    ap.add_argument("--plant", choices=("both", "compiled", "eager"), default="both",
+                    help="which plant step to time (compiled: plant.integrate.compiled_step, "
+                         "the first call per batch size compiles, outside the timed blocks)")
+    ap.add_argument("--batches", default="1,64,1024",
+                    help="comma-separated extra batch sizes timed without the reference")
     args = ap.parse_args()
+    try:
+        extra = {int(b) for b in args.batches.split(",") if b.strip()}
+    except ValueError:
+        ap.error(f"--batches={args.batches!r} must be comma-separated positive integers")
+    if any(b < 1 for b in extra) or args.batch < 1 or args.threads < 1 or args.repeats < 1:
+        ap.error("--batch, --batches, --threads and --repeats must be positive")
+    plants = ("compiled", "eager") if args.plant == "both" else (args.plant,)
     torch.set_num_threads(args.threads)
     dtype = getattr(torch, args.dtype)
     p = presets(args.n)
     g = torch.Generator().manual_seed(0)
-    batches = sorted({1, 64, 1024, args.batch})
+    batches = sorted(extra | {args.batch})
     out = {"n": p.n, "threads": torch.get_num_threads(), "dtype": args.dtype, "dt_s": p.dt,
            "substeps": p.substeps, "rigid_every": p.rigid_every, "batch": args.batch,
            "cpus": os.cpu_count(), "load_avg_start": [round(v, 2) for v in os.getloadavg()]}
@@ -273,16 +298,22 @@ def main():
     mujoco, why_not = load_mujoco()
     if why_not:
         out["mujoco"] = why_not
-    jobs = ([("compare", args.batch)] + [("plant", B) for B in batches if B != args.batch]
-            + ([("env", B) for B in batches] if have_env else []))
-    for kind, B in tqdm(jobs, desc="bench"):
+    jobs = ([("compare", args.batch, None)]
+            + [("plant", B, c) for B in batches if B != args.batch for c in plants]
+            + ([("env", B, c) for B in batches for c in plants] if have_env else []))
+    for kind, B, c in tqdm(jobs, desc="bench"):
+        tag = "" if c == "compiled" else "_eager"
         if kind == "compare":
-            out.update(compare(p, B, dtype, args.repeats, g, args.threads, mujoco))
-            out[f"steps_per_s_b{B}"] = out["plant_steps_per_s"]
+            out.update(compare(p, B, dtype, args.repeats, g, args.threads, mujoco, plants))
+            for c2 in plants:
+                t2 = "" if c2 == "compiled" else "_eager"
+                out[f"steps_per_s{t2}_b{B}"] = out[f"plant{t2}_steps_per_s"]
         elif kind == "plant":
-            out[f"steps_per_s_b{B}"] = round(bench_plant(p, B, dtype, args.repeats, g), 1)
+            out[f"steps_per_s{tag}_b{B}"] = round(
+                bench_plant(p, B, dtype, args.repeats, g, c == "compiled"), 1)
         else:
-            out[f"env_steps_per_s_b{B}"] = round(bench_env(p, B, dtype, args.repeats), 1)
+            out[f"env_steps_per_s{tag}_b{B}"] = round(
+                bench_env(p, B, dtype, args.repeats, c == "compiled"), 1)
     out["load_avg_end"] = [round(v, 2) for v in os.getloadavg()]
     print(json.dumps(out))
 

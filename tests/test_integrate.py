@@ -222,3 +222,33 @@ def test_incoming_length_beyond_the_box_is_projected_not_exploded():
         x = step(p, x, u)
     assert torch.isfinite(x).all()
     assert p.L_min <= x[0, 2].item() <= p.L_max
+
+
+def test_compiled_step_follows_the_eager_step_including_the_end_stops():
+    """``compiled_step`` (torch.compile of the same blocks, end-stop passes without the early
+    exit) in float32 stays as close to the float64 eager step as the float32 eager step does,
+    over 30 steps from states driven into both stops and from ordinary states (the stop
+    impulses make the float32 round-off grow, so the yardstick is the eager float32 error, not
+    a fixed tolerance); the stops hold in the compiled step too."""
+    from hybridrl.plant.integrate import compiled_step
+
+    p = presets(3)
+    x, u = _perturbed_states(p, 8, seed=7)
+    x[:2, 3::6] = 2.0  # fast extension into L_max, kept inflating
+    x[2:4, 3::6] = -2.0  # fast retraction into L_min
+    u[:2, 1::2] = p.mdot_max
+    u32 = u.float()
+    cs = compiled_step(p)
+    xd, xe, xc = x.clone(), x.float(), x.float()
+    scale = torch.tensor([1.0, 1.0, 1e-3, 1e-2, 1e5, 1.0] * p.n, dtype=F64)  # rad, rad/s, m, m/s, Pa
+    err_e = err_c = torch.zeros(6, dtype=F64)
+    for _ in range(30):
+        xd, xe, xc = step(p, xd, u), step(p, xe, u32), cs(xc, u32)
+        L = xc[:, 2::6]
+        assert (L >= p.L_min).all() and (L <= p.L_max).all()
+        per = lambda y: ((y.double() - xd).abs() / scale).amax(0).view(p.n, 6).amax(0)
+        err_e, err_c = torch.maximum(err_e, per(xe)), torch.maximum(err_c, per(xc))
+    assert (err_e > 0).all()  # the yardstick is not vacuous
+    assert (err_c <= 3 * err_e + 1e-6).all(), f"compiled {err_c.tolist()} vs eager float32 {err_e.tolist()}"
+    with pytest.raises(ValueError, match="flat batches"):
+        cs(x[0].float(), u32[0])

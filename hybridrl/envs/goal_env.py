@@ -9,6 +9,7 @@ the env's ``ArmParams``, and all ``B`` envs of the batch step in one call of
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -17,7 +18,7 @@ from torchrl.envs.common import EnvBase
 
 from ..actions import action_to_commands
 from ..plant.chamber import feedback_linearizing_flow
-from ..plant.integrate import step as plant_step
+from ..plant.integrate import compiled_step, step as plant_step
 from ..plant.kinematics import (collision_potential, collision_report, forward_kinematics,
                                 max_reach)
 from ..plant.linearize import equilibrium_state
@@ -160,6 +161,8 @@ class HybridArmEnv(EnvBase):
         state_bounds: overrides of ``default_state_bounds`` (dict, same keys).
         history, history_stride: past frames in the observation (see **History**; 1 = none).
         history_actions: the frames carry the action applied (default) or the state alone.
+        compile_plant: step the plant with ``plant.integrate.compiled_step`` (torch.compile;
+            the first step compiles, tens of seconds; about 2.6x the eager plant at batch 4096).
     """
 
     batch_locked = True
@@ -171,7 +174,8 @@ class HybridArmEnv(EnvBase):
                  obs_sincos: bool = False, strict_actions: bool = False, lambda_P: float = 50.0,
                  tol: float = 0.010, settle_steps: int = 20, collision_margin: float = 0.15,
                  state_bounds: dict | None = None, pressure_model: str = "dynamic",
-                 history: int = 1, history_stride: int = 1, history_actions: bool = True):
+                 history: int = 1, history_stride: int = 1, history_actions: bool = True,
+                 compile_plant: bool = False):
         if isinstance(params, bool) or not isinstance(params, (int, ArmParams)):
             raise TypeError(f"params must be an ArmParams or an int N, got {type(params).__name__}")
         p = presets(params) if isinstance(params, int) else params
@@ -202,6 +206,9 @@ class HybridArmEnv(EnvBase):
         super().__init__(device=device, batch_size=batch_size)
         self.pressure_model = pressure_model
         self.params = p
+        self.compile_plant = bool(compile_plant)
+        # the plant step: eager, or compiled on the first step (``plant.integrate.CompiledStep``)
+        self._plant_step = compiled_step(p) if self.compile_plant else partial(plant_step, p)
         self.action_mode = action_mode
         self.dtype = dtype
         self.max_steps = max_steps
@@ -452,7 +459,7 @@ class HybridArmEnv(EnvBase):
             u = torch.stack([tau, torch.zeros_like(tau)], -1).flatten(-2)
         else:
             u = self._plant_input(x_safe, a)
-        x_new = plant_step(p, x_safe, u)
+        x_new = self._plant_step(x_safe, u)
         if P_cmd is not None:
             x_new = x_new.clone()
             x_new[..., 4::6] = P_cmd

@@ -351,7 +351,7 @@ def _eye3(dtype, device):
 
 
 def rigid_terms_soa(p: ArmParams, theta: torch.Tensor, L: torch.Tensor, theta_d: torch.Tensor,
-                    L_d: torch.Tensor, order: str = "q"):
+                    L_d: torch.Tensor, order: str = "q", segs=None):
     """M(q) and the bias b = C(q, q') q' + G(q) of eq. (5), batch-last ("structure of arrays").
 
     theta, L, theta_d, L_d: [N, B] -> (M [2N, 2N, B], b [2N, B]).  ``order="q"`` gives the rows
@@ -367,12 +367,15 @@ def rigid_terms_soa(p: ArmParams, theta: torch.Tensor, L: torch.Tensor, theta_d:
       acceleration: body bias accelerations forward, forces and moments backward.
     """
     n = p.n
-    segs = _chain_constants(p)
+    # segs may be given: ``torch.compile`` cannot trace the eigendecomposition in
+    # ``_chain_constants``, so the compiled plant step passes it in
+    segs = _chain_constants(p) if segs is None else segs
     dt, dev = theta.dtype, theta.device
     if theta.shape[0] != n:
         raise ValueError(f"theta has leading dimension {theta.shape[0]}, expected N = {n}")
     Bshape = theta.shape[1:]
-    eye = _eye3(dt, dev).view(3, 3, *([1] * len(Bshape)))
+    eye = (torch.eye(3, dtype=dt, device=dev) if torch.compiler.is_compiling()
+           else _eye3(dt, dev)).view(3, 3, *([1] * len(Bshape)))
     Xp, Yp, Zp = eye[:, 0], eye[:, 1], eye[:, 2]
     cth, sth = torch.cos(theta), torch.sin(theta)
     g = p.g

@@ -31,7 +31,7 @@ from types import SimpleNamespace
 
 import torch
 
-from .dynamics import rigid_terms_soa
+from .dynamics import _chain_constants, rigid_terms_soa
 from .params import ArmParams
 
 
@@ -78,7 +78,7 @@ def _geometry(p: ArmParams, L: torch.Tensor, K=None):
     return phi, dphi
 
 
-def _bouc_wen(beta: float, z: torch.Tensor, dpsi: torch.Tensor) -> torch.Tensor:
+def _bouc_wen(beta: float, z: torch.Tensor, dpsi: torch.Tensor, one=None) -> torch.Tensor:
     """Exact rate-independent Bouc-Wen update of eq. (3) (n = 1, gamma = beta, A = 2 beta).
 
     dz/dpsi = 2 beta - |z| beta (1 + sign(dpsi z)).  In the direction of motion s = sign(dpsi),
@@ -88,7 +88,8 @@ def _bouc_wen(beta: float, z: torch.Tensor, dpsi: torch.Tensor) -> torch.Tensor:
     crossing (or when loading from the start), which is written without branches as
     w+ = 1 - (1 - w^+) exp(w^+ - w_lin^+) + min(w_lin, 0).  A zero increment leaves z unchanged.
     """
-    one = _consts_one(z.dtype, z.device)
+    if one is None:
+        one = _consts_one(z.dtype, z.device)
     s = torch.copysign(one, dpsi)
     w = s * z
     w_lin = torch.addcmul(w, dpsi, s, value=2.0 * beta)
@@ -120,7 +121,7 @@ def _inverse_spd(M: torch.Tensor) -> torch.Tensor:
     return torch.stack([r[n:] for r in rows])
 
 
-def _stop_impulses(thd, Ld, v_lo, v_hi, col_th, W, iters=STOP_ITERS):
+def _stop_impulses(thd, Ld, v_lo, v_hi, col_th, W, iters=STOP_ITERS, branch_free=False):
     """Inelastic end-stop impulses: keep v_lo <= L' <= v_hi (all [N, B]).
 
     The bellows whose L' is out of bounds form the active set A; the impulses mu on their L
@@ -129,14 +130,19 @@ def _stop_impulses(thd, Ld, v_lo, v_hi, col_th, W, iters=STOP_ITERS):
     coupled inertia (an M-orthogonal projection: it never adds kinetic energy when the bounds
     admit q' = 0).  A bellows pushed out of bounds by its neighbours' impulses joins A and the
     solve is repeated (``iters`` times at most).  Nothing is done (one reduction) when every
-    bellows is inside its bounds.  col_th: N x [N, B] (M^-1)_{theta L_i}; W: [N, N, B].
+    bellows is inside its bounds.  col_th: [N, N, B] (row i: (M^-1)_{theta L_i}); W: [N, N, B].
+
+    ``branch_free``: always take the ``iters`` passes instead of stopping at the first pass
+    with nothing out of bounds (no data-dependent branch, so ``torch.compile`` traces the whole
+    step as one graph).  The result is the same: a pass with nothing out of bounds solves
+    G mu = 0 with G the identity on the inactive rows, so mu = 0 exactly and nothing moves.
     """
     n = Ld.shape[0]
     act = None
     for _ in range(iters):
         dv = Ld.clamp(v_lo, v_hi) - Ld
         new = dv != 0
-        if not bool(new.any()):
+        if not branch_free and not bool(new.any()):
             break
         act = new if act is None else act | new
         a = act.to(Ld.dtype)
@@ -225,30 +231,65 @@ def _step_flat(p: ArmParams, xf: torch.Tensor, uf: torch.Tensor, dt: float, k: i
                every: int) -> torch.Tensor:
     """``step`` on flat inputs xf: [B, 6N], uf: [B, 2N] -> [B, 6N] (contiguous)."""
     h = dt / k
+    K = _consts(p, xf.dtype, xf.device, h)
+    return _step_core(p, K, _chain_constants(p), xf, uf, h, k, every, branch_free=False)
+
+
+def _step_core(p: ArmParams, K, segs, xf: torch.Tensor, uf: torch.Tensor, h: float, k: int,
+               every: int, branch_free: bool, block=None, finish=None) -> torch.Tensor:
+    """The substep loop of ``step`` with its constants given (K: ``_consts``; segs:
+    ``dynamics._chain_constants``): k substeps of h in blocks of ``every`` substeps, one
+    refresh of the rigid-body terms per block.  ``block``/``finish``: the (compiled) versions
+    of ``_block``/``_finish`` to call; ``branch_free`` as in ``_stop_impulses``.
+    """
+    block = _block if block is None else block
+    finish = _finish if finish is None else finish
     n = p.n
     s = xf.t().reshape(n, 6, -1)  # [N, 6, B] view
     th, thd, L, Ld, P, z = (s[:, i].contiguous() for i in range(6))
-    # an incoming length outside the extension box (a state set from outside, e.g. a kick) is
-    # projected onto it before the first substep: beyond it eq. (1) stiffens without bound
-    L = L.clamp(p.L_min, p.L_max)
     ut = uf.t()
-    tau = ut[0::2].clamp(-p.tau_max, p.tau_max)
-    mdot = ut[1::2].clamp(-p.mdot_max, p.mdot_max)
-    m_in, m_out = mdot.clamp_min(0.0), mdot.clamp_max(0.0)  # venting only while P > 0 gauge
-    flow_gain = h * p.kappa * p.RgT
-    K = _consts(p, xf.dtype, xf.device, h)
+    tau, mdot = ut[0::2].contiguous(), ut[1::2].contiguous()
+    state = _prepare(p, K, th, thd, L, Ld, P, z, tau, mdot)
+    col_th = W = None
+    done = 0
+    while done < k:
+        m = min(every, k - done)
+        state, col_th, W = block(p, K, segs, h, m, branch_free, state)
+        done += m
+    return finish(p, K, branch_free, state, col_th, W)
+
+
+def _prepare(p: ArmParams, K, th, thd, L, Ld, P, z, tau, mdot):
+    """The loop's carried state from the step's state and input (all [N, B]).
+
+    An incoming length outside the extension box (a state set from outside, e.g. a kick) is
+    projected onto it before the first substep: beyond it eq. (1) stiffens without bound.  The
+    input is saturated as the actuators saturate (venting only while P > 0 gauge, in ``_block``).
+    """
+    L = L.clamp(p.L_min, p.L_max)
+    tau = tau.clamp(-p.tau_max, p.tau_max)
+    mdot = mdot.clamp(-p.mdot_max, p.mdot_max)
+    m_in, m_out = mdot.clamp_min(0.0), mdot.clamp_max(0.0)
     phi, dphi = _geometry(p, L, K)
-    V = torch.addcmul(K.V_dead, L, K.area)
-    logV = torch.log(V)
-    Mrows = col_th = W = c_th = c_L = None
-    for j in range(k):
-        if j % every == 0:
-            M, b = rigid_terms_soa(p, th, L, thd, Ld, order="split")
-            Minv = _inverse_spd(M)
-            Mrows = Minv.unbind(0)  # row i = column i (symmetric)
-            col_th = [r[:n] for r in Mrows[n:]]  # d theta' per unit impulse on L_i
-            W = Minv[n:, n:]  # (M^-1)_LL: d L' per unit impulse on L_i
-            c_th, c_L = tau - b[:n], -b[n:]
+    logV = torch.log(torch.addcmul(K.V_dead, L, K.area))
+    return (th, thd, L, Ld, P, z, phi, dphi, logV, tau, m_in, m_out)
+
+
+def _block(p: ArmParams, K, segs, h: float, m: int, branch_free: bool, state):
+    """One refresh of the rigid-body terms, then ``m`` substeps of h (the multirate scheme of
+    the module docstring).  state: the tuple of ``_prepare`` -> (state, col_th [N, N, B],
+    W [N, N, B]) with col_th[i] = (M^-1)_{theta, L_i} and W = (M^-1)_LL of this block.
+    """
+    th, thd, L, Ld, P, z, phi, dphi, logV, tau, m_in, m_out = state
+    n = p.n
+    flow_gain = h * p.kappa * p.RgT
+    M, b = rigid_terms_soa(p, th, L, thd, Ld, order="split", segs=segs)
+    Minv = _inverse_spd(M)
+    Mrows = Minv.unbind(0)  # row i = column i (symmetric)
+    col_th = Minv[n:, :n]  # d theta' per unit impulse on L_i
+    W = Minv[n:, n:]  # (M^-1)_LL: d L' per unit impulse on L_i
+    c_th, c_L = tau - b[:n], -b[n:]
+    for _ in range(m):
         F = ((phi - K.phi0) * K.a_phi + z * K.a_z) * dphi  # eq. (2) through dphi/dL
         rhs_th = torch.addcmul(c_th, K.d_th, thd, value=-1.0)
         rhs_L = torch.addcmul(torch.addcmul(c_L, P, K.area) - F, Ld, K.damp_L, value=-1.0)
@@ -262,7 +303,7 @@ def _step_flat(p: ArmParams, xf: torch.Tensor, uf: torch.Tensor, dt: float, k: i
         # inelastic impulse on its L coordinate lands it exactly on the stop (below)
         v_hi = (K.L_max - L) * K.inv_h
         v_lo = (K.L_min - L) * K.inv_h
-        thd, Ld = _stop_impulses(thd, Ld, v_lo, v_hi, col_th, W)
+        thd, Ld = _stop_impulses(thd, Ld, v_lo, v_hi, col_th, W, branch_free=branch_free)
         th = torch.add(th, thd, alpha=h)
         L_new, Ld = clip_box(p, torch.add(L, Ld, alpha=h), Ld)
         phi_new, dphi = _geometry(p, L_new, K)
@@ -272,11 +313,79 @@ def _step_flat(p: ArmParams, xf: torch.Tensor, uf: torch.Tensor, dt: float, k: i
         Pabs = (P + K.P_atm) * torch.exp((logV - logV_new) * K.kappa)
         flow = m_in + m_out * torch.sign(P).clamp_min(0.0)
         P = torch.addcdiv(Pabs, flow, V_new, value=flow_gain).clamp_min(0.0) - K.P_atm
-        z = _bouc_wen(p.beta_bw, z, phi_new - phi)  # eq. (3), exact
-        L, phi, V, logV = L_new, phi_new, V_new, logV_new
-    # a bellows that landed on a stop in the last substep: its velocity into the stop goes
+        z = _bouc_wen(p.beta_bw, z, phi_new - phi, K.one)  # eq. (3), exact
+        L, phi, logV = L_new, phi_new, logV_new
+    return (th, thd, L, Ld, P, z, phi, dphi, logV, tau, m_in, m_out), col_th, W
+
+
+def _finish(p: ArmParams, K, branch_free: bool, state, col_th, W) -> torch.Tensor:
+    """The step's state [B, 6N] from the loop's: a bellows that landed on a stop in the last
+    substep has its velocity into the stop removed."""
+    th, thd, L, Ld, P, z = state[:6]
     v_hi = (K.L_max_in - L).clamp_min(0.0) * K.big  # 0 on the stop, +huge inside
     v_lo = (K.L_min_in - L).clamp_max(0.0) * K.big
-    thd, Ld = _stop_impulses(thd, Ld, v_lo, v_hi, col_th, W)
+    thd, Ld = _stop_impulses(thd, Ld, v_lo, v_hi, col_th, W, branch_free=branch_free)
     out = torch.stack([th, thd, L, Ld, P, z], 1)  # [N, 6, B]
     return out.reshape(p.nx, -1).t().contiguous()
+
+
+# ----------------------------------------------------------------------------------------------
+# The compiled step
+# ----------------------------------------------------------------------------------------------
+class CompiledStep:
+    """``step(p, x, u)`` (default dt, substeps, rigid_every) through ``torch.compile``.
+
+    Same scheme and arithmetic as ``step``; inductor fuses each block of ``_block`` (one rigid
+    refresh and its ``rigid_every`` substeps) into one C++ loop over the batch, about 2.6x the
+    eager step at batch 4096 on one thread (``scripts/bench_env.py``; ``docs/integrator_study.md``).
+    The end-stop passes are taken without the eager early exit (``_stop_impulses(branch_free=
+    True)``, the same result) so that each block is one graph.  Results agree with ``step`` to
+    float32 round-off of the fused arithmetic (relative 1e-5 on the pressures, tested).
+
+    The first call for a batch size and dtype compiles (tens of seconds; inductor's on-disk
+    cache makes later processes faster); each batch size compiles once (static shapes, the
+    fastest code).  Inductor generates OpenMP loops for ``torch.get_num_threads()`` threads at
+    compile time.  x: [B, 6N], u: [B, 2N] -> x': [B, 6N] (flat batches only; ``step`` for any
+    leading shape).
+    """
+
+    def __init__(self, p: ArmParams):
+        self.p = p
+        self.h = p.dt / p.substeps
+        self._segs = _chain_constants(p)
+        self._fns: dict = {}
+
+    def _compiled(self, dtype, device):
+        key = (dtype, device)
+        fns = self._fns.get(key)
+        if fns is None:
+            # p, K and segs are immutable for this object (a frozen dataclass, a cached
+            # namespace, cached floats): dropping dynamo's guards on them saves ~0.2 ms per
+            # call of a block; the guards on the tensors' shapes and the block length stay
+            def keep(entries):
+                return [not e.name.startswith(("L['p']", "L['K']", "L['segs']")) for e in entries]
+            opts = dict(dynamic=False, fullgraph=True, options={"guard_filter_fn": keep})
+            fns = self._fns[key] = (_consts(self.p, dtype, device, self.h),
+                                    torch.compile(_block, **opts), torch.compile(_finish, **opts))
+        return fns
+
+    def __call__(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        p = self.p
+        if x.dim() != 2 or u.dim() != 2 or x.shape[0] != u.shape[0]:
+            raise ValueError(f"CompiledStep takes flat batches x [B, {p.nx}], u [B, {p.nq}]; "
+                             f"got {tuple(x.shape)}, {tuple(u.shape)}")
+        _check_inputs(p, x, u)
+        K, block, finish = self._compiled(x.dtype, x.device)
+        return _step_core(p, K, self._segs, x.contiguous(), u.to(x.dtype).contiguous(), self.h,
+                          p.substeps, p.rigid_every, True, block, finish)
+
+
+_COMPILED: dict = {}
+
+
+def compiled_step(p: ArmParams) -> CompiledStep:
+    """The ``CompiledStep`` of ``p`` (one per parameter set, so compiled code is shared)."""
+    fn = _COMPILED.get(p)
+    if fn is None:
+        fn = _COMPILED[p] = CompiledStep(p)
+    return fn
