@@ -79,6 +79,8 @@ def test_teacher_config_reads_yaml_and_checks_keys():
     assert "supported_n" not in cfg and cfg["ik_starts"] == "yaw"
     with pytest.raises(ValueError, match="unknown teacher key"):
         rob.teacher_config(["horizn=10"])
+    # the paper's MPC (no disturbance observer) for comparison runs
+    assert rob.teacher_config(["observer=false"])["observer"] is False
 
 
 @pytest.mark.skipif(not STUDENT.exists(), reason="no exported N=2 student")

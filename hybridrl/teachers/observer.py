@@ -12,19 +12,25 @@ Eq. (5) with an unknown generalized force tau_ext on the right-hand side,
     M(q) q'' + C(q, q') q' + G(q) + F_elastic + B_damp q' = tau_gen + tau_ext,
 
 is integrated by the controller's nominal model over one control step from the previous
-measured state x_{k-1} with the input u_{k-1} the controller applied (``plant.integrate.step``,
-the plant's own scheme); the velocity the model predicts, q'_pred, misses the measured q'_k by
-dt M^{-1} tau_ext to first order, so
+measured state x_{k-1} with the input u_{k-1} the controller applied and the current estimate
+(``plant.integrate.step``, the plant's own scheme; the estimate enters on the joints through the
+torque input and on the bellows as the pressure A^-1 d_hat_L that exerts it, eq. 5's A_i P_i).
+The velocity the model predicts, q'_pred, misses the measured q'_k by about
+dt M^-1 (tau_ext - d_hat), so
 
-    tau_ext,k = M(q_k) (q'_k - q'_pred,k) / dt                     (eq. 5, one step)
-    d_hat_k   = d_hat_{k-1} + (dt / T_o) (tau_ext,k - d_hat_{k-1})  (first-order filter, T_o)
+    r_k     = M(q_k) (q'_k - q'_pred,k) / dt  (+ the part of tau + d_hat that the plant's torque
+                                                saturation at tau_max cut off, to first order)
+    d_hat_k = d_hat_{k-1} + (dt / T_o) r_k      (a first-order filter of tau_ext, T_o)
 
-on the chosen channels (default: the revolute joints; the bellows' pressure loop and the MPC's
-length weight already hold the lengths to under a millimetre under payload).  d_hat follows the
-estimator's sign convention: a load that pulls a joint down gives tau_ext < 0 and d_hat < 0, and
-tau_0 - d_hat lifts it.  Because the prediction is the controller's own model, the observer reads
-zero (to float rounding of the plant state) whenever the plant *is* the nominal model: it leaves
-the nominal closed loop as it is and acts only on model error (payload, mass scale).
+on the chosen channels (default "all": joints and bellows; "joints" leaves the bellows' load
+unestimated, and through the coupled gain the MPC then overcompensates the pitch by about
+0.06 rad at 0.25 kg).  Because the estimate is inside the prediction, r vanishes exactly at the
+true constant load (a plain one-step residual would read about half the bellows' load, through
+their crease and air-spring modes within the step, and leak it into the joint rows through M).
+d_hat estimates tau_ext itself, so tau_0 - d_hat cancels it (the paper's estimator's sign).
+Because the prediction is the controller's own model, the observer reads zero (to float rounding
+of the plant state) whenever the plant *is* the nominal model: it leaves the nominal closed loop
+as it is and acts only on model error (payload, mass scale).
 
 T_o = 10 ms (default): the observer also sees the payload's inertial and Coriolis reaction
 during the teacher's saturated swings (|tau| = tau_max), and a slow filter compensates it too late

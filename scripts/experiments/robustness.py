@@ -5,7 +5,10 @@ The *plant* is perturbed (``hybridrl.teachers.perturb.perturbed``): every mass a
 scaled by 1.2 and 1.4, or a point payload of 0.10 and 0.25 kg at the end-effector point.  The
 student is an exported file (``hybridrl.policy.load_policy``), frozen; the teacher is the MPC
 teacher built on the *nominal* ``presets(n)`` (its model, feedforward, canonicalization and
-estimator stay nominal: only the plant changes).  Goals are the nominal task's (the goal sampler
+estimator stay nominal: only the plant changes).  By default the teacher carries the
+model-based disturbance observer (``teachers.observer``, not in the paper: it estimates the
+force its nominal model does not explain, and is never told the perturbation);
+``--teacher-cfg observer=false`` gives the paper's MPC.  Goals are the nominal task's (the goal sampler
 is built on the nominal model) and identical for every policy at a seed: the protocol's goal
 draw depends only on the seed and the batch, and both are shared.
 
@@ -100,7 +103,8 @@ def teacher_config(overrides, name: str = "mpc") -> dict:
         cfg = yaml.safe_load(f.read_text()) or {}
     cfg.pop("supported_n", None)
     known = set(cfg) | {"name", "canon", "ik_starts", "estimator", "gate_radius",
-                        "hysteresis_comp", "horizon"}
+                        "hysteresis_comp", "horizon", "observer", "observer_T",
+                        "observer_channels"}
     unknown = set(over) - known
     if unknown:
         raise ValueError(f"unknown teacher key(s) {sorted(unknown)}; allowed: {sorted(known)}")
