@@ -5,14 +5,14 @@
     python scripts/bench_policy.py policy=models/n2_student.onnx  # an export: its .pt2, .onnx
                                                                   # and every <stem>_*.onnx variant
 
-    python scripts/bench_policy.py policy=models/n2_dagger_student.onnx repeats=6000 rounds=3 \
+    python scripts/bench_policy.py policy=models/n2_dagger_student.onnx repeats=9000 rounds=30 \
         aoti=true out=/tmp/bench.json                             # + AOTInductor, JSON file
 
 Each figure is the median over ``repeats`` calls of one observation [1, D] (after ``warmup``
 calls), in microseconds, on one thread: for a network shape, torch eager, the torch.export
 program, ONNX Runtime and its dynamic int8 quantization (``onnx_int8_us``, with its largest
 action difference on 256 random observations); for an export, every file of it (median and
-p95, ``bench_files``), interleaved over ``rounds`` rounds (default 3), with ratios to the float
+p95, ``bench_files``), interleaved over ``rounds`` rounds (default 30), with ratios to the float
 ``.onnx`` file, ONNX Runtime's per-call floor (a model of one Identity node), the float
 file's arithmetic in numpy and, with ``aoti=true``, the ``.pt2`` compiled by AOTInductor (for
 reference only: ``load_policy`` does not load compiled code).  Targets (issue 13): N = 2
@@ -167,13 +167,15 @@ def _aoti_runner(pt2: Path, tmp: Path):
     return torch._inductor.aoti_load_package(pkg), time.perf_counter() - t0
 
 
-def bench_files(path: Path, repeats: int, warmup: int, rounds: int = 3, aoti: bool = False,
+def bench_files(path: Path, repeats: int, warmup: int, rounds: int = 30, aoti: bool = False,
                 progress=None) -> dict:
     """Median and p95 of every file of an export on one thread: the ``.pt2`` program, the
     ``.onnx`` file and each ONNX file beside it whose name extends the stem (``<stem>_*.onnx``:
     the variants of ``scripts/quantize.py``, a smaller student exported as ``<stem>_small``),
     on the same observation [1, D], interleaved: ``rounds`` rounds, each timing every entry
-    for ``repeats // rounds`` calls, so that a change of load hits all of them alike.
+    for ``repeats // rounds`` calls (after ``warmup`` calls in the first round, 20 later), so
+    that a burst of load from another process hits all of them alike; the figures pool all
+    rounds (``round_medians_us`` per round).
 
     ONNX files are timed three ways: ``LoadedPolicy.run_one`` (the bound batch-of-one call,
     numpy in and out: the decision's cost, ``median_us``), the same through ``LoadedPolicy``'s
@@ -248,9 +250,9 @@ def bench_files(path: Path, repeats: int, warmup: int, rounds: int = 3, aoti: bo
         per = max(1, repeats // rounds)
         samples = {k: [] for k in entries}
         round_medians = {k: [] for k in entries}
-        for _ in range(rounds):
-            for k, fn in entries.items():
-                ts = _samples_ns(fn, per, warmup)
+        for i in range(rounds):
+            for k, fn in entries.items():  # the first round warms up; later ones re-warm
+                ts = _samples_ns(fn, per, warmup if i == 0 else min(warmup, 20))
                 samples[k].append(ts)
                 round_medians[k].append(float(np.median(ts) / 1e3))
                 if progress is not None:
@@ -318,7 +320,7 @@ def main(argv):
         else:  # an exported file: bench the files themselves (no eager module)
             from tqdm import tqdm
 
-            rounds = int(args.get("rounds", 3))
+            rounds = int(args.get("rounds", 30))
             aoti = args.get("aoti", "false").lower() == "true"
             with tqdm(desc="bench_policy rounds x entries", unit="entry", file=sys.stderr,
                       mininterval=2.0) as bar:
