@@ -220,6 +220,7 @@ class EnvConfig:
     history_stride: int = key(ge=1)
     history_actions: bool = key()
     train_plants: list[str] = key(check=_plants)
+    compile_plant: bool = key()
 
 
 @dataclass
@@ -330,6 +331,14 @@ class SACHERConfig(SACConfig):
     her_ratio: float = key(ge=0, le=1)
     her_strategy: str = key(choices=("future", "final", "episode", "random"))
     goal_space: str = key(choices=("task", "joint"))
+    collect: str = key(choices=("episodes", "stream"))
+    updates_per_step: float = key(gt=0)
+    precision: str = key(choices=("auto", "bf16", "fp32"))
+    flush_every: int = key(ge=1)
+    eval_every: int = key(ge=0)
+    eval_episodes: int = key(ge=1)
+    eval_seed: int = key(ge=0)
+    checkpoint_every: int = key(ge=0)
 
 
 @dataclass

@@ -111,7 +111,8 @@ def build_context(cfg: dict, run_dir: Path, teacher_api=None):
                     "pressure_model": cfg["env"].get("pressure_model", "dynamic"),
                     "history": int(cfg["env"].get("history", 1)),
                     "history_stride": int(cfg["env"].get("history_stride", 1)),
-                    "history_actions": bool(cfg["env"].get("history_actions", True))},
+                    "history_actions": bool(cfg["env"].get("history_actions", True)),
+                    "compile_plant": bool(cfg["env"].get("compile_plant", False))},
         plants=[(c, plant_for(params, c)) for c in (cfg["env"].get("train_plants")
                                                     or ["nominal"])],
         estimator=({"gate_radius": float(tcfg.get("gate_radius", 0.03))}

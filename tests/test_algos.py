@@ -251,6 +251,64 @@ def test_sac_her_joint_goals(tmp_path):
     assert s["joint_goal_eval"]["episodes"] == 3 and "evaluation" not in s
 
 
+def test_episode_stager_flushes_whole_episodes_in_order():
+    """Envs that end at different steps: each flushed episode is whole, time-ordered, ends on
+    its done flag, and the env's next episode starts at step 0."""
+    from tensordict import TensorDict
+
+    from hybridrl.algos.sac_her import EpisodeStager
+
+    B, T = 3, 6
+    lengths = [2, 4, 3]  # episode lengths of envs 0, 1, 2 (then they restart)
+    mk = lambda t: TensorDict({"x": torch.tensor([[100.0 * b + t[b]] for b in range(B)])}, [B])
+    st = EpisodeStager(mk([0] * B), T)
+    t = [0] * B
+    got = []
+    for _ in range(8):
+        done = torch.tensor([t[b] + 1 == lengths[b] for b in range(B)])
+        eps, lens = st.add(mk(t), done)
+        if eps is not None:
+            got.append((eps, lens.tolist()))
+        t = [0 if done[b] else t[b] + 1 for b in range(B)]
+    first, lens = got[0]
+    assert lens == [2] and first["x"].flatten().tolist() == [0.0, 1.0]
+    assert first["step"].flatten().tolist() == [0, 1]
+    # step 4: env 0's second episode and env 1's first end together, env-major
+    eps4 = [g for g in got if len(g[1]) == 2][0]
+    assert eps4[1] == [2, 4]
+    assert eps4[0]["x"].flatten().tolist() == [0.0, 1.0, 100.0, 101.0, 102.0, 103.0]
+    with pytest.raises(RuntimeError, match="past T"):
+        st2 = EpisodeStager(mk([0] * B), 2)
+        for _ in range(3):
+            st2.add(mk([0] * B), torch.zeros(B, dtype=torch.bool))
+
+
+def test_sac_her_stream_collects_updates_and_resumes(tmp_path):
+    """algo.collect=stream: lock-step envs, whole episodes into the HER buffer, updates after
+    each batched step, a learning curve; a resumed run continues from the checkpoint."""
+    args = ["algo=sac_her", "algo.collect=stream", "algo.frames=240", "algo.envs=4",
+            "env.max_steps=10", "algo.init_random_frames=40", "algo.batch_size=16",
+            "algo.buffer_size=2000", "algo.critic_widths=[16]", "algo.updates_per_step=0.5",
+            "algo.eval_every=120", "algo.eval_episodes=3", "algo.checkpoint_every=100",
+            "algo.log_every=40", "algo.flush_every=2"]
+    s, d = run(tmp_path, "sacs", args)
+    tr = s["training"]
+    assert tr["collect"] == "stream" and tr["frames"] >= 240
+    assert tr["episodes"] >= 4 * 2 and tr["updates"] > 0
+    assert [pt["frames"] for pt in tr["curve"]][:2] == [0, 120]
+    from hybridrl.data import schema as S
+
+    data = S.load_dataset(d / "data" / "sac_her_replay")
+    ends = data["next", "done"].flatten().nonzero().flatten()
+    assert int(ends[-1]) == data.batch_size[0] - 1  # the buffer holds whole episodes only
+    ep, step = data["episode"].flatten(), data["step"].flatten()
+    starts = torch.cat([torch.tensor([0]), ends[:-1] + 1])
+    assert (step[starts] == 0).all() and (ep[starts].diff() == 1).all()
+    # resume: the finished run's checkpoint (weights only) and buffer load; nothing is redone
+    s2, _ = run(tmp_path, "sacs", args + ["resume=true"])
+    assert s2["training"]["updates"] == tr["updates"] and s2["training"]["frames"] == tr["frames"]
+
+
 def test_her_buffer_relabels_goal_and_reward():
     from hybridrl.algos.sac_her import GoalInput, make_her_buffer, prepare_batch
     from hybridrl.algos.common import rollout

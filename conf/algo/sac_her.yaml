@@ -15,3 +15,11 @@ her_ratio: 0.8
 her_strategy: future    # future | final | episode | random
 goal_space: task        # task (p_goal) | joint (q_goal in the observation, joint-space reward)
 log_every: 1000         # env steps between log lines
+collect: episodes       # episodes: batches of whole episodes, then utd updates per transition | stream: lock-step auto-resetting envs, updates_per_step after each batched step (FastTD3 style)
+updates_per_step: 1.0   # stream: gradient steps per batched env step (fractional: accumulated); utd = updates_per_step / envs
+precision: fp32         # stream: auto | bf16 | fp32 (bf16: the losses' forward under autocast on AMX)
+flush_every: 16         # stream: finished episodes enter the HER buffer every this many batched steps
+eval_every: 0           # stream: frames between learning-curve evaluations (0: none)
+eval_episodes: 100      # stream: goals per learning-curve point
+eval_seed: 90000        # stream: goal seed of the learning curve (a training-side seed, not budget.eval_seeds)
+checkpoint_every: 500000  # stream: frames between checkpoints (actor, agent, buffer) for resume

@@ -41,6 +41,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 from ..data import schema as S
 from ..policy import StudentActor, save_checkpoint
 from . import common as C
+from .fitting import autocast, resolve_precision
 
 
 class GaussianParams(nn.Module):
@@ -130,8 +131,11 @@ class SACAgent:
         self.opt_q = torch.optim.Adam(self.loss.qvalue_network_params.values(True, True), lr=lr)
         self.opt_alpha = torch.optim.Adam([self.loss.log_alpha], lr=lr)
 
-    def update(self, batch: TensorDict, train_actor: bool = True) -> dict:
-        out = self.loss(batch)
+    def update(self, batch: TensorDict, train_actor: bool = True, precision: str = "fp32") -> dict:
+        """One gradient step on ``batch``; ``precision="bf16"``: the losses' forward under bf16
+        autocast (the GEMMs on the CPU's AMX tiles), weights, Adam state and backward in fp32."""
+        with autocast(precision, torch.device("cpu")):
+            out = self.loss(batch)
         self.opt_q.zero_grad(set_to_none=True)
         self.opt_actor.zero_grad(set_to_none=True)
         self.opt_alpha.zero_grad(set_to_none=True)
@@ -275,6 +279,202 @@ def train_online(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
             "last": last, "first": st["history"][0] if st["history"] else {}}
 
 
+class EpisodeStager:
+    """The running episodes of ``B`` auto-resetting envs, staged per env until they end.
+
+    ``HERReplayBuffer`` finds episodes from the ``("next", "done")`` flags of a 1-D storage, so
+    an episode must enter it whole and in order; the envs of a batch end their episodes at
+    different steps.  Each step's transitions [B] are written at every env's step index of a
+    [B, T] tensordict; ``add`` returns the episodes that ended at this step, episode-contiguous
+    (env-major, time-ordered), and their lengths.
+    """
+
+    def __init__(self, rec: TensorDict, T: int):
+        B = rec.batch_size[0]
+        self.T = int(T)
+        self.t = torch.zeros(B, dtype=torch.long)
+        rec = rec.clone(False)
+        rec.set(S.STEP, self.t.unsqueeze(-1))
+        self.buf = rec.unsqueeze(1).expand(B, self.T).clone().zero_()
+        self.rows = torch.arange(B)
+        self.cols = torch.arange(self.T)
+
+    def add(self, rec: TensorDict, done: torch.Tensor):
+        """rec: [B] transitions, done: [B] bool -> (episodes [M] or None, lengths [F])."""
+        if bool((self.t >= self.T).any()):
+            raise RuntimeError(f"an episode ran past T = {self.T} steps without done")
+        rec = rec.clone(False)
+        rec.set(S.STEP, self.t.unsqueeze(-1))  # the step's index within its episode
+        self.buf[self.rows, self.t] = rec
+        self.t += 1
+        fin = done.nonzero().flatten()
+        if fin.numel() == 0:
+            return None, fin
+        lengths = self.t[fin].clone()
+        flat = self.buf[fin][self.cols.unsqueeze(0) < lengths.unsqueeze(1)]
+        self.t[fin] = 0
+        return flat, lengths
+
+
+def _transition(td: TensorDict, a: torch.Tensor, nxt: TensorDict) -> TensorDict:
+    """The schema transition of one batched step (the keys ``common.rollout`` records)."""
+    B = a.shape[0]
+    f = lambda x: x.float() if x.is_floating_point() else x  # noqa: E731  schema floats are fp32
+    return TensorDict({
+        S.OBS: td.get("observation"), S.ACTION: a, S.TEACHER_ACTION: a,
+        S.ACHIEVED: td.get("achieved_goal"), S.DESIRED: td.get("desired_goal"),
+        S.GOAL_Q: td.get("goal_q"), S.STATE: td.get("state"),
+        S.NEXT: TensorDict({
+            S.OBS: nxt.get("observation"), S.ACHIEVED: nxt.get("achieved_goal"),
+            S.DESIRED: nxt.get("desired_goal"), S.STATE: nxt.get("state"),
+            S.REWARD: nxt.get("reward"), S.DONE: nxt.get("done"),
+            S.TERMINATED: nxt.get("terminated"), S.TRUNCATED: nxt.get("truncated"),
+            "collision": nxt.get("collision"), "diverged": nxt.get("diverged"),
+            "settled": nxt.get("settled")}, batch_size=[B]),
+    }, batch_size=[B]).apply(f)
+
+
+def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInput, rb,
+                 tag: str, random_frames: int = 0) -> dict:
+    """SAC + HER on ``algo.envs`` auto-resetting envs stepped in lock-step (``algo.collect=
+    stream``, in the style of FastTD3 and parallel Q-learning: thousands of envs, a few large
+    updates per env step).
+
+    Every batched step: the stochastic actor acts for all envs (uniform random for the first
+    ``random_frames`` frames), the env steps and resets the envs that ended
+    (``step_and_maybe_reset``); finished episodes enter the HER buffer whole (``EpisodeStager``)
+    every ``algo.flush_every`` steps; ``algo.updates_per_step`` gradient steps of
+    ``algo.batch_size`` follow each batched step (fractional: accumulated), at
+    ``algo.precision``.  Every ``algo.eval_every`` frames the deterministic actor is scored on
+    ``algo.eval_episodes`` goals of a fixed training-side seed (the learning curve: settled
+    success vs frames, in TensorBoard and the returned history).  A checkpoint (actor, agent,
+    counters, buffer) is written every ``algo.checkpoint_every`` frames; ``resume`` continues
+    from it with fresh episodes (the running ones are not saved).
+    """
+    import time
+
+    a = cfg["algo"]
+    run_dir = Path(ctx.run_dir)
+    ck = run_dir / "checkpoints" / f"{tag}_state.pt"
+    st = {"frames": 0, "updates": 0, "episodes": 0, "history": [], "curve": [],
+          "wall_s": 0.0, "next_eval": 0, "next_ck": int(cfg["algo"]["checkpoint_every"])}
+    if ctx.resume and ck.exists():
+        saved = torch.load(ck, map_location="cpu", weights_only=True)
+        agent.actor.load_state_dict(saved["actor"])
+        agent.load_state_dict(saved["agent"])
+        st = saved["st"]
+        rb.extend(S.load_dataset(run_dir / "data" / f"{tag}_replay"))
+    frames, B = int(a["frames"]), int(a["envs"])
+    bs, ups = int(a["batch_size"]), float(a["updates_per_step"])
+    flush_every, eval_every = int(a["flush_every"]), int(a["eval_every"])
+    ck_every = int(a["checkpoint_every"])
+    precision = resolve_precision(a["precision"], torch.device("cpu"))
+    gen = torch.Generator().manual_seed(int(cfg["seed"]) * 13 + 1 + st["frames"])
+    torch.manual_seed(int(cfg["seed"]) + st["frames"])
+    env = ctx.make_env(B, int(cfg["seed"]) * 7_777 + st["episodes"])
+    td = env.reset()
+    pol = ExplorePolicy(agent.actor, goal_input, True, gen)
+    stager, pending, credit = None, [], 0.0
+    window = {"frames": 0, "updates": 0, "t": time.perf_counter(), "settled": 0, "collision": 0,
+              "episodes": 0, "losses": []}
+    bar = ctx.progress(f"{tag} frames", frames)
+    bar.update(st["frames"])
+
+    def evaluate_now():
+        r = C.eval_student(ctx, agent.actor, int(a["eval_episodes"]), int(a["eval_seed"]),
+                           batch=int(a["eval_episodes"]))
+        pt = {"frames": st["frames"], "success": r["success"]["rate"],
+              "collision": r["collision"]["rate"], "wall_s": round(st["wall_s"], 1)}
+        st["curve"].append(pt)
+        ctx.log(f"{tag}/eval_success", pt["success"], st["frames"])
+        ctx.log(f"{tag}/eval_collision", pt["collision"], st["frames"])
+
+    t_last = time.perf_counter()
+    while st["frames"] < frames:
+        if eval_every and st["frames"] >= st["next_eval"]:
+            evaluate_now()
+            st["next_eval"] = st["frames"] + eval_every
+            t_last = time.perf_counter()  # evaluation time is not training time
+        pol.random = st["frames"] < random_frames
+        pol.reset(td)  # the goal of each env as it is now (after resets)
+        act = pol.act(td).to(env.dtype)
+        td.set("action", act)
+        out, td_next = env.step_and_maybe_reset(td)
+        nxt = out.get("next")
+        rec = _transition(out, act, nxt)
+        if stager is None:
+            stager = EpisodeStager(rec, env.max_steps)
+        done = nxt.get("done").reshape(B)
+        eps, _ = stager.add(rec, done)
+        if eps is not None:
+            pending.append(eps)
+            window["episodes"] += int(done.sum())
+            window["settled"] += int((nxt.get("settled").reshape(B) & done).sum())
+            window["collision"] += int((nxt.get("collision").reshape(B) & done).sum())
+        st["frames"] += B
+        window["frames"] += B
+        td = td_next
+        if pending and (len(pending) >= flush_every or st["frames"] >= frames):
+            data = torch.cat(pending)
+            pending = []
+            n_ep = int(data.get(("next", S.DONE)).sum())
+            d = data.get(("next", S.DONE)).long()
+            data.set(S.EPISODE, st["episodes"] + torch.cumsum(d, 0) - d)
+            data.set(S.ROUND, torch.full_like(d, -1))
+            data.set(S.WEIGHT, torch.ones(d.shape))
+            st["episodes"] += n_ep
+            if goal_input.space == "joint":
+                data = to_joint_goals(env, data)
+            rb.extend(data)
+        if len(rb) >= bs:
+            credit += ups
+            while credit >= 1.0:
+                batch = prepare_batch(rb.sample(bs), goal_input)
+                window["losses"].append(agent.update(batch, precision=precision))
+                st["updates"] += 1
+                window["updates"] += 1
+                credit -= 1.0
+        now = time.perf_counter()
+        st["wall_s"] += now - t_last
+        t_last = now
+        bar.update(B)
+        if window["frames"] >= int(a["log_every"]) or st["frames"] >= frames:
+            dt = max(now - window["t"], 1e-9)
+            rec_log = {"frames": st["frames"], "frames_per_s": window["frames"] / dt,
+                       "updates_per_s": window["updates"] / dt,
+                       "collect_success": window["settled"] / max(window["episodes"], 1),
+                       "collect_collision": window["collision"] / max(window["episodes"], 1),
+                       "updates": st["updates"]}
+            if window["losses"]:
+                for key in window["losses"][0]:
+                    rec_log[key] = float(np.mean([l[key] for l in window["losses"]]))
+            st["history"].append(rec_log)
+            for key, v in rec_log.items():
+                ctx.log(f"{tag}/{key}", v, st["frames"])
+            window = {"frames": 0, "updates": 0, "t": time.perf_counter(), "settled": 0,
+                      "collision": 0, "episodes": 0, "losses": []}
+        if ck_every and st["frames"] >= st["next_ck"] and st["frames"] < frames and len(rb):
+            st["next_ck"] = st["frames"] + ck_every
+            S.save_buffer(rb, run_dir / "data" / f"{tag}_replay")
+            C.torch_save_atomic({"actor": agent.actor.state_dict(), "agent": agent.state_dict(),
+                                 "st": st}, ck)
+            t_last = time.perf_counter()
+    bar.close()
+    if eval_every:
+        evaluate_now()
+    if len(rb):
+        S.save_buffer(rb, run_dir / "data" / f"{tag}_replay")
+    C.torch_save_atomic({"actor": agent.actor.state_dict(), "agent": agent.state_dict(),
+                         "st": st}, ck)
+    hist = st["history"]
+    return {"frames": st["frames"], "updates": st["updates"], "episodes": st["episodes"],
+            "wall_s": round(st["wall_s"], 1), "precision": precision, "collect": "stream",
+            "frames_per_s": st["frames"] / max(st["wall_s"], 1e-9),
+            "updates_per_s": st["updates"] / max(st["wall_s"], 1e-9),
+            "utd": st["updates"] / max(st["frames"], 1), "curve": st["curve"],
+            "history": hist, "last": hist[-1] if hist else {}, "first": hist[0] if hist else {}}
+
+
 def make_her_buffer(cfg: dict, env, goal_input: GoalInput, her: bool = True):
     a = cfg["algo"]
     rf = (lambda td: joint_reward(env, td)) if goal_input.space == "joint" \
@@ -292,8 +492,9 @@ def run(cfg: dict, ctx: C.Context) -> dict:
     torch.manual_seed(int(cfg["seed"]))
     agent = SACAgent(cfg, ctx, gi.dim)
     rb = make_her_buffer(cfg, env, gi)
-    hist = train_online(cfg, ctx, agent, gi, rb, "sac_her",
-                        random_frames=int(a.get("init_random_frames", 0)))
+    train = train_stream if a.get("collect", "episodes") == "stream" else train_online
+    hist = train(cfg, ctx, agent, gi, rb, "sac_her",
+                 random_frames=int(a.get("init_random_frames", 0)))
     actor = agent.actor.eval()
     ck = Path(ctx.run_dir) / "checkpoints" / "sac_her.pt"
     save_checkpoint(actor, ck, {"goal_space": gi.space})
@@ -309,5 +510,5 @@ def run(cfg: dict, ctx: C.Context) -> dict:
     return out
 
 
-__all__ = ["GoalInput", "JointGoalPolicy", "SACAgent", "make_her_buffer", "prepare_batch", "run",
-           "train_online"]
+__all__ = ["EpisodeStager", "GoalInput", "JointGoalPolicy", "SACAgent", "make_her_buffer",
+           "prepare_batch", "run", "train_online", "train_stream"]

@@ -1,0 +1,93 @@
+"""SAC + HER training throughput: frames/s and gradient updates/s of the real training loop.
+
+    python scripts/bench_rl.py                                  # N = 2, the defaults below
+    python scripts/bench_rl.py --envs 2048 --updates-per-step 2 --threads 2
+
+Runs ``hybridrl.algos.sac_her.train_stream`` (``algo.collect=stream``: lock-step auto-resetting
+envs on the compiled plant, whole episodes into TorchRL's ``HERReplayBuffer``, large-batch
+updates) for ``--frames`` frames in a temporary run directory, and reads its log windows
+(``algo.log_every`` frames each).  The steady-state figures are the medians of the windows after
+updates started (the first windows hold the plant's compilation and the buffer's filling: with
+B envs the first episodes end after up to ``env.max_steps`` steps); the whole run's totals
+(compilation included) are given beside them.  Prints one JSON line with ``frames_per_s``,
+``updates_per_s``, ``utd`` (gradient updates per frame), ``samples_per_frame`` (utd x batch),
+the settings, the process CPU time per wall second and the load average.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=2, choices=[1, 2, 3], help="segments N")
+    ap.add_argument("--envs", type=int, default=1024, help="envs stepped in lock-step")
+    ap.add_argument("--batch", type=int, default=4096, help="transitions per gradient update")
+    ap.add_argument("--updates-per-step", type=float, default=1.0,
+                    help="gradient updates per batched env step (utd = this / envs)")
+    ap.add_argument("--precision", default="auto", choices=["auto", "bf16", "fp32"])
+    ap.add_argument("--frames", type=int, default=1_000_000, help="frames of the timed run")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument("--max-steps", type=int, default=500, help="episode budget (protocol: 500)")
+    ap.add_argument("--log-every", type=int, default=50_000, help="frames per log window")
+    a = ap.parse_args(argv)
+    for k in ("envs", "batch", "frames", "threads", "max_steps", "log_every"):
+        if getattr(a, k) < 1:
+            ap.error(f"--{k.replace('_', '-')}={getattr(a, k)} must be >= 1")
+    if not a.updates_per_step > 0:
+        ap.error(f"--updates-per-step={a.updates_per_step} must be > 0")
+
+    from hybridrl.config import compose
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from train import run_pipeline
+
+    with tempfile.TemporaryDirectory(prefix="bench_rl_") as tmp:
+        overrides = [
+            "algo=sac_her", f"arm=n{a.n}", "algo.collect=stream", f"algo.envs={a.envs}",
+            f"algo.batch_size={a.batch}", f"algo.updates_per_step={a.updates_per_step}",
+            f"algo.precision={a.precision}", f"budget.sac_frames={a.frames}",
+            f"algo.log_every={a.log_every}", "algo.eval_every=0", "algo.checkpoint_every=0",
+            "algo.init_random_frames=0", f"env.max_steps={a.max_steps}", "env.compile_plant=true",
+            "eval.final=false", "eval.export=false", "eval.teacher=false",
+            f"threads={a.threads}", f"run_dir={tmp}", "progress=true"]
+        cfg = compose(Path(__file__).resolve().parent.parent / "conf", overrides)
+        load0 = [round(v, 2) for v in os.getloadavg()]
+        t0, c0 = time.perf_counter(), time.process_time()
+        summary = run_pipeline(cfg, tmp)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    tr = summary["training"]
+    hist = [h for h in _history(tmp_summary=summary) if h.get("updates_per_s", 0) > 0]
+    out = {"n": a.n, "envs": a.envs, "batch": a.batch, "updates_per_step": a.updates_per_step,
+           "precision": tr["precision"], "threads": a.threads, "frames": tr["frames"],
+           "windows_steady": len(hist)}
+    if hist:
+        fps = statistics.median(h["frames_per_s"] for h in hist)
+        ups = statistics.median(h["updates_per_s"] for h in hist)
+        out.update(frames_per_s=round(fps, 1), updates_per_s=round(ups, 2),
+                   utd=round(ups / fps, 6), samples_per_frame=round(ups / fps * a.batch, 3))
+    out.update(total_frames_per_s=round(tr["frames_per_s"], 1),
+               total_updates_per_s=round(tr["updates_per_s"], 2), total_utd=round(tr["utd"], 6),
+               wall_s=round(wall, 1), cpu_per_wall=round(cpu / wall, 3),
+               load_avg_start=load0, load_avg_end=[round(v, 2) for v in os.getloadavg()])
+    print(json.dumps(out))
+    return 0
+
+
+def _history(tmp_summary: dict) -> list:
+    """The log windows of the run (``training.history``, kept in the summary for this script)."""
+    return tmp_summary["training"].get("history", [])
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
