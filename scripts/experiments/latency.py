@@ -27,7 +27,9 @@ one intra-op thread, sequential).  Per N in ``--n`` (default 2 and 3):
   so the untrained N = 3 network times the same as a trained one of the same shape.
 * **The recommended deployment file** per N (``RECOMMENDED``: the fastest variant scored within
   0.5 points of the fp32 export in ``docs/results.md`` section 8), loaded by ``load_policy``
-  and timed through ``run_one`` (``student_recommended``).
+  and timed through ``run_one`` (``student_recommended``).  The student backends and this file
+  are timed interleaved, ``--rounds`` rounds of ``--repeats / --rounds`` calls each, so that
+  a burst of another process's load does not fall on one backend only.
 
 Every row gives the median and the 95th percentile, wall clock and thread CPU time (the latter
 robust to preemption on a shared machine); the machine's load average is recorded before and
@@ -109,6 +111,20 @@ def time_calls(fn, x, repeats: int, warmup: int):
     return wall, cpu
 
 
+def time_interleaved(calls: dict, repeats: int, warmup: int, rounds: int) -> dict:
+    """``calls`` {name: (fn, x)} timed in ``rounds`` interleaved rounds of ``repeats // rounds``
+    calls each (``warmup`` calls before the first round, 20 before each later one), so that a
+    burst of another process's load hits every entry alike.  -> {name: (wall [R], cpu [R])}."""
+    per = max(1, repeats // rounds)
+    out = {k: ([], []) for k in calls}
+    for i in range(rounds):
+        for k, (fn, x) in calls.items():
+            w, c = time_calls(fn, x, per, warmup if i == 0 else min(warmup, 20))
+            out[k][0].append(w)
+            out[k][1].append(c)
+    return {k: (np.concatenate(w), np.concatenate(c)) for k, (w, c) in out.items()}
+
+
 def controller_latency(ctrl, p, targets, steps: int, bar=None) -> dict:
     """Closed-loop per-call cost of ``ctrl.act(x [1, 6N], target [1, 2N])`` over the runs to
     ``targets`` [R, 2N] (``steps`` 5 ms steps each); the first call of each run separately."""
@@ -164,8 +180,9 @@ def eager_from_onnx(pt_path: Path) -> StudentActor:
 
 
 def student_latency(actor: StudentActor, pt: Path, onnx_path: Path, repeats: int, warmup: int,
-                    seed: int) -> dict:
-    """Eager / torch.export program / ONNX Runtime per-call cost on one observation [1, D]."""
+                    seed: int, rounds: int = 25, recommended: Path | None = None) -> dict:
+    """Eager / torch.export program / ONNX Runtime per-call cost on one observation [1, D],
+    and the ``recommended`` file's (``run_one``), interleaved in ``rounds`` rounds."""
     g = torch.Generator().manual_seed(seed)
     x = torch.randn(1, actor.obs_dim, generator=g)
     ts = load_policy(pt).module  # the .pt2 ExportedProgram's module
@@ -205,11 +222,21 @@ def student_latency(actor: StudentActor, pt: Path, onnx_path: Path, repeats: int
     out = {}
     agree["run_one_vs_onnx"] = float(np.abs(lp.run_one(xn) - sess.run(None, {
         "observation": xn})[0]).max())
-    for name, fn, arg in (("eager", eager, x), ("exported_program", script, x),
-                          ("onnx", lp.run_one, xn),
-                          ("onnx_session_run", lambda o: sess.run(None, {"observation": o})[0], xn),
-                          ("onnx_int8", lambda o: sq.run(None, {"observation": o})[0], xn)):
-        out[name] = stats(*time_calls(fn, arg, repeats, warmup))
+    calls = {"eager": (eager, x), "exported_program": (script, x), "onnx": (lp.run_one, xn),
+             "onnx_session_run": (lambda o: sess.run(None, {"observation": o})[0], xn),
+             "onnx_int8": (lambda o: sq.run(None, {"observation": o})[0], xn)}
+    if recommended is not None:
+        rec = load_policy(recommended, threads=1)
+        calls["recommended"] = (rec.run_one, torch.randn(1, actor.obs_dim, generator=g).numpy())
+        net = rec.metadata["network"]
+        out["recommended_file"] = {"file": str(recommended.relative_to(ROOT)),
+                                   "widths": net["widths"],
+                                   "variant": (rec.metadata.get("quantization")
+                                               or rec.metadata.get("variant") or {}).get(
+                                       "variant")}
+    for name, (w, c) in time_interleaved(calls, repeats, warmup, rounds).items():
+        out[name] = stats(w, c)
+    out["rounds"] = rounds
     out["max_action_diff"] = agree
     out["params"] = int(sum(p.numel() for p in actor.parameters()))
     return out
@@ -220,6 +247,8 @@ def main(argv=None):
     ap.add_argument("--n", type=int, nargs="+", default=[2, 3], choices=[2, 3])
     ap.add_argument("--repeats", type=int, default=5000, help="timed calls per student backend")
     ap.add_argument("--warmup", type=int, default=300)
+    ap.add_argument("--rounds", type=int, default=25,
+                    help="interleaved rounds over the student backends (each repeats/rounds calls)")
     ap.add_argument("--ctrl-runs", type=int, default=8, help="closed-loop runs for PID and LQR")
     ap.add_argument("--ctrl-steps", type=int, default=200, help="5 ms steps per run")
     ap.add_argument("--mpc-solves", type=int, default=300, help="outer solves per N (bench_mpc)")
@@ -275,7 +304,9 @@ def main(argv=None):
             paths = export(actor, Path(tmp.name) / "n3_student", {"N": n})
             pt, ox, origin = Path(paths["pt2"]), Path(paths["onnx"]), \
                 "fresh StudentActor(18, 3, [1024]*3, 'sincos'), exported to a temp dir"
-        st = student_latency(actor, pt, ox, a.repeats, a.warmup, a.seed)
+        rec = RECOMMENDED.get(n)
+        st = student_latency(actor, pt, ox, a.repeats, a.warmup, a.seed, a.rounds,
+                             rec if rec is not None and rec.exists() else None)
         if tmp is not None:
             tmp.cleanup()
         det["student"] = {"source": origin, "widths": actor.widths, "encode": actor.encode,
@@ -302,23 +333,15 @@ def main(argv=None):
             "(bench_mpc 'rebuilt')")
         for k, lab in (("eager", "student, torch eager"), ("exported_program", "student, torch.export (.pt2)"),
                        ("onnx", "student, ONNX Runtime"),
-                       ("onnx_session_run", "student, ONNX Runtime session.run"),
-                       ("onnx_int8", "student, ONNX Runtime int8")):
+                       ("onnx_session_run", "student, ONNX Runtime, session.run"),
+                       ("onnx_int8", "student, ONNX Runtime, int8")):
             row(f"student_{k}", lab, st[k], f"{actor.widths} forward pass, one observation [1, "
                 f"{actor.obs_dim}]")
-        rec = RECOMMENDED.get(n)
-        if rec is not None and rec.exists():
-            lp = load_policy(rec, threads=1)
-            xr = torch.randn(1, actor.obs_dim, generator=gen).numpy()
-            s_rec = stats(*time_calls(lp.run_one, xr, a.repeats, a.warmup))
-            net = lp.metadata["network"]
-            det["student_recommended"] = {"file": str(rec.relative_to(ROOT)),
-                                          "widths": net["widths"],
-                                          "variant": (lp.metadata.get("quantization")
-                                                      or lp.metadata.get("variant") or {}).get(
-                                              "variant"), **s_rec}
-            row("student_recommended", "student, recommended file (ONNX Runtime)", s_rec,
-                f"{rec.name} ({net['widths']}), load_policy(...).run_one, one observation")
+        if "recommended" in st:
+            f = st["recommended_file"]
+            row("student_recommended", "student, recommended, ONNX Runtime",
+                st["recommended"], f"{Path(f['file']).name} ({f['widths']}), "
+                "load_policy(...).run_one, one observation, interleaved with the rows above")
     best = {str(n): min(r_["median_ms"] for r_ in res["rows"]  # float models (int8 aside)
                         if r_["n"] == n and r_["key"] in ("student_eager", "student_exported_program",
                                                           "student_onnx"))
