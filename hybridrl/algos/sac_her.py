@@ -373,8 +373,12 @@ def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
     torch.manual_seed(int(cfg["seed"]) + st["frames"])
     env = ctx.make_env(B, int(cfg["seed"]) * 7_777 + st["episodes"])
     td = env.reset()
+    # desynchronize the envs' first episodes (their step counters start spread over
+    # [0, max_steps)), so that truncations, and the buffer's inflow, do not come in bursts
+    k0 = td.get("episode_step")
+    td.set("episode_step", torch.randint(0, env.max_steps, k0.shape, generator=gen).to(k0.dtype))
     pol = ExplorePolicy(agent.actor, goal_input, True, gen)
-    stager, pending, credit = None, [], 0.0
+    stager, pending, credit, since_flush = None, [], 0.0, 0
     window = {"frames": 0, "updates": 0, "t": time.perf_counter(), "settled": 0, "collision": 0,
               "episodes": 0, "losses": []}
     bar = ctx.progress(f"{tag} frames", frames)
@@ -414,7 +418,9 @@ def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
         st["frames"] += B
         window["frames"] += B
         td = td_next
-        if pending and (len(pending) >= flush_every or st["frames"] >= frames):
+        since_flush += 1
+        if pending and (since_flush >= flush_every or st["frames"] >= frames):
+            since_flush = 0
             data = torch.cat(pending)
             pending = []
             n_ep = int(data.get(("next", S.DONE)).sum())
