@@ -153,14 +153,14 @@ def _aoti_runner(pt2: Path, tmp: Path):
     native library (``torch._inductor.aoti_compile_and_package``), loaded by
     ``aoti_load_package``.  For timing only: such a package is compiled code, which
     ``load_policy`` never loads (``check_pt2_archive`` refuses it).  -> (runner, compile s)."""
-    from hybridrl.policy import load_policy
-
-    ep = load_policy(pt2).program
-    t0 = time.perf_counter()
     import contextlib
     import io
     import warnings
 
+    from hybridrl.policy import load_policy
+
+    ep = load_policy(pt2).program
+    t0 = time.perf_counter()
     with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
         warnings.simplefilter("ignore")
         pkg = torch._inductor.aoti_compile_and_package(ep, package_path=str(tmp / "aoti.pt2"))

@@ -270,3 +270,23 @@ def test_bench_files_times_every_file_of_an_export_and_the_floors(tmp_path):
     assert any(k.startswith("floor: identity") for k in r["floors"])
     assert r["numpy_diff"] < 1e-5  # the numpy reference computes the same actions
     assert r["best_file"] in r["files"] and r["target_us"] == 10.0
+
+
+def test_an_aotinductor_package_is_refused_as_compiled_code(tmp_path):
+    """The layout of ``torch._inductor.aoti_compile_and_package``'s output (checked on torch
+    2.13): the model is a native library under ``data/aotinductor/model/``, which loading
+    would ``dlopen``; the archive is refused before anything in it is read as a model."""
+    import zipfile
+
+    from hybridrl.policy import UnsafePolicyFile
+
+    paths = export(_actor(), tmp_path / "s", {"N": 2})
+    bad = tmp_path / "aoti" / "s.pt2"
+    bad.parent.mkdir()
+    with zipfile.ZipFile(paths["pt2"]) as zin, zipfile.ZipFile(bad, "w") as zout:
+        for item in zin.infolist():
+            zout.writestr(item, zin.read(item.filename))
+        zout.writestr("s/data/aotinductor/model/abc.wrapper.so", b"\x7fELF")
+        zout.writestr("s/data/aotinductor/model/abc.wrapper.cpp", b"// generated")
+    with pytest.raises(UnsafePolicyFile, match="compiled code"):
+        load_policy(bad)
