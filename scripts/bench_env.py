@@ -90,6 +90,20 @@ def bench_plant(p, B, dtype, repeats, g, compiled=False):
     return _best_rate(_plant_fn(p, x0, u, compiled), B, _steps_per_block(B), repeats)
 
 
+def bench_scalar(p, repeats, g, steps=400):
+    """Batch 1 through ``plant.scalar.scalar_step`` (numba, float64): env steps/s."""
+    from hybridrl.plant.scalar import scalar_step
+
+    x0, u = _states(p, 1, torch.float64, g)
+    fstep = scalar_step(p)
+    state = {"x": x0[0].numpy().copy()}
+    ua = u[0].numpy().copy()
+
+    def fn():
+        state["x"] = fstep(state["x"], ua)
+    return _best_rate(fn, 1, steps, repeats)
+
+
 def bench_env(p, B, dtype, repeats, compiled=False):
     from hybridrl.envs import make_env
 
@@ -301,6 +315,7 @@ def main():
     jobs = ([("compare", args.batch, None)]
             + [("plant", B, c) for B in batches if B != args.batch for c in plants]
             + ([("env", B, c) for B in batches for c in plants] if have_env else []))
+    jobs.append(("scalar", 1, None))
     for kind, B, c in tqdm(jobs, desc="bench"):
         tag = "" if c == "compiled" else "_eager"
         if kind == "compare":
@@ -308,6 +323,8 @@ def main():
             for c2 in plants:
                 t2 = "" if c2 == "compiled" else "_eager"
                 out[f"steps_per_s{t2}_b{B}"] = out[f"plant{t2}_steps_per_s"]
+        elif kind == "scalar":
+            out["steps_per_s_scalar_b1"] = round(bench_scalar(p, args.repeats, g), 1)
         elif kind == "plant":
             out[f"steps_per_s{tag}_b{B}"] = round(
                 bench_plant(p, B, dtype, args.repeats, g, c == "compiled"), 1)
