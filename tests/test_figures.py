@@ -142,3 +142,22 @@ def test_labels_plot_uses_the_aggregate_as_labels_spent(figures, tmp_path):
     assert all(Path(f).exists() for f in res["files"])
     with pytest.raises(SystemExit, match="LABEL=PATH:HELDOUT_EPISODES"):
         figures.main(["labels", "--run", "nocolon", "--out", str(tmp_path / "x")])
+
+
+def test_rq6_curves_from_stream_summaries(figures, tmp_path):
+    """rq6: one curve per summary, the paper's plateau for a PAPER_RQ6 label, a clean refusal
+    for a summary without a learning curve."""
+    pts = [{"frames": 0, "success": 0.1}, {"frames": 250_000, "success": 0.3},
+           {"frames": 500_000, "success": 0.5}]
+    f = tmp_path / "s.json"
+    f.write_text(json.dumps({"training": {"curve": pts}}))
+    res = figures.main(["rq6", "--run", f"N = 1, full plant={f}", "--run", f"other={f}",
+                        "--episodes", "100", "--out", str(tmp_path / "rq6")])
+    _written(res["files"])
+    assert res["curves"]["N = 1, full plant"]["paper"] == 0.742
+    assert res["curves"]["other"]["paper"] is None
+    assert [p["success"] for p in res["curves"]["other"]["points"]] == [0.1, 0.3, 0.5]
+    g = tmp_path / "nocurve.json"
+    g.write_text(json.dumps({"training": {}}))
+    with pytest.raises(SystemExit, match="no training.curve"):
+        figures.main(["rq6", "--run", f"x={g}", "--out", str(tmp_path / "r2")])

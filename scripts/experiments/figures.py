@@ -5,6 +5,7 @@
     python scripts/experiments/figures.py hold --run              # run hold_test.py at its default scale first
     python scripts/experiments/figures.py distill --summary models/n2_dagger_student.run.json
     python scripts/experiments/figures.py distill --stages stages.json --teacher-k 434 --teacher-n 500
+    python scripts/experiments/figures.py rq6 --run "N = 1, full plant=RUN/summary.json"
     python scripts/experiments/figures.py rollout3d --policy models/n2_dagger_student.pt2 --seed 1000
 
 * ``latency``: per-decision cost per method and N (log scale): bars at the median, whiskers up
@@ -19,6 +20,8 @@
   ``{"label", "rate", "low", "high"}``) with ``"collision"`` (a rate, or ``{"k", "n"}``), or a
   ``{"stages": [...], "teacher": {...}}`` object, or a ``train.py`` run summary (``rounds`` and
   ``evaluation`` keys, e.g. ``models/n2_dagger_student.run.json``).
+* ``rq6``: SAC + HER learning curves (settled success vs frames from ``training.curve`` of
+  ``algo.collect=stream`` run summaries, Wilson bands) with the paper's plateaus dashed.
 * ``rollout3d``: one episode of an exported student (``hybridrl.policy.load_policy``) in
   ``HybridArmEnv`` at a goal seed, the arm drawn in 3-D (rigid links and bellows from
   ``hybridrl.plant.kinematics.segment_frames``) at a few instants, with the end-effector path
@@ -627,6 +630,60 @@ def _cmd_labels(a):
     return plot_labels(curves, a.out, a.title)
 
 
+# ---------------------------------------------------------------------------------------------
+# RQ6 learning curves
+# ---------------------------------------------------------------------------------------------
+# the paper's RQ6 plateaus (section "Why model-free RL stalls"), settled success
+PAPER_RQ6 = {"N = 1, full plant": 0.742, "N = 2, full plant": 0.468, "N = 2, rigid plant": 0.850}
+
+
+def plot_rq6(curves: dict, stem, title: str | None = None) -> dict:
+    """curves: {label: (points [{frames, success}], episodes per point, paper plateau or None)}
+    -> settled success vs frames, Wilson 95 % bands, the paper's plateau as a dashed line in the
+    same colour."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    out = {}
+    for i, (name, (pts, n, paper)) in enumerate(curves.items()):
+        xs = np.array([pt["frames"] for pt in pts], dtype=float)
+        ys = np.array([pt["success"] for pt in pts])
+        lo_hi = np.array([wilson_interval(int(round(y * n)), n) for y in ys])
+        ax.plot(xs / 1e6, 100 * ys, marker="o", ms=3, color=f"C{i}", label=name)
+        ax.fill_between(xs / 1e6, 100 * lo_hi[:, 0], 100 * lo_hi[:, 1], color=f"C{i}", alpha=0.15)
+        if paper is not None:
+            ax.axhline(100 * paper, color=f"C{i}", ls="--", lw=1)
+            ax.annotate(f"paper {100 * paper:.1f} %", (0, 100 * paper), textcoords="offset points",
+                        xytext=(2, 3), fontsize=8, color=f"C{i}")
+        out[name] = {"points": [{"frames": int(x), "success": float(y)} for x, y in zip(xs, ys)],
+                     "episodes": n, "paper": paper}
+    ax.set_xlabel("env frames (millions)")
+    ax.set_ylabel("settled success (%)")
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    ax.set_title(title or "RQ6: SAC + HER learning curves (dashed: the paper's plateau)")
+    return {"curves": out, "files": save(fig, stem)}
+
+
+def _cmd_rq6(a):
+    curves = {}
+    for item in a.run:
+        try:
+            name, path = item.rsplit("=", 1)
+        except ValueError:
+            raise SystemExit(f"--run {item!r}: expected LABEL=PATH") from None
+        if not Path(path).is_file():
+            raise SystemExit(f"--run {item!r}: no file {path}")
+        summ = json.loads(Path(path).read_text())
+        tr = summ.get("training", summ)
+        pts = tr.get("curve")
+        if not pts:
+            raise SystemExit(f"--run {item!r}: {path} has no training.curve (a train.py "
+                             "algo=sac_her algo.collect=stream summary with algo.eval_every > 0)")
+        n = int(a.episodes)
+        curves[name] = (pts, n, PAPER_RQ6.get(name))
+    return plot_rq6(curves, a.out, a.title)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -668,6 +725,14 @@ def main(argv=None):
     s.add_argument("--title", default=None)
     s.add_argument("--out", default=str(FIG_DIR / "labels_n2"))
     s.set_defaults(fn=_cmd_labels)
+    s = sub.add_parser("rq6", help="SAC + HER learning curves beside the paper's plateaus")
+    s.add_argument("--run", action="append", required=True, metavar="LABEL=PATH",
+                   help="a train.py summary with training.curve; LABEL as in PAPER_RQ6 "
+                        "('N = 1, full plant', ...) draws the paper's plateau (repeatable)")
+    s.add_argument("--episodes", type=int, default=200, help="goals per curve point")
+    s.add_argument("--title", default=None)
+    s.add_argument("--out", default=str(FIG_DIR / "rq6_curves"))
+    s.set_defaults(fn=_cmd_rq6)
     s = sub.add_parser("rollout3d", help="one episode of an exported student in 3-D")
     s.add_argument("--policy", required=True)
     s.add_argument("--n", type=int, default=None, help="N (checked against the export)")
