@@ -257,7 +257,7 @@ def run(policy_path, n: int, episodes: int, seeds, task: str = "raw", teacher_ov
 # plot
 # ----------------------------------------------------------------------------------------------
 STYLE = {"student": ("C0", "o", "student (frozen)"),
-         "teacher": ("C1", "s", "MPC teacher (nominal model)"),
+         "teacher": ("C1", "s", "MPC teacher (nominal model, observer)"),
          "teacher_estimator": ("C2", "^", "MPC teacher + gated estimator")}
 
 
