@@ -25,7 +25,9 @@ Q_BENT = torch.tensor([[0.5, 0.065, 0.8, 0.075]], dtype=torch.float64)
 
 
 def _run_observer(p_plant, x, u, steps):
-    obs = DisturbanceObserver(P2)
+    # both filters at 10 ms so that 60 steps are 30 time constants (the fixed point, the
+    # estimate at rest, does not depend on the filter gains)
+    obs = DisturbanceObserver(P2, T_o=0.01, T_o_bellows=0.01)
     obs.reset(x.shape[0])
     u_prev = None
     for _ in range(steps):
@@ -78,6 +80,8 @@ def test_mpc_with_observer_holds_a_tip_payload():
 def test_observer_arguments_are_checked():
     with pytest.raises(ValueError, match="T_o"):
         DisturbanceObserver(P2, T_o=0.0)
+    with pytest.raises(ValueError, match="T_o_bellows"):
+        DisturbanceObserver(P2, T_o_bellows=0.001)  # below one control step
     with pytest.raises(ValueError, match="channels"):
         DisturbanceObserver(P2, channels="bellows")
     with pytest.raises(ValueError, match=r"x must be \[B, 12\]"):

@@ -23,7 +23,8 @@ function"):  pi*(o) = u_MPC(x, q_goal = Canon(p_goal)).
 at N <= 2 and the base-yaw starts at N >= 3), ``estimator`` (bool), ``gate_radius`` (m, default 0.03), ``hysteresis_comp`` (bool),
 ``horizon`` (MPC stages), ``observer`` (bool, default true: the MPC's model-based disturbance
 observer, ``teachers.observer``; false gives the paper's MPC), ``observer_T`` (s, its filter
-time constant, default 0.01) and ``observer_channels`` ("all" default | "joints").
+time constant on the joints, default 0.01), ``observer_T_bellows`` (s, on the bellows, default
+0.05) and ``observer_channels`` ("all" default | "joints").
 """
 
 from __future__ import annotations
@@ -73,8 +74,10 @@ def make_controller(p: ArmParams, cfg: dict, estimator=None):
         if "horizon" in cfg:
             kw["horizon"] = int(cfg["horizon"])
         if cfg.get("observer", True):
-            kw["observer"] = DisturbanceObserver(p, T_o=float(cfg.get("observer_T", 0.01)),
-                                                 channels=cfg.get("observer_channels", "all"))
+            kw["observer"] = DisturbanceObserver(
+                p, T_o=float(cfg.get("observer_T", 0.01)),
+                T_o_bellows=float(cfg.get("observer_T_bellows", 0.05)),
+                channels=cfg.get("observer_channels", "all"))
         return TwoTimescaleMPC(p, estimator=estimator,
                                hysteresis_comp=bool(cfg.get("hysteresis_comp", False)), **kw)
     from .lqr import LQR

@@ -32,11 +32,17 @@ Because the prediction is the controller's own model, the observer reads zero (t
 of the plant state) whenever the plant *is* the nominal model: it leaves the nominal closed loop
 as it is and acts only on model error (payload, mass scale).
 
-T_o = 10 ms (default): the observer also sees the payload's inertial and Coriolis reaction
-during the teacher's saturated swings (|tau| = tau_max), and a slow filter compensates it too late
-for the pitch to stop inside its collision margin; on the 200 goals of seed 1000 at 0.25 kg
-(docs/results.md, section 6) T_o = 100 / 20 / 10 / 5 ms settled 84.5 / 96.0 / 97.5 / 97.0 % with
-13.5 / 2.0 / 0.0 / 0.5 % collisions.
+Time constants: T_o = 10 ms on the joints, T_o_bellows = 50 ms on the bellows (defaults; None
+gives the bellows the joints' T_o).  The joints' filter must be fast: the observer also sees the
+payload's inertial and Coriolis reaction during the teacher's saturated swings (|tau| = tau_max),
+and a slow filter compensates it too late for the pitch to stop inside its collision margin; with
+one T_o on every channel, on the 200 goals of seed 1000 at 0.25 kg (N = 2,
+docs/payload_stiffness_n2.json) T_o = 100 / 20 / 10 / 5 ms settled 84.5 / 96.0 / 97.5 / 97.0 %
+with 13.5 / 2.0 / 0.0 / 0.5 % collisions.  The bellows' filter must be slower: at N = 3 with
+masses x1.4, 10 ms on the bellows left a slow (about 0.7 Hz) oscillation about the goal between
+the length estimate and the MPC's length loop on 7 of 100 goals (seed 1000: 93 % settled); 50 ms
+settles all 100 and keeps 97.0 % (0.5 % collisions) at N = 2, 0.25 kg (docs/results.md,
+section 6).
 
 Guards: an env whose previous state or input is unknown (first call after ``reset``), or whose
 raw estimate is not finite or exceeds ``jump_limit`` (a state that jumped: a diverged plant step
@@ -65,18 +71,21 @@ class DisturbanceObserver:
     """
 
     def __init__(self, p: ArmParams, T_o: float = 0.01, channels: str = "all",
-                 dt: float | None = None, jump_limit: float = 20.0):
-        if not (T_o > 0):
-            raise ValueError(f"T_o={T_o!r} must be > 0 s")
+                 dt: float | None = None, jump_limit: float = 20.0,
+                 T_o_bellows: float | None = 0.05):
+        T_L = T_o if T_o_bellows is None else T_o_bellows
+        if not (T_o > 0 and T_L > 0):
+            raise ValueError(f"T_o={T_o!r} and T_o_bellows={T_o_bellows!r} must be > 0 s")
         if channels not in CHANNELS:
             raise ValueError(f"channels={channels!r}; allowed: {CHANNELS}")
         self.p = p
         self.dt = float(p.dt if dt is None else dt)
         if not (self.dt > 0):
             raise ValueError(f"dt={dt!r} must be > 0 s")
-        if not (T_o >= self.dt):
-            raise ValueError(f"T_o={T_o!r} s must be >= dt={self.dt} s (the filter's step)")
-        self.T_o, self.channels = float(T_o), channels
+        if not (min(T_o, T_L) >= self.dt):
+            raise ValueError(f"T_o={T_o!r} and T_o_bellows={T_L!r} s must be >= dt={self.dt} s "
+                             f"(the filter's step)")
+        self.T_o, self.T_o_bellows, self.channels = float(T_o), float(T_L), channels
         if not (jump_limit > 0):
             raise ValueError(f"jump_limit={jump_limit!r} must be > 0 (multiples of the limits)")
         self.jump_limit = float(jump_limit)
@@ -86,7 +95,10 @@ class DisturbanceObserver:
         if channels == "all":
             mask[1::2] = 1.0
         self._mask = mask
-        # per channel: the largest admissible estimate (actuator limits)
+        # per channel: the filter gain dt / T_o (joints, bellows) and the largest admissible
+        # estimate (actuator limits)
+        self._gain = torch.tensor([self.dt / self.T_o, self.dt / self.T_o_bellows] * n,
+                                  dtype=torch.float64)
         lim = torch.tensor([p.tau_max, p.area * p.P_max] * n, dtype=torch.float64)
         self._lim = lim
         self._d = None
@@ -136,8 +148,7 @@ class DisturbanceObserver:
             r[:, 0::2] += tau_aug - u0[:, 0::2]
             innov = r * self._mask  # tau_ext - d_hat to first order
             ok = torch.isfinite(r).all(-1) & (r.abs() <= self.jump_limit * self._lim).all(-1)
-            step = (self.dt / self.T_o) * torch.where(ok.unsqueeze(-1), innov,
-                                                      torch.zeros_like(innov))
+            step = self._gain * torch.where(ok.unsqueeze(-1), innov, torch.zeros_like(innov))
             d = self._d + step
             self._d = torch.maximum(torch.minimum(d, self._lim), -self._lim)
         self._x_prev = xd.clone()

@@ -104,7 +104,7 @@ def teacher_config(overrides, name: str = "mpc") -> dict:
     cfg.pop("supported_n", None)
     known = set(cfg) | {"name", "canon", "ik_starts", "estimator", "gate_radius",
                         "hysteresis_comp", "horizon", "observer", "observer_T",
-                        "observer_channels"}
+                        "observer_T_bellows", "observer_channels"}
     unknown = set(over) - known
     if unknown:
         raise ValueError(f"unknown teacher key(s) {sorted(unknown)}; allowed: {sorted(known)}")
