@@ -122,3 +122,28 @@ def test_cat_concatenates_in_order():
     assert c.batch_size == (8,)
     assert torch.equal(c["observation"][5:], b["observation"])
     assert isinstance(c, TensorDict)
+
+
+def test_her_buffer_samples_after_wrapping_with_extends_of_different_sizes():
+    """TorchRL 0.15's HERReplayBuffer raised once its storage wrapped and two extends differed
+    in size (its cache key compares cursor tensors); make_buffer's HER buffer keeps sampling."""
+    import torch
+    from tensordict import TensorDict
+
+    from hybridrl.data import schema as S
+
+    def episodes(n, L):
+        d = torch.zeros(n * L, 1, dtype=torch.bool)
+        d[L - 1::L] = True
+        return TensorDict({"desired_goal": torch.randn(n * L, 3),
+                           "achieved_goal": torch.randn(n * L, 3),
+                           "next": {"achieved_goal": torch.randn(n * L, 3),
+                                    "reward": torch.zeros(n * L, 1), "done": d,
+                                    "terminated": d.clone()}}, [n * L])
+
+    rb = S.make_buffer(1000, her=dict(reward_fn=lambda td: torch.zeros(td.shape[0], 1),
+                                      achieved_goal_key=("next", "achieved_goal")))
+    for k in range(30):  # 30 extends of 20-60 transitions: wraps the 1000 slots
+        rb.extend(episodes(1 + k % 3, 20))
+        assert rb.sample(64).batch_size[0] == 64
+    assert len(rb) == 1000

@@ -190,11 +190,35 @@ def make_buffer(capacity: int, storage: str = "lazy_tensor", path: str | os.Path
     if sampler is not None:
         kw["sampler"] = sampler
     if her is not None:
-        from torchrl.data import HERReplayBuffer
-
-        return HERReplayBuffer(**her, **kw)
+        return _her_buffer_class()(**her, **kw)
     return TensorDictReplayBuffer(**kw) if generator is None else TensorDictReplayBuffer(
         **kw, generator=generator)
+
+
+def _her_buffer_class():
+    from torchrl.data import HERReplayBuffer
+
+    class HERBuffer(HERReplayBuffer):
+        """TorchRL's ``HERReplayBuffer`` with a plain-tuple episode-cache key.
+
+        TorchRL 0.15 keys its episode-boundary cache on (len, the storage's last write cursor,
+        is_full) and compares keys with ``!=``; once the storage has wrapped, the cursor is an
+        index tensor, and two cursors of different lengths make the comparison raise ("The
+        size of tensor a (5500) must match the size of tensor b (8000)", seen when a streaming
+        SAC run filled its 1M buffer).  The cursor is summarized as (numel, first, last).
+        """
+
+        def _storage_cache_key(self, storage):
+            cur = getattr(storage, "_last_cursor", None)
+            if isinstance(cur, torch.Tensor):
+                flat = cur.flatten()
+                cur = (int(flat.numel()), int(flat[0]) if flat.numel() else -1,
+                       int(flat[-1]) if flat.numel() else -1)
+            elif isinstance(cur, slice):
+                cur = (cur.start, cur.stop, cur.step)
+            return (len(storage), cur, bool(getattr(storage, "_is_full", False)))
+
+    return HERBuffer
 
 
 def _atomic_dir_write(path: Path, write) -> Path:
