@@ -338,6 +338,7 @@ class SACHERConfig(SACConfig):
     eval_every: int = key(ge=0)
     eval_episodes: int = key(ge=1)
     eval_seed: int = key(ge=0)
+    keep_best: bool = key()
     checkpoint_every: int = key(ge=0)
 
 

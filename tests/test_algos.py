@@ -290,9 +290,12 @@ def test_sac_her_stream_collects_updates_and_resumes(tmp_path):
             "env.max_steps=10", "algo.init_random_frames=40", "algo.batch_size=16",
             "algo.buffer_size=2000", "algo.critic_widths=[16]", "algo.updates_per_step=0.5",
             "algo.eval_every=120", "algo.eval_episodes=3", "algo.checkpoint_every=100",
-            "algo.log_every=40", "algo.flush_every=2"]
+            "algo.log_every=40", "algo.flush_every=2", "algo.keep_best=true"]
     s, d = run(tmp_path, "sacs", args)
     tr = s["training"]
+    # keep_best: the kept point is the curve's best (its earliest maximum)
+    best = max(tr["curve"], key=lambda pt: pt["success"])
+    assert tr["kept"]["frames"] == best["frames"] and tr["kept"]["success"] == best["success"]
     assert tr["collect"] == "stream" and tr["frames"] >= 240
     assert tr["episodes"] >= 4 * 2 and tr["updates"] > 0
     assert [pt["frames"] for pt in tr["curve"]][:2] == [0, 120]

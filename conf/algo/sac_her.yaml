@@ -21,5 +21,6 @@ precision: fp32         # stream: auto | bf16 | fp32 (bf16: the losses' forward 
 flush_every: 16         # stream: finished episodes enter the HER buffer every this many batched steps
 eval_every: 0           # stream: frames between learning-curve evaluations (0: none)
 eval_episodes: 100      # stream: goals per learning-curve point
+keep_best: false        # stream: return (evaluate, export) the actor of the best learning-curve point instead of the last
 eval_seed: 90000        # stream: goal seed of the learning curve (a training-side seed, not budget.eval_seeds)
 checkpoint_every: 500000  # stream: frames between checkpoints (actor, agent, buffer) for resume

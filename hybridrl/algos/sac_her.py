@@ -349,7 +349,9 @@ def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
     ``algo.eval_episodes`` goals of a fixed training-side seed (the learning curve: settled
     success vs frames, in TensorBoard and the returned history).  A checkpoint (actor, agent,
     counters, buffer) is written every ``algo.checkpoint_every`` frames; ``resume`` continues
-    from it with fresh episodes (the running ones are not saved).
+    from it with fresh episodes (the running ones are not saved).  ``algo.keep_best``: the
+    returned actor is the one of the best learning-curve point (ties: the earliest), not the
+    last (SAC's deterministic success can fall back after a peak).
     """
     import time
 
@@ -358,11 +360,14 @@ def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
     ck = run_dir / "checkpoints" / f"{tag}_state.pt"
     st = {"frames": 0, "updates": 0, "episodes": 0, "history": [], "curve": [],
           "wall_s": 0.0, "next_eval": 0, "next_ck": int(cfg["algo"]["checkpoint_every"])}
+    keep_best = bool(a.get("keep_best", False)) and int(a["eval_every"]) > 0
+    best = {"state": None}  # the actor at the best learning-curve point (keep_best)
     if ctx.resume and ck.exists():
         saved = torch.load(ck, map_location="cpu", weights_only=True)
         agent.actor.load_state_dict(saved["actor"])
         agent.load_state_dict(saved["agent"])
         st = saved["st"]
+        best["state"] = saved.get("best_actor")
         rb.extend(S.load_dataset(run_dir / "data" / f"{tag}_replay"))
     frames, B = int(a["frames"]), int(a["envs"])
     bs, ups = int(a["batch_size"]), float(a["updates_per_step"])
@@ -392,6 +397,9 @@ def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
         st["curve"].append(pt)
         ctx.log(f"{tag}/eval_success", pt["success"], st["frames"])
         ctx.log(f"{tag}/eval_collision", pt["collision"], st["frames"])
+        if keep_best and (best["state"] is None or pt["success"] > st["best"]["success"]):
+            st["best"] = dict(pt)
+            best["state"] = {k: v.detach().clone() for k, v in agent.actor.state_dict().items()}
 
     t_last = time.perf_counter()
     while st["frames"] < frames:
@@ -463,7 +471,7 @@ def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
             st["next_ck"] = st["frames"] + ck_every
             S.save_buffer(rb, run_dir / "data" / f"{tag}_replay")
             C.torch_save_atomic({"actor": agent.actor.state_dict(), "agent": agent.state_dict(),
-                                 "st": st}, ck)
+                                 "st": st, "best_actor": best["state"]}, ck)
             t_last = time.perf_counter()
     bar.close()
     if eval_every:
@@ -471,14 +479,19 @@ def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
     if len(rb):
         S.save_buffer(rb, run_dir / "data" / f"{tag}_replay")
     C.torch_save_atomic({"actor": agent.actor.state_dict(), "agent": agent.state_dict(),
-                         "st": st}, ck)
+                         "st": st, "best_actor": best["state"]}, ck)
+    if keep_best and best["state"] is not None:
+        # the returned (evaluated, exported) actor is the one of the best curve point: the
+        # curve's goals come from a training-side seed, never from budget.eval_seeds
+        agent.actor.load_state_dict(best["state"])
     hist = st["history"]
     return {"frames": st["frames"], "updates": st["updates"], "episodes": st["episodes"],
             "wall_s": round(st["wall_s"], 1), "precision": precision, "collect": "stream",
             "frames_per_s": st["frames"] / max(st["wall_s"], 1e-9),
             "updates_per_s": st["updates"] / max(st["wall_s"], 1e-9),
             "utd": st["updates"] / max(st["frames"], 1), "curve": st["curve"],
-            "history": hist, "last": hist[-1] if hist else {}, "first": hist[0] if hist else {}}
+            "history": hist, "last": hist[-1] if hist else {}, "first": hist[0] if hist else {},
+            "kept": st.get("best") if keep_best else "last"}
 
 
 def make_her_buffer(cfg: dict, env, goal_input: GoalInput, her: bool = True):
