@@ -84,7 +84,8 @@ subtracted from the feedforward exactly like the paper's estimator's d_hat (the 
 both are present): the input-disturbance model of offset-free MPC, whose target input is then
 u_ff - d_hat.  On the nominal plant it reads zero (the model is the plant), so the paper's
 controller is unchanged there; under a tip payload it removes the pitch sag that the MPC's
-proportional stiffness (1.6-2.0 N m/rad with the paper's weights on this model) leaves
+proportional stiffness (0.98-2.26 N m/rad, median 1.75, with the paper's weights on this model;
+scripts/experiments/payload_stiffness.py) leaves
 (docs/model.md, "Payload rejection").  Not in the paper.
 
 Moving references (``reference_preview``, default off).  The reference velocity q_d' is the
