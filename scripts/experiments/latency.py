@@ -125,9 +125,23 @@ def time_interleaved(calls: dict, repeats: int, warmup: int, rounds: int) -> dic
     return {k: (np.concatenate(w), np.concatenate(c)) for k, (w, c) in out.items()}
 
 
-def controller_latency(ctrl, p, targets, steps: int, bar=None) -> dict:
+def controller_latency(ctrl, p, targets, steps: int, bar=None, plant: str = "torch") -> dict:
     """Closed-loop per-call cost of ``ctrl.act(x [1, 6N], target [1, 2N])`` over the runs to
-    ``targets`` [R, 2N] (``steps`` 5 ms steps each); the first call of each run separately."""
+    ``targets`` [R, 2N] (``steps`` 5 ms steps each); the first call of each run separately.
+
+    plant: ``"torch"`` steps the loop with ``hybridrl.plant.step`` (thousands of torch ops per
+    step between two decisions), ``"scalar"`` with ``plant.scalar.scalar_step`` (one native
+    call, as a deployment's controller process would see: little else runs between
+    decisions).  Only ``act`` is timed either way."""
+    if plant == "scalar":
+        from hybridrl.plant.scalar import scalar_step
+
+        sstep = scalar_step(p)
+        advance = lambda x, u: sstep(x[0], u[0]).unsqueeze(0)  # noqa: E731
+    elif plant == "torch":
+        advance = lambda x, u: step(p, x, u)  # noqa: E731
+    else:
+        raise ValueError(f"plant={plant!r}; allowed: 'torch', 'scalar'")
     q_home = torch.tensor([[0.0, p.L_rest] * p.n], dtype=torch.float64)
     x_home, _ = equilibrium_state(p, q_home)
     wall, cpu, first_w, first_c = [], [], [], []
@@ -140,7 +154,7 @@ def controller_latency(ctrl, p, targets, steps: int, bar=None) -> dict:
             t1, c1 = time.perf_counter_ns(), time.thread_time_ns()
             (first_w if k == 0 else wall).append(t1 - t0)
             (first_c if k == 0 else cpu).append(c1 - c0)
-            x = step(p, x, u)
+            x = advance(x, u)
             if bar is not None:
                 bar.update(1)
     out = stats(wall, cpu)
@@ -253,8 +267,13 @@ def main(argv=None):
     ap.add_argument("--ctrl-steps", type=int, default=200, help="5 ms steps per run")
     ap.add_argument("--mpc-solves", type=int, default=300, help="outer solves per N (bench_mpc)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--only", choices=["all", "controllers"], default="all",
+                    help="controllers: PID and LQR only, in closed loop with both plant paths "
+                         "(torch step and the scalar step), interleaved per run")
     ap.add_argument("--out", default=str(ROOT / "docs" / "latency.json"))
     a = ap.parse_args(argv)
+    if a.only == "controllers":
+        return controllers_only(a)
     torch.set_num_threads(1)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     t_start = time.perf_counter()
@@ -356,6 +375,43 @@ def main(argv=None):
         str(n): min(r_["cpu_median_ms"] for r_ in res["rows"]
                     if r_["n"] == n and r_["key"] in ("student_eager", "student_exported_program",
                                                       "student_onnx")) for n in a.n}
+    res["load_avg_end"] = list(os.getloadavg())
+    res["wall_seconds"] = time.perf_counter() - t_start
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=1) + "\n")
+    print(json.dumps(res))
+    return res
+
+
+def controllers_only(a) -> dict:
+    """``--only controllers``: PID and LQR decisions at batch 1, the loop stepped by the torch
+    plant and by the scalar plant, alternating per closed-loop run (so that a change of load
+    hits both alike); one JSON to ``--out``."""
+    torch.set_num_threads(1)
+    t_start = time.perf_counter()
+    res = {"command": "python scripts/experiments/latency.py " + " ".join(sys.argv[1:]),
+           "threads": 1, "load_avg_start": list(os.getloadavg()), "target_ms": 0.05,
+           "detail": {}}
+    gen = torch.Generator().manual_seed(a.seed)
+    for n in a.n:
+        p = presets(n)
+        targets = bench_mpc.sample_targets(p, a.ctrl_runs, gen)
+        det = res["detail"][str(n)] = {}
+        for name, make in (("pid", DecoupledPID), ("lqr", LQR)):
+            samples = {"torch": [], "scalar": []}
+            for i in range(a.ctrl_runs):
+                order = ("torch", "scalar") if i % 2 == 0 else ("scalar", "torch")
+                for plant in order:
+                    samples[plant].append(controller_latency(make(p), p, targets[i:i + 1],
+                                                             a.ctrl_steps, plant=plant))
+            for plant, runs in samples.items():
+                det[f"{name}_{plant}_plant"] = {
+                    "median_ms": float(np.median([r_["median_ms"] for r_ in runs])),
+                    "p95_ms": float(np.median([r_["p95_ms"] for r_ in runs])),
+                    "cpu_median_ms": float(np.median([r_["cpu_median_ms"] for r_ in runs])),
+                    "runs": len(runs), "steps_per_run": a.ctrl_steps,
+                    "finite": all(r_["finite"] for r_ in runs)}
     res["load_avg_end"] = list(os.getloadavg())
     res["wall_seconds"] = time.perf_counter() - t_start
     out = Path(a.out)
