@@ -135,6 +135,24 @@ class Rollout:
     steps: int  # env steps taken (batch steps x B)
 
 
+def transition(td: TensorDict, a: torch.Tensor, a_t: torch.Tensor, nxt: TensorDict) -> TensorDict:
+    """The schema record [B] of one batched env step: the state the step started from (``td``),
+    the executed action ``a``, the label ``a_t`` and the step's outcome ``nxt``."""
+    B = a.shape[0]
+    return TensorDict({
+        S.OBS: td.get("observation"), S.ACTION: a, S.TEACHER_ACTION: a_t,
+        S.ACHIEVED: td.get("achieved_goal"), S.DESIRED: td.get("desired_goal"),
+        S.GOAL_Q: td.get("goal_q"), S.STATE: td.get("state"),
+        S.NEXT: TensorDict({
+            S.OBS: nxt.get("observation"), S.ACHIEVED: nxt.get("achieved_goal"),
+            S.DESIRED: nxt.get("desired_goal"), S.STATE: nxt.get("state"),
+            S.REWARD: nxt.get("reward"), S.DONE: nxt.get("done"),
+            S.TERMINATED: nxt.get("terminated"), S.TRUNCATED: nxt.get("truncated"),
+            "collision": nxt.get("collision"), "diverged": nxt.get("diverged"),
+            "settled": nxt.get("settled")}, batch_size=[B]),
+    }, batch_size=[B])
+
+
 @torch.no_grad()
 def rollout(env: HybridArmEnv, policy, episodes_offset: int = 0, round_index: int = 0,
             teacher=None, beta: float = 0.0, rng: torch.Generator | None = None,
@@ -172,19 +190,8 @@ def rollout(env: HybridArmEnv, policy, episodes_offset: int = 0, round_index: in
         td.set("action", a)
         out = env.step(td)
         nxt = out.get("next")
-        rec = TensorDict({
-            S.OBS: td.get("observation"), S.ACTION: a, S.TEACHER_ACTION: a_t,
-            S.ACHIEVED: td.get("achieved_goal"), S.DESIRED: td.get("desired_goal"),
-            S.GOAL_Q: td.get("goal_q"), S.STATE: td.get("state"),
-            "alive": alive.clone(),
-            S.NEXT: TensorDict({
-                S.OBS: nxt.get("observation"), S.ACHIEVED: nxt.get("achieved_goal"),
-                S.DESIRED: nxt.get("desired_goal"), S.STATE: nxt.get("state"),
-                S.REWARD: nxt.get("reward"), S.DONE: nxt.get("done"),
-                S.TERMINATED: nxt.get("terminated"), S.TRUNCATED: nxt.get("truncated"),
-                "collision": nxt.get("collision"), "diverged": nxt.get("diverged"),
-                "settled": nxt.get("settled")}, batch_size=[B]),
-        }, batch_size=[B])
+        rec = transition(td, a, a_t, nxt)
+        rec.set("alive", alive.clone())
         steps.append(rec)
         total += int(alive.sum())
         length += alive.numpy()
@@ -296,5 +303,5 @@ def export_student(ctx: Context, cfg: dict, actor, extra: dict | None = None) ->
 __all__ = ["AdmittedGoalSampler", "Context", "RegionGoalSampler", "Rollout", "eval_student",
            "export_student", "final_evaluation", "fit_student", "goal_features",
            "hold_weights", "load_checkpoint", "new_student", "read_json",
-           "rollout", "save_checkpoint", "selection_fn", "split_by_episode",
+           "rollout", "save_checkpoint", "selection_fn", "split_by_episode", "transition",
            "torch_save_atomic", "write_json"]

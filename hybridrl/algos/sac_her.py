@@ -317,21 +317,10 @@ class EpisodeStager:
 
 
 def _transition(td: TensorDict, a: torch.Tensor, nxt: TensorDict) -> TensorDict:
-    """The schema transition of one batched step (the keys ``common.rollout`` records)."""
-    B = a.shape[0]
-    f = lambda x: x.float() if x.is_floating_point() else x  # noqa: E731  schema floats are fp32
-    return TensorDict({
-        S.OBS: td.get("observation"), S.ACTION: a, S.TEACHER_ACTION: a,
-        S.ACHIEVED: td.get("achieved_goal"), S.DESIRED: td.get("desired_goal"),
-        S.GOAL_Q: td.get("goal_q"), S.STATE: td.get("state"),
-        S.NEXT: TensorDict({
-            S.OBS: nxt.get("observation"), S.ACHIEVED: nxt.get("achieved_goal"),
-            S.DESIRED: nxt.get("desired_goal"), S.STATE: nxt.get("state"),
-            S.REWARD: nxt.get("reward"), S.DONE: nxt.get("done"),
-            S.TERMINATED: nxt.get("terminated"), S.TRUNCATED: nxt.get("truncated"),
-            "collision": nxt.get("collision"), "diverged": nxt.get("diverged"),
-            "settled": nxt.get("settled")}, batch_size=[B]),
-    }, batch_size=[B]).apply(f)
+    """``common.transition`` of one batched step (the action is its own label), schema
+    floats in float32."""
+    f = lambda x: x.float() if x.is_floating_point() else x  # noqa: E731
+    return C.transition(td, a, a, nxt).apply(f)
 
 
 def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInput, rb,

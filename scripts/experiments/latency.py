@@ -375,9 +375,14 @@ def main(argv=None):
         str(n): min(r_["cpu_median_ms"] for r_ in res["rows"]
                     if r_["n"] == n and r_["key"] in ("student_eager", "student_exported_program",
                                                       "student_onnx")) for n in a.n}
+    return _finish(res, a.out, t_start)
+
+
+def _finish(res: dict, out, t_start: float) -> dict:
+    """Stamp the end load and wall time, write ``res`` to ``out`` and print it as JSON."""
     res["load_avg_end"] = list(os.getloadavg())
     res["wall_seconds"] = time.perf_counter() - t_start
-    out = Path(a.out)
+    out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=1) + "\n")
     print(json.dumps(res))
@@ -412,13 +417,7 @@ def controllers_only(a) -> dict:
                     "cpu_median_ms": float(np.median([r_["cpu_median_ms"] for r_ in runs])),
                     "runs": len(runs), "steps_per_run": a.ctrl_steps,
                     "finite": all(r_["finite"] for r_ in runs)}
-    res["load_avg_end"] = list(os.getloadavg())
-    res["wall_seconds"] = time.perf_counter() - t_start
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(res, indent=1) + "\n")
-    print(json.dumps(res))
-    return res
+    return _finish(res, a.out, t_start)
 
 
 if __name__ == "__main__":
