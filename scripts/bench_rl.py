@@ -67,7 +67,8 @@ def main(argv=None) -> int:
         summary = run_pipeline(cfg, tmp)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     tr = summary["training"]
-    hist = [h for h in _history(tmp_summary=summary) if h.get("updates_per_s", 0) > 0]
+    # the log windows after updates started (training.history)
+    hist = [h for h in tr.get("history", []) if h.get("updates_per_s", 0) > 0]
     out = {"n": a.n, "envs": a.envs, "batch": a.batch, "updates_per_step": a.updates_per_step,
            "precision": tr["precision"], "threads": a.threads, "frames": tr["frames"],
            "windows_steady": len(hist)}
@@ -82,11 +83,6 @@ def main(argv=None) -> int:
                load_avg_start=load0, load_avg_end=[round(v, 2) for v in os.getloadavg()])
     print(json.dumps(out))
     return 0
-
-
-def _history(tmp_summary: dict) -> list:
-    """The log windows of the run (``training.history``, kept in the summary for this script)."""
-    return tmp_summary["training"].get("history", [])
 
 
 if __name__ == "__main__":

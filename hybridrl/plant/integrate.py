@@ -380,12 +380,7 @@ class CompiledStep:
                           p.substeps, p.rigid_every, True, block, finish)
 
 
-_COMPILED: dict = {}
-
-
+@lru_cache(maxsize=32)
 def compiled_step(p: ArmParams) -> CompiledStep:
     """The ``CompiledStep`` of ``p`` (one per parameter set, so compiled code is shared)."""
-    fn = _COMPILED.get(p)
-    if fn is None:
-        fn = _COMPILED[p] = CompiledStep(p)
-    return fn
+    return CompiledStep(p)

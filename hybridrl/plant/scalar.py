@@ -21,6 +21,7 @@ output) -> x' [6N] float64.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
 
@@ -369,12 +370,7 @@ class ScalarStep:
         return M[np.ix_(order, order)], b[order]
 
 
-_CACHE: dict = {}
-
-
+@lru_cache(maxsize=32)
 def scalar_step(p: ArmParams) -> ScalarStep:
     """The ``ScalarStep`` of ``p`` (one per parameter set)."""
-    fn = _CACHE.get(p)
-    if fn is None:
-        fn = _CACHE[p] = ScalarStep(p)
-    return fn
+    return ScalarStep(p)
