@@ -320,7 +320,8 @@ def test_her_buffer_relabels_goal_and_reward():
 
     env = HybridArmEnv(2, batch_size=3, seed=0, max_steps=12)
     ro = rollout(env, PolicyAdapter(lambda o: torch.zeros(o.shape[0], 4)))
-    cfg = {"algo": {"buffer_size": 1000, "her_ratio": 1.0, "her_strategy": "final"}}
+    cfg = {"algo": {"buffer_size": 1000, "her_ratio": 1.0, "her_strategy": "final",
+                    "her_settle": "none"}}
     gi = GoalInput(env, "task")
     rb = make_her_buffer(cfg, env, gi)
     rb.extend(ro.data)
@@ -333,6 +334,45 @@ def test_her_buffer_relabels_goal_and_reward():
     torch.testing.assert_close(b["next", "reward"], env.relabel_reward(b))
     pb = prepare_batch(b.clone(), gi)
     assert torch.allclose(pb["observation"][:, env.obs_layout["p_goal"]], b["desired_goal"])
+
+
+def test_her_settle_exact_relabels_bonus_and_termination():
+    """her_settle=exact: a relabelled transition settles the new goal iff its episode's last
+    settle_steps achieved goals all lie within tol of it (checked here by a plain loop over
+    the episode); the reward carries the bonus and terminated/done follow."""
+    from hybridrl.algos.sac_her import (WINDOW, GoalInput, SettleRelabel, make_her_buffer,
+                                        settle_window)
+    from hybridrl.algos.common import rollout
+    from hybridrl.envs import HybridArmEnv
+    from hybridrl.eval.protocol import PolicyAdapter
+
+    # the home action holds the arm still: its final achieved goal is settled for >= 20 steps
+    env = HybridArmEnv(1, batch_size=2, seed=0, max_steps=60, settle_steps=5)
+    home = env.home_action()
+    ro = rollout(env, PolicyAdapter(lambda o: home.expand(o.shape[0], -1).clone()))
+    data = ro.data
+    data.set(WINDOW, settle_window(data, env.settle_steps))
+    w, step, ach = data[WINDOW], data["step"].flatten(), data["next", "achieved_goal"]
+    for i in range(data.batch_size[0]):  # the window against a loop over the episode
+        for k in range(env.settle_steps):
+            if step[i] >= k:
+                assert torch.equal(w[i, k], ach[i - k])
+            else:
+                assert torch.isnan(w[i, k]).all()
+    cfg = {"algo": {"buffer_size": 1000, "her_ratio": 1.0, "her_strategy": "final"}}
+    rb = make_her_buffer(cfg, env, GoalInput(env, "task"))
+    assert isinstance(rb.reward_fn, SettleRelabel)
+    rb.extend(data)
+    b = rb.sample(64)
+    g = b["desired_goal"]
+    d = (b[WINDOW] - g.unsqueeze(1)).norm(dim=-1)
+    expect = torch.tensor([[all(float(x) < env.tol for x in d[i])] for i in range(64)])
+    assert expect.any() and not expect.all()  # both cases are exercised
+    assert torch.equal(b["next", "settled"], expect)
+    assert torch.equal(b["next", "terminated"], expect | b["next", "collision"])
+    torch.testing.assert_close(b["next", "reward"], env.relabel_reward(b, expect))
+    with pytest.raises(ValueError, match="contiguous"):
+        settle_window(data[torch.tensor([0, 2, 3])], 3)
 
 
 def test_region_sampler_rejects_outside_goals():

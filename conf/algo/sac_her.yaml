@@ -13,6 +13,7 @@ critic_widths: [256, 256]
 buffer_size: 1000000
 her_ratio: 0.8
 her_strategy: future    # future | final | episode | random
+her_settle: exact       # exact: relabelled transitions get the settle bonus and termination of the new goal (from the stored window of achieved goals) | none: no bonus, stored flags
 goal_space: task        # task (p_goal) | joint (q_goal in the observation, joint-space reward)
 log_every: 1000         # env steps between log lines
 collect: episodes       # episodes: batches of whole episodes, then utd updates per transition | stream: lock-step auto-resetting envs, updates_per_step after each batched step (FastTD3 style)

@@ -16,8 +16,14 @@ reward r = -|W (q - q_goal)| / sqrt(2N) - 0.01 |a|^2 - 100 [collision or diverge
 (W: 1/pi on angles, 1/stroke on lengths), relabelled in joint space.
 
 HER relabels ``desired_goal``; the policy input's goal block is rewritten from it after
-sampling (``env.relabel_observation``) and the reward recomputed by ``env.relabel_reward``
-(every term except the +10 settle bonus, which one transition does not determine).
+sampling (``env.relabel_observation``) and the reward recomputed by ``env.relabel_reward``.
+The +10 settle bonus and the episode's end depend on the in-tolerance streak under the new goal,
+which one transition does not determine: with ``algo.her_settle=exact`` (default) every stored
+transition carries ``next/achieved_window`` (the achieved goals of its episode's last
+``env.settle_steps`` steps, ``settle_window``), from which ``SettleRelabel`` decides whether the
+relabelled transition settles, adds the bonus and rewrites ``terminated``/``done`` (a
+transition that settled its own goal bootstraps under a goal it did not settle, and one that
+dwelt at a point terminates under that point as goal).  ``none``: no bonus, the stored flags.
 
 Run directory: ``checkpoints/sac.pt`` (actor, critics, optimizers, buffer as a schema dataset
 ``data/replay``, frame counter; written atomically after every collection batch, so ``resume``
@@ -107,6 +113,58 @@ def to_joint_goals(env, data: TensorDict) -> TensorDict:
     d.set(("next", S.DESIRED), d.get(S.GOAL_Q).clone())
     d.set(("next", S.REWARD), joint_reward(env, d))
     return d
+
+
+WINDOW = (S.NEXT, "achieved_window")
+
+
+def settle_window(data: TensorDict, k: int) -> torch.Tensor:
+    """The achieved goals of the last ``k`` steps of each transition's episode.
+
+    data: [M] episode-contiguous transitions with ``step`` (index within the episode) and
+    ``next/achieved_goal`` -> [M, k, 3], lag 0 (this transition's next achieved goal) first;
+    NaN where the lag reaches before the episode's start (a NaN distance is never inside the
+    tolerance).  Raises ValueError if the steps are not contiguous.
+    """
+    step = data.get(S.STEP).reshape(-1)
+    ach = data.get((S.NEXT, S.ACHIEVED))
+    M = step.shape[0]
+    if M and bool(((step[1:] != step[:-1] + 1) & (step[1:] != 0)).any()):
+        raise ValueError("settle_window needs episode-contiguous transitions (step 0, 1, 2, ..)")
+    lags = torch.arange(k)
+    idx = (torch.arange(M).unsqueeze(1) - lags).clamp_min(0)
+    w = ach[idx]
+    return w.masked_fill((step.unsqueeze(1) < lags).unsqueeze(-1), float("nan"))
+
+
+class SettleRelabel:
+    """HER ``reward_fn`` with the settle bonus and the episode's end under the new goal.
+
+    TorchRL's ``HERReplayBuffer`` calls it on the relabelled part of a sampled batch (a view
+    of the batch, unlocked) and stores the returned reward; the settled/terminated/done flags
+    are written here in place, because the buffer recomputes only the reward.  The transition
+    settles the new goal g if all of its ``next/achieved_window`` lies within ``env.tol`` of g
+    (the env's rule: ``settle_steps`` consecutive steps inside the tolerance).
+    """
+
+    def __init__(self, env):
+        self.env = env
+
+    def __call__(self, td):
+        env, nxt = self.env, td.get(S.NEXT)
+        g = td.get(S.DESIRED)
+        w = nxt.get("achieved_window", None)
+        if w is None:
+            raise KeyError("her_settle=exact needs next/achieved_window in the stored transitions "
+                           "(set it with settle_window before rb.extend), or algo.her_settle=none")
+        settled = ((w - g.unsqueeze(-2).to(w.dtype)).norm(dim=-1) < env.tol).all(-1, keepdim=True)
+        term = settled | nxt.get("collision") | nxt.get("diverged")
+        trunc = (td.get(S.STEP) + 1 >= env.max_steps) & ~term
+        nxt.set_("settled", settled)
+        nxt.set_(S.TERMINATED, term)
+        nxt.set_(S.TRUNCATED, trunc)
+        nxt.set_(S.DONE, term | trunc)
+        return env.relabel_reward(td, settled)
 
 
 class SACAgent:
@@ -243,6 +301,8 @@ def train_online(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
         data = ro.data
         if goal_input.space == "joint":
             data = to_joint_goals(env, data)
+        elif isinstance(getattr(rb, "reward_fn", None), SettleRelabel):
+            data.set(WINDOW, settle_window(data, env.settle_steps))
         rb.extend(data)
         n_new = int(data.batch_size[0])
         ep_return = float(data.get(("next", S.REWARD)).sum()) / B
@@ -428,6 +488,8 @@ def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
             st["episodes"] += n_ep
             if goal_input.space == "joint":
                 data = to_joint_goals(env, data)
+            elif isinstance(getattr(rb, "reward_fn", None), SettleRelabel):
+                data.set(WINDOW, settle_window(data, env.settle_steps))
             rb.extend(data)
         if len(rb) >= bs:
             credit += ups
@@ -485,8 +547,12 @@ def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
 
 def make_her_buffer(cfg: dict, env, goal_input: GoalInput, her: bool = True):
     a = cfg["algo"]
-    rf = (lambda td: joint_reward(env, td)) if goal_input.space == "joint" \
-        else (lambda td: env.relabel_reward(td))
+    if goal_input.space == "joint":
+        rf = lambda td: joint_reward(env, td)  # noqa: E731
+    elif a.get("her_settle", "exact") == "exact":
+        rf = SettleRelabel(env)
+    else:
+        rf = lambda td: env.relabel_reward(td)  # noqa: E731
     kw = dict(reward_fn=rf, her_ratio=float(a.get("her_ratio", 0.8)),
               strategy=a.get("her_strategy", "future"),
               achieved_goal_key=("next", S.ACHIEVED)) if her else None
@@ -518,5 +584,6 @@ def run(cfg: dict, ctx: C.Context) -> dict:
     return out
 
 
-__all__ = ["EpisodeStager", "GoalInput", "JointGoalPolicy", "SACAgent", "make_her_buffer",
-           "prepare_batch", "run", "train_online", "train_stream"]
+__all__ = ["EpisodeStager", "GoalInput", "JointGoalPolicy", "SACAgent", "SettleRelabel",
+           "make_her_buffer", "prepare_batch", "run", "settle_window", "train_online",
+           "train_stream"]
