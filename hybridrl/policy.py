@@ -117,10 +117,20 @@ class StudentActor(nn.Module):
         self.obs_mean.copy_(e.mean(0))
         self.obs_std.copy_(e.std(0).clamp_min(min_std))
 
-    def dist_params(self, obs: torch.Tensor):
-        """obs [..., D] -> (mu [..., 2N], log_std [..., 2N]) of the pre-tanh Gaussian."""
+    def dist_params(self, obs: torch.Tensor, fp32_head: bool = False):
+        """obs [..., D] -> (mu [..., 2N], log_std [..., 2N]) of the pre-tanh Gaussian.
+
+        fp32_head: the output layer runs in float32 outside any autocast region (the trunk may
+        run in bf16), so that mu and log_std, and SAC's log-probabilities of tanh-squashed
+        actions computed from them, keep float32 precision (bf16 rounds tanh(x) to 1 for
+        |x| > 3 and the log-probability's log(1 - tanh^2) then blows up).
+        """
         h = self.trunk((self.encode_obs(obs) - self.obs_mean) / self.obs_std)
-        mu, log_std = self.head(h).chunk(2, -1)
+        if fp32_head:
+            with torch.autocast(h.device.type, enabled=False):
+                mu, log_std = self.head(h.float()).chunk(2, -1)
+        else:
+            mu, log_std = self.head(h).chunk(2, -1)
         return mu, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:

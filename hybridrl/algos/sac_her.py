@@ -51,25 +51,36 @@ from .fitting import autocast, resolve_precision
 
 
 class GaussianParams(nn.Module):
-    """StudentActor -> (loc, scale) for TorchRL's TanhNormal."""
+    """StudentActor -> (loc, scale) for TorchRL's TanhNormal, float32 (the head outside
+    autocast: ``StudentActor.dist_params(fp32_head=True)``)."""
 
     def __init__(self, actor: StudentActor):
         super().__init__()
         self.actor = actor
 
     def forward(self, obs):
-        mu, log_std = self.actor.dist_params(obs)
+        mu, log_std = self.actor.dist_params(obs, fp32_head=True)
         return mu, log_std.exp()
 
 
 class QNet(nn.Module):
+    """Q(o, a): an MLP whose hidden layers may run under bf16 autocast and whose output layer
+    always runs in float32.  A bf16 Q-value of about -30 is rounded to steps of 0.125, coarser
+    than the per-step reward differences near the goal (about 0.03), and the TD targets
+    r + gamma Q' would inherit that noise."""
+
     def __init__(self, obs_dim, act_dim, widths):
         super().__init__()
         self.mlp = MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=list(widths),
                        activation_class=nn.ReLU)
 
     def forward(self, obs, action):
-        return self.mlp(torch.cat([obs, action], -1))
+        x = torch.cat([obs, action], -1)
+        *body, head = self.mlp
+        for m in body:
+            x = m(x)
+        with torch.autocast(x.device.type, enabled=False):
+            return head(x.float())
 
 
 class GoalInput:
