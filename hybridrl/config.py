@@ -331,6 +331,7 @@ class SACHERConfig(SACConfig):
     her_ratio: float = key(ge=0, le=1)
     her_strategy: str = key(choices=("future", "final", "episode", "random"))
     her_settle: str = key(choices=("exact", "none"))
+    obs_norm: str = key(choices=("task", "none"))
     goal_space: str = key(choices=("task", "joint"))
     collect: str = key(choices=("episodes", "stream"))
     updates_per_step: float = key(gt=0)

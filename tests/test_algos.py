@@ -375,6 +375,39 @@ def test_her_settle_exact_relabels_bonus_and_termination():
         settle_window(data[torch.tensor([0, 2, 3])], 3)
 
 
+def test_task_normalization_and_the_critic_sharing_it():
+    """obs_norm=task: positions take the goals' spread (p_ee and p_goal one map), x_slow's
+    angles and lengths that of goal_q, velocities the data's; the critic reads the actor's
+    encoding and statistics at call time without owning the actor's parameters."""
+    from hybridrl.algos.sac_her import QNet, set_task_normalization
+    from hybridrl.algos.common import rollout
+    from hybridrl.envs import HybridArmEnv
+    from hybridrl.eval.protocol import PolicyAdapter
+    from hybridrl.policy import StudentActor
+
+    env = HybridArmEnv(2, batch_size=8, seed=0, max_steps=20)
+    g = torch.Generator().manual_seed(0)
+    ro = rollout(env, PolicyAdapter(lambda o: torch.rand(o.shape[0], 4, generator=g) * 2 - 1))
+    d = ro.data
+    actor = StudentActor(env.obs_dim, 2, [16], goal_error=True)
+    q = QNet(env.obs_dim, 4, [8], features=actor)
+    obs, act = d["observation"][:5].float(), d["action"][:5]
+    before = q(obs, act).detach()
+    st = set_task_normalization(actor, d, env)
+    lay, goals, gq = env.obs_layout, d["desired_goal"].double(), d["goal_q"].double()
+    for blk in ("p_ee", "p_goal"):
+        torch.testing.assert_close(st["mean"][lay[blk]].double(), goals.mean(0), rtol=1e-5, atol=1e-7)
+        torch.testing.assert_close(st["std"][lay[blk]].double(), goals.std(0), rtol=1e-4, atol=1e-7)
+    torch.testing.assert_close(st["std"][0].double(), gq[:, 0].std(), rtol=1e-4, atol=1e-7)
+    torch.testing.assert_close(st["std"][2].double(), gq[:, 1].std().clamp_min(1e-3), rtol=1e-4, atol=1e-7)
+    vel = d["observation"][:, 1].double()  # theta_dot: the data's own spread
+    torch.testing.assert_close(st["std"][1].double(), vel.std(), rtol=1e-4, atol=1e-7)
+    assert torch.equal(actor.obs_mean, st["mean"])
+    assert not torch.allclose(q(obs, act).detach(), before)  # read at call time
+    n_mlp = sum(p.numel() for p in q.mlp.parameters())
+    assert sum(p.numel() for p in q.parameters()) == n_mlp  # the actor is not a submodule
+
+
 def test_region_sampler_rejects_outside_goals():
     from hybridrl.algos.common import RegionGoalSampler, goal_features
     from hybridrl.envs.goals import UniformGoalSampler

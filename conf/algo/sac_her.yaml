@@ -14,6 +14,7 @@ buffer_size: 1000000
 her_ratio: 0.8
 her_strategy: future    # future | final | episode | random
 her_settle: exact       # exact: relabelled transitions get the settle bonus and termination of the new goal (from the stored window of achieved goals) | none: no bonus, stored flags
+obs_norm: task          # task: actor and critic inputs normalized by the task's scales (goal spread for positions, exploration data for velocities), set at the first update | none: raw SI inputs
 goal_space: task        # task (p_goal) | joint (q_goal in the observation, joint-space reward)
 log_every: 1000         # env steps between log lines
 collect: episodes       # episodes: batches of whole episodes, then utd updates per transition | stream: lock-step auto-resetting envs, updates_per_step after each batched step (FastTD3 style)

@@ -67,20 +67,77 @@ class QNet(nn.Module):
     """Q(o, a): an MLP whose hidden layers may run under bf16 autocast and whose output layer
     always runs in float32.  A bf16 Q-value of about -30 is rounded to steps of 0.125, coarser
     than the per-step reward differences near the goal (about 0.03), and the TD targets
-    r + gamma Q' would inherit that noise."""
+    r + gamma Q' would inherit that noise.
 
-    def __init__(self, obs_dim, act_dim, widths):
+    features: optional ``StudentActor`` whose input encoding and normalization
+    (``encode_obs``, ``obs_mean``, ``obs_std``) the critic applies to o as well, so that both
+    networks see the same features (the goal error, the task's scales).  It is held outside the
+    module tree (its parameters stay the actor's, not the critic's), and its buffers are read
+    at call time, so they may be set or loaded after the loss is built.
+    """
+
+    def __init__(self, obs_dim, act_dim, widths, features: StudentActor | None = None):
         super().__init__()
-        self.mlp = MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=list(widths),
+        self._features = [features] if features is not None else []
+        in_dim = features.enc_dim if features is not None else obs_dim
+        self.mlp = MLP(in_features=in_dim + act_dim, out_features=1, num_cells=list(widths),
                        activation_class=nn.ReLU)
 
     def forward(self, obs, action):
+        if self._features:
+            f = self._features[0]
+            obs = (f.encode_obs(obs) - f.obs_mean) / f.obs_std
         x = torch.cat([obs, action], -1)
         *body, head = self.mlp
         for m in body:
             x = m(x)
         with torch.autocast(x.device.type, enabled=False):
             return head(x.float())
+
+
+def set_task_normalization(actor: StudentActor, data: TensorDict, env,
+                           goal_input: "GoalInput | None" = None, min_std: float = 1e-3) -> dict:
+    """The networks' input normalization from the task's scales (``algo.obs_norm=task``).
+
+    data: [M] stored transitions (exploration data, whose ``desired_goal`` and ``goal_q`` are
+    draws of the task's goal distribution).  Positions take the task's spread: the joint angles
+    and bellows lengths of x_slow the mean/std of ``goal_q``, and p_ee and p_goal both the
+    mean/std of the goals (one affine map for both blocks keeps their difference, the goal
+    error, a difference of the normalized inputs).  Velocities (and P / P_max, the history
+    frames) take the data's own mean/std; the ``goal_error`` features are scaled by the goals'
+    spread (the raw error) and left as they are (its tanh).  Without this the critic and actor
+    get metres-scale inputs, where a 10 mm goal error is an input change of 0.01.
+    With ``goal_input.space == "joint"`` (q_goal replaces p_goal in the input) every input
+    takes the data's mean/std.
+    Returns the statistics {mean, std} [enc_dim] written to ``actor.obs_mean``/``obs_std``.
+    """
+    if goal_input is not None and goal_input.space == "joint":
+        actor.set_normalization(goal_input(data.get(S.OBS), data.get(S.GOAL_Q)), min_std)
+        return {"mean": actor.obs_mean.clone(), "std": actor.obs_std.clone()}
+    obs = data.get(S.OBS).to(actor.obs_mean.dtype)
+    e = actor.encode_obs(obs)
+    mean, std = e.mean(0), e.std(0)
+    g = data.get(S.DESIRED).to(mean.dtype)
+    gm, gs = g.mean(0), g.std(0)
+    q = data.get(S.GOAL_Q).to(mean.dtype)
+    n = env.params.n
+    if actor.encode == "none" and not env.obs_sincos:
+        for i in range(n):  # x_slow per segment [theta, theta_dot, L, L_dot]; q [theta, L]
+            mean[4 * i], std[4 * i] = q[:, 2 * i].mean(), q[:, 2 * i].std()
+            mean[4 * i + 2], std[4 * i + 2] = q[:, 2 * i + 1].mean(), q[:, 2 * i + 1].std()
+    lay = env.obs_layout
+    off = actor.enc_dim - actor.obs_dim - (6 if actor.goal_error else 0)  # sincos adds n dims
+    for blk in ("p_ee", "p_goal"):
+        sl = slice(lay[blk].start + off, lay[blk].stop + off)
+        mean[sl], std[sl] = gm, gs
+    if actor.goal_error:
+        k = actor.enc_dim - 6
+        mean[k:], std[k:] = 0.0, 1.0
+        std[k:k + 3] = gs
+    std = std.clamp_min(min_std)
+    actor.obs_mean.copy_(mean)
+    actor.obs_std.copy_(std)
+    return {"mean": mean, "std": std}
 
 
 class GoalInput:
@@ -190,7 +247,9 @@ class SACAgent:
                                out_keys=["loc", "scale"])
         self.policy = ProbabilisticActor(mod, in_keys=["loc", "scale"], spec=spec,
                                          distribution_class=TanhNormal, return_log_prob=False)
-        q = ValueOperator(QNet(in_dim, 2 * n, a["critic_widths"]), in_keys=["observation", "action"])
+        feats = self.actor if a.get("obs_norm", "none") == "task" else None
+        q = ValueOperator(QNet(in_dim, 2 * n, a["critic_widths"], features=feats),
+                          in_keys=["observation", "action"])
         self.loss = SACLoss(self.policy, q, num_qvalue_nets=2, loss_function="l2",
                             alpha_init=float(a["alpha_init"]), action_spec=spec)
         self.loss.make_value_estimator(gamma=float(a["gamma"]))
@@ -322,6 +381,9 @@ def train_online(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
         st["batches"] += 1
         losses = []
         n_upd = max(1, int(utd * n_new)) if len(rb) >= bs else 0
+        if n_upd and a.get("obs_norm", "none") == "task" and not st.get("obs_norm_set"):
+            set_task_normalization(agent.actor, rb.storage[:len(rb)], env, goal_input)
+            st["obs_norm_set"] = True
         frozen = 0
         for _ in range(n_upd):
             batch = prepare_batch(rb.sample(bs), goal_input, dwell_bonus)
@@ -503,6 +565,9 @@ def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
                 data.set(WINDOW, settle_window(data, env.settle_steps))
             rb.extend(data)
         if len(rb) >= bs:
+            if a.get("obs_norm", "none") == "task" and not st.get("obs_norm_set"):
+                set_task_normalization(agent.actor, rb.storage[:len(rb)], env, goal_input)
+                st["obs_norm_set"] = True
             credit += ups
             while credit >= 1.0:
                 batch = prepare_batch(rb.sample(bs), goal_input)
@@ -595,6 +660,6 @@ def run(cfg: dict, ctx: C.Context) -> dict:
     return out
 
 
-__all__ = ["EpisodeStager", "GoalInput", "JointGoalPolicy", "SACAgent", "SettleRelabel",
-           "make_her_buffer", "prepare_batch", "run", "settle_window", "train_online",
-           "train_stream"]
+__all__ = ["EpisodeStager", "GoalInput", "JointGoalPolicy", "QNet", "SACAgent", "SettleRelabel",
+           "make_her_buffer", "prepare_batch", "run", "set_task_normalization", "settle_window",
+           "train_online", "train_stream"]
