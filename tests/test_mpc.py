@@ -436,3 +436,57 @@ def test_start_outside_the_collision_box_is_relaxed_and_reported(mode):
     # the commands stay in their hard boxes
     assert np.all((m.last_P_cmd.numpy() >= 0) & (m.last_P_cmd.numpy() <= p.P_max))
     assert np.all(np.abs(m.last_tau.numpy()) <= p.tau_max)
+
+
+def test_partial_update_equals_full_update_and_fresh_setup():
+    """The hot path hands update() only what changed (b every solve; the bounds only when a box
+    moved): the same solutions as passing every array, and as a solver set up afresh."""
+    p = P3
+    rec = []
+    mpc = TwoTimescaleMPC(p)
+    mpc.record = rec
+    mpc.reset(1)
+    x = _state_at(p, torch.tensor([[0.0, p.L_rest] * p.n], dtype=torch.float64))
+    for _ in range(24):
+        x = step(p, x, mpc.act(x, TARGET))
+    assert len(rec) == 6 and len({id(e["qp"]) for e in rec}) == 1
+    full = rec[0]["qp"].like()
+    for k, e in enumerate(rec):
+        args = (e["dx0"], e["u_lo"], e["u_hi"], e["x_lo"], e["x_hi"], e["x_ref"], e["d_aff"])
+        full._bounds_changed = True  # force x_l, x_u into update()
+        sf = full.solve(*args)
+        fresh = e["qp"].like().solve(*args)  # setup() with every array
+        sc = e["sol"]
+        assert sc.ok and sf.ok and fresh.ok
+        scale = np.abs(sc.du).max(0) + 1e-9
+        assert np.all(np.abs(sf.du - sc.du) <= 1e-9 * scale + 1e-12)
+        assert np.all(np.abs(fresh.du - sc.du) <= 1e-7 * scale + 1e-12)
+    # the boxes moved (a new feedforward): the bounds are passed again and honoured
+    qp = rec[0]["qp"]
+    e = rec[-1]
+    u_hi = e["u_hi"].copy()
+    u_hi[1::2] = np.minimum(u_hi[1::2], 0.0)  # no pressure above the feedforward
+    s = qp.solve(e["dx0"], e["u_lo"], u_hi, e["x_lo"], e["x_hi"], None, e["d_aff"])
+    assert s.ok and np.all(s.du[:, 1::2] <= 1e-6)
+
+
+def test_affine_terms_float_and_batched_paths_agree():
+    """The affine correction on Python floats (few channels) and on one batched torch call."""
+    from hybridrl.teachers import mpc as mpc_mod
+
+    p = P3
+    mpc = TwoTimescaleMPC(p)
+    mpc.reset(1)
+    x = _state_at(p, torch.tensor([[0.0, p.L_rest] * p.n], dtype=torch.float64))
+    mpc.act(x, TARGET)
+    qp = mpc._qps[0]
+    rng = np.random.default_rng(0)
+    B = 12
+    xs = np.tile(_slow(p, x).numpy(), (B, 1))
+    xs[:, 2::4] += rng.uniform(-0.012, 0.012, (B, p.n))  # some lengths beyond the box
+    dx0 = xs - np.tile(mpc.last_solutions[0].extra["x_star"], (B, 1))
+    batched = mpc._affine_terms([qp] * B, xs, dx0)
+    assert xs[:, 2::4].size > mpc_mod._FLOAT_EVALS  # the torch path
+    singles = np.stack([mpc._affine_term(qp, xs[i], dx0[i]) for i in range(B)])  # floats
+    assert np.abs(batched).max() > 0
+    np.testing.assert_allclose(singles, batched, rtol=1e-12, atol=1e-15)

@@ -136,12 +136,15 @@ from .pressure import FeedbackLinearizingLoop
 from .qp import BACKENDS, StageQP, terminal_weight
 
 
-DEFAULT_SOLVER_SETTINGS = {"preconditioner_iter": 2}
+DEFAULT_SOLVER_SETTINGS = {"preconditioner_iter": 2, "preconditioner_reuse_on_update": True}
 # exact-penalty weights of the soft state boxes, per unit of violation [theta (1/rad), L (1/m)],
 # and the slack above which a box counts as relaxed [rad, m]; see the module docstring
 SOFT_LINEAR = (1e7, 1e8)
 SOFT_MODES = ("fallback", "always", "off")
 SLACK_TOL = (1e-5, 1e-6)
+# the affine correction evaluates the crease force on Python floats up to this many channels
+# (B envs x 2N lengths), on one batched torch call beyond
+_FLOAT_EVALS = 16
 
 
 class TwoTimescaleMPC:
@@ -210,7 +213,10 @@ class TwoTimescaleMPC:
         # PIQP settings beyond kkt_solver/num_threads.  Default: 2 Ruiz equilibration passes
         # instead of 10, which takes the median interior-point iterations from 9 to 7 on the
         # closed-loop problems at N = 3 and moves the first input by < 1 Pa and < 1e-7 N m
-        # (docs/results_mpc.md); pass {} for PIQP's defaults.
+        # (docs/results_mpc.md); and the Ruiz scaling of the setup kept on update(): it depends
+        # only on the matrices P, A, G (the cost is not scaled), which update() never changes,
+        # so recomputing it on every solve gave the same scaling (identical solutions, measured)
+        # at the cost of the passes; pass {} for PIQP's defaults.
         self.solver_settings = (dict(DEFAULT_SOLVER_SETTINGS) if solver_settings is None
                                 else dict(solver_settings))
         n = p_model.n
@@ -377,27 +383,51 @@ class TwoTimescaleMPC:
             d = d_hat.numpy()
             tau_ff = tau_ff - d[:, 0::2]
             P_ff = P_ff - d[:, 1::2] / p.area
-        xs = x.numpy().reshape(self.batch, n, 6)
+        B = self.batch
+        xs = x.numpy().reshape(B, n, 6)
         tg = target.numpy()
         if self.last_tau is None:
             self._tau = np.clip(tau_ff, -p.tau_max, p.tau_max)
             self._P = np.clip(P_ff, 0.0, p.P_max)
-        for i in range(self.batch):
+        t_shared = time.perf_counter()
+        # deviation coordinates and boxes of every env at once (the same elementwise arithmetic
+        # as one env at a time; each env's QP gets its rows)
+        th_ref, L_ref = tg[:, 0::2], tg[:, 1::2]  # [B, N]
+        x_star = np.zeros((B, n, 4))
+        x_star[..., 0], x_star[..., 2] = th_ref, L_ref
+        x_slow = xs[:, :, :4].reshape(B, -1)
+        dx0_all = x_slow - x_star.reshape(B, -1)
+        u_lo_all = np.stack([-p.tau_max - tau_ff, -P_ff], -1).reshape(B, -1)
+        u_hi_all = np.stack([p.tau_max - tau_ff, p.P_max - P_ff], -1).reshape(B, -1)
+        x_lo_all = np.full((B, n, 4), -np.inf)
+        x_hi_all = np.full((B, n, 4), np.inf)
+        x_lo_all[..., 0], x_hi_all[..., 0] = -self.theta_limit - th_ref, self.theta_limit - th_ref
+        x_lo_all[..., 2], x_hi_all[..., 2] = p.L_min - L_ref, p.L_max - L_ref
+        x_lo_all, x_hi_all = x_lo_all.reshape(B, -1), x_hi_all.reshape(B, -1)
+        x_star = x_star.reshape(B, -1)
+        t_shared = (time.perf_counter() - t_shared) / B  # each env's share, in its outer time
+        t_lin = np.zeros(B)
+        relins = [False] * B
+        for i in range(B):  # (re)linearize where the reference moved: the QPs of this step
+            if self._needs_relin(i, tg[i]):
+                t0 = time.perf_counter()
+                self._linearize(i, tg[i])
+                relins[i] = True
+                t_lin[i] = time.perf_counter() - t0
+        qps = self._qps
+        d_aff_all = None
+        if self.affine_correction:
+            t0 = time.perf_counter()
+            d_aff_all = self._affine_terms(qps, x_slow, dx0_all)
+            t_shared += (time.perf_counter() - t0) / B
+        for i in range(B):
             t0 = time.perf_counter()
             q_ref = tg[i]
-            relin = self._needs_relin(i, q_ref)
-            qp = self._linearize(i, q_ref) if relin else self._qps[i]
+            relin = relins[i]
+            qp = qps[i]
             first = qp.backend == "piqp" and qp._solver is None  # includes the solver setup
-            th_ref, L_ref = q_ref[0::2], q_ref[1::2]
-            x_star = np.zeros((n, 4))
-            x_star[:, 0], x_star[:, 2] = th_ref, L_ref
-            dx0 = (xs[i, :, :4] - x_star).reshape(-1)
-            u_lo = np.stack([-p.tau_max - tau_ff[i], -P_ff[i]], -1).reshape(-1)
-            u_hi = np.stack([p.tau_max - tau_ff[i], p.P_max - P_ff[i]], -1).reshape(-1)
-            x_lo = np.full((n, 4), -np.inf)
-            x_hi = np.full((n, 4), np.inf)
-            x_lo[:, 0], x_hi[:, 0] = -self.theta_limit - th_ref, self.theta_limit - th_ref
-            x_lo[:, 2], x_hi[:, 2] = p.L_min - L_ref, p.L_max - L_ref
+            dx0, u_lo, u_hi = dx0_all[i], u_lo_all[i], u_hi_all[i]
+            x_lo, x_hi = x_lo_all[i], x_hi_all[i]
             x_ref = None
             v = self._ref_vel[i]
             if self.reference_preview and np.any(v != 0):
@@ -410,8 +440,8 @@ class TwoTimescaleMPC:
                 r[..., 2] = kT[..., 0] * v[1::2]
                 r[..., 3] = v[1::2]
                 x_ref = r.reshape(self.horizon, -1)
-            d_aff = self._affine_term(qp, xs[i, :, :4].reshape(-1), dx0) if self.affine_correction else None
-            args = (dx0, u_lo, u_hi, x_lo.reshape(-1), x_hi.reshape(-1), x_ref, d_aff)
+            d_aff = None if d_aff_all is None else d_aff_all[i]
+            args = (dx0, u_lo, u_hi, x_lo, x_hi, x_ref, d_aff)
             if self.qp_hook is not None:
                 self.qp_hook(i, qp)
             sol = qp.solve(*args)
@@ -435,7 +465,7 @@ class TwoTimescaleMPC:
             self.solve_times.append(sol.t_total)
             self.solve_cpu_times.append(sol.t_cpu)
             u_ff = np.stack([tau_ff[i], P_ff[i]], -1).reshape(-1)
-            sol.extra.update(x_star=x_star.reshape(-1), u_ff=u_ff, step=self._k,
+            sol.extra.update(x_star=x_star[i], u_ff=u_ff, step=self._k,
                              relinearized=relin, setup=first)
             self.last_solutions[i] = sol
             if sol.ok:
@@ -455,31 +485,46 @@ class TwoTimescaleMPC:
             else:
                 self.failures[i] += 1
                 self.failure_log.append((self._k, i, sol.status))
-            t_outer = time.perf_counter() - t0
+            t_outer = time.perf_counter() - t0 + t_shared + t_lin[i]
             self.outer_times.append(t_outer)
             if self.record is not None:
                 self.record.append(dict(env=i, qp=qp_used, dx0=dx0, u_lo=u_lo, u_hi=u_hi,
-                                        x_lo=x_lo.reshape(-1), x_hi=x_hi.reshape(-1), sol=sol,
+                                        x_lo=x_lo, x_hi=x_hi, sol=sol,
                                         outer=t_outer, x_ref=x_ref, d_aff=d_aff))
 
     def _affine_term(self, qp: StageQP, x_slow: np.ndarray, dx0: np.ndarray) -> np.ndarray:
         """Discrete affine term d [4N] of the crease-force linearization error at the measured
         lengths, held over the horizon: dF_i = F_c(L_i) - F_c(L_r,i) - k*_i (L_i - L_r,i) (eq. 2,
         ``kresling.crease_force`` at z = 0 as in the linearization) acts on L_i like a pressure
-        change -dF_i / A, so d = Bd[:, P columns] (-dF / A)."""
+        change -dF_i / A, so d = Bd[:, P columns] (-dF / A).  One env: x_slow, dx0 [4N]."""
+        return self._affine_terms([qp], x_slow[None], dx0[None])[0]
+
+    def _affine_terms(self, qps, x_slow: np.ndarray, dx0: np.ndarray) -> np.ndarray:
+        """``_affine_term`` of B envs at once: qps [B] (each env's QP: its k* and Bd_P),
+        x_slow, dx0 [B, 4N] -> d [B, 4N]."""
         # measured lengths beyond the extension box are evaluated on it (eq. 1 is undefined or
         # arbitrarily stiff beyond it); a non-finite force leaves the term out
         # about the current reference length L_r (the feedforward holds F_c(L_r) exactly), with
         # the stiffness k* of the linearization point (the QP's Jacobians)
-        Lm = np.clip(x_slow[2::4], self.p.L_min, self.p.L_max)
-        Lr = x_slow[2::4] - dx0[2::4]
-        L = torch.from_numpy(np.ascontiguousarray(np.concatenate([Lm, Lr]), dtype=np.float64))
-        with torch.no_grad():
-            F = crease_force(self.p, L, torch.zeros_like(L)).numpy()
-        n = self.p.n
-        dF = F[:n] - F[n:] - qp.k_star * (Lm - Lr)
+        p, n = self.p, self.p.n
+        Lm = np.clip(x_slow[:, 2::4], p.L_min, p.L_max)
+        Lr = x_slow[:, 2::4] - dx0[:, 2::4]
+        if Lm.size <= _FLOAT_EVALS:
+            # a few channels: eq. (2) on Python floats (a torch op costs microseconds of
+            # dispatch; the float path runs the same formula, ``plant.arrays``)
+            F = np.array([[crease_force(p, v, 0.0) for v in row]
+                          for row in np.concatenate([Lm, Lr], 1).tolist()]).reshape(-1, 2 * n)
+        else:
+            L = torch.from_numpy(np.ascontiguousarray(np.concatenate([Lm, Lr], 1)))
+            with torch.no_grad():
+                F = crease_force(p, L, torch.zeros_like(L)).numpy()
+        k_star = np.stack([qp.k_star for qp in qps])
+        dF = F[:, :n] - F[:, n:] - k_star * (Lm - Lr)
         dF = np.where(np.isfinite(dF), dF, 0.0)
-        return qp.Bd_P @ (-dF / self.p.area)
+        out = np.empty_like(x_slow)
+        for i, qp in enumerate(qps):
+            out[i] = qp.Bd_P @ (-dF[i] / p.area)
+        return out
 
     def predicted(self, i: int = 0):
         """The last QP solution of env i in absolute coordinates.

@@ -184,6 +184,8 @@ class StageQP:
         self._c_st[:, nu + nx:] = self.rho  # constant: the slacks' linear penalty
         self._c_nonzero = self._c_changed = False
         self.b = np.zeros(self.neq)
+        self._b_st = self.b.reshape(H, nx)  # b per stage (a view)
+        self._b_aff = False  # b[nx:] holds an affine term
         self.h = np.zeros(self.nin)  # [H, 2, ns] per stage: upper rows x_hi, lower rows -x_lo
         self._h_st = self.h.reshape(H, 2, ns)
         self.x_l = np.full(self.nz, -np.inf)
@@ -192,6 +194,11 @@ class StageQP:
         self._xl_st = self.x_l.reshape(H, nb)
         self._xu_st = self.x_u.reshape(H, nb)
         self._xl_st[:, nu + nx:] = 0.0  # s >= 0
+        # the stage block's bounds, written once per change of the boxes and broadcast to every
+        # stage; the slacks' entries (s >= 0) and the soft components' (+-inf) never change
+        self._row_l, self._row_u = self._xl_st[0].copy(), self._xu_st[0].copy()
+        self._box_key = None  # copies of the last (u_lo, u_hi, x_lo, x_hi), None: rewrite
+        self._bounds_changed = True  # x_l, x_u, h differ from what the solver holds
         self.bounds_hook = None  # test hook: f(x_l, x_u) -> None, edits the arrays in place
         # keep each solution's primal-dual point and data in QPSolution.kkt (for sensitivity();
         # off by default: the copies cost about 12 us a solve, 2-3 % of a hot-path solve)
@@ -261,38 +268,55 @@ class StageQP:
         linear term c = -Q r_k (-Q_f r_H on the last stage).  d_aff: [n_x] constant affine term
         of the prediction, dx_{k+1} = Ad dx_k + Bd du_k + d_aff (None: zero).
         """
-        self.b[: self.nx] = self.Ad @ np.asarray(dx0, dtype=float)
+        nx, nu = self.nx, self.nu
+        b = self.b
         if d_aff is not None:
-            d = np.asarray(d_aff, dtype=float)
-            self.b.reshape(self.H, self.nx)[:] = d
-            self.b[: self.nx] += self.Ad @ np.asarray(dx0, dtype=float)
+            self._b_st[:] = d_aff  # every stage: dx_{k+1} - Ad dx_k - Bd du_k = d_aff
+            b[:nx] += self.Ad @ dx0
             self._b_aff = True
-        elif getattr(self, "_b_aff", False):
-            self.b[self.nx:] = 0.0
-            self._b_aff = False
+        else:
+            if self._b_aff:
+                b[nx:] = 0.0
+                self._b_aff = False
+            b[:nx] = self.Ad @ dx0
         if x_ref is None:
             self._c_changed = self._c_nonzero
             if self._c_nonzero:
-                self._c_st[:, self.nu:self.nu + self.nx] = 0.0  # the slacks' rho stays
+                self._c_st[:, nu:nu + nx] = 0.0  # the slacks' rho stays
                 self._c_nonzero = False
         else:
             r = np.asarray(x_ref, dtype=float)
-            cx = self._c_st[:, self.nu:self.nu + self.nx]
+            cx = self._c_st[:, nu:nu + nx]
             cx[:-1] = -(r[:-1] @ self.Q)  # Q symmetric
             cx[-1] = -(self.Qf @ r[-1])
             self._c_nonzero = self._c_changed = True
-        self._xl_st[:, : self.nu] = np.asarray(u_lo, dtype=float) / self.s
-        self._xu_st[:, : self.nu] = np.asarray(u_hi, dtype=float) / self.s
-        x_lo = np.broadcast_to(np.asarray(x_lo, dtype=float), (self.nx,))
-        x_hi = np.broadcast_to(np.asarray(x_hi, dtype=float), (self.nx,))
-        nu, hi = self.nu, self._hard_idx
-        self._xl_st[:, nu + hi] = x_lo[hi]
-        self._xu_st[:, nu + hi] = x_hi[hi]
-        if self.ns:
-            self._h_st[:, 0] = x_hi[self.soft_idx]
-            self._h_st[:, 1] = -x_lo[self.soft_idx]
+        # the boxes are stage-invariant and, for a constant reference and feedforward, the same
+        # from solve to solve: the bounds (and h) are rewritten, and handed to update(), only
+        # when one of the four boxes changed (a copy of them is the key)
+        key = self._box_key
+        if (key is None or not (np.array_equal(key[0], u_lo) and np.array_equal(key[1], u_hi)
+                                and np.array_equal(key[2], x_lo) and np.array_equal(key[3], x_hi))):
+            u_lo = np.asarray(u_lo, dtype=float)
+            u_hi = np.asarray(u_hi, dtype=float)
+            x_lo = np.broadcast_to(np.asarray(x_lo, dtype=float), (nx,))
+            x_hi = np.broadcast_to(np.asarray(x_hi, dtype=float), (nx,))
+            self._box_key = (u_lo.copy(), u_hi.copy(), x_lo.copy(), x_hi.copy())
+            row_l, row_u = self._row_l, self._row_u  # one stage block [du, dx, s]
+            row_l[:nu] = u_lo / self.s
+            row_u[:nu] = u_hi / self.s
+            hi = self._hard_idx
+            row_l[nu + hi] = x_lo[hi]
+            row_u[nu + hi] = x_hi[hi]
+            self._xl_st[:] = row_l
+            self._xu_st[:] = row_u
+            if self.ns:
+                self._h_st[:, 0] = x_hi[self.soft_idx]
+                self._h_st[:, 1] = -x_lo[self.soft_idx]
+            self._bounds_changed = True
         if self.bounds_hook is not None:
             self.bounds_hook(self.x_l, self.x_u)
+            self._box_key = None  # the hook edits the arrays in place: rewrite them next time
+            self._bounds_changed = True
 
     # ------------------------------------------------------------------------------------------
     def _new_piqp(self):
@@ -350,12 +374,21 @@ class StageQP:
             self._solver.setup(self.P, self.c, self.A, self.b, G, None, h, self.x_l, self.x_u)
             self.n_setups += 1
         else:
-            kw = dict(b=self.b, x_l=self.x_l, x_u=self.x_u)
-            if self._c_changed:
-                kw["c"] = self.c
-            if self.ns:
-                kw["h_u"] = self.h
-            self._solver.update(**kw)
+            # only what changed: b always (the measured state), the bounds and h when a box
+            # moved, c when the reference trajectory did (PIQP keeps the rest, scaled, from the
+            # last setup/update; the preconditioner depends only on the matrices)
+            if self._bounds_changed:
+                if self.ns:
+                    self._solver.update(b=self.b, x_l=self.x_l, x_u=self.x_u, h_u=self.h,
+                                        c=self.c if self._c_changed else None)
+                else:
+                    self._solver.update(b=self.b, x_l=self.x_l, x_u=self.x_u,
+                                        c=self.c if self._c_changed else None)
+            elif self._c_changed:
+                self._solver.update(b=self.b, c=self.c)
+            else:
+                self._solver.update(b=self.b)
+        self._bounds_changed = False
         status = self._solver.solve()
         res = self._solver.result
         info = res.info
