@@ -1,9 +1,16 @@
 """Labeller pool throughput (labels/s) with the MPC teacher, serial and with 1 and 2 workers.
 
 States come from teacher rollouts on seeded goals (the distribution DAgger labels), grouped
-by goal as DAgger's are.  One JSON line.
+by goal as DAgger's are.  Before the timed call every worker is started and has the goals'
+QPs set up (``Labeller.start`` with one row per goal), so the figure is the steady-state
+labelling rate (what the fresh-solve demonstrator and repeated DAgger labels see); the
+per-goal linearization and setup (about 0.1 s per goal and worker) is not in it.
 
-    python scripts/bench_labeller.py --n 2 --states 2000
+Reported per backend: labels/s (wall), labels per CPU-second of the workers' own thread time
+(what one core gives when the worker has it to itself), and the 1-minute load average before
+and after.  One JSON line.
+
+    OMP_NUM_THREADS=1 python scripts/bench_labeller.py --n 3 --states 2000
 """
 
 from __future__ import annotations
@@ -48,6 +55,7 @@ def main(argv=None):
     ap.add_argument("--states", type=int, default=2000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--backends", default="serial,local1,local2")
+    ap.add_argument("--no-pin", action="store_true", help="local workers not pinned to CPUs")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     p = presets(a.n)
@@ -55,20 +63,31 @@ def main(argv=None):
     fac = TeacherFactory(p.to_dict(), {"name": "mpc"})
     out = {"n": a.n, "states": len(x), "cpus": os.cpu_count(),
            "load_avg_1min": os.getloadavg()[0]}
+    _, first = np.unique(qg, axis=0, return_index=True)  # one row per goal
+    out["goals"] = len(first)
+    out["pinned"] = not a.no_pin
     ref = None
     for spec in a.backends.split(","):
         backend = "local" if spec.startswith("local") else spec
         workers = int(spec[5:]) if spec.startswith("local") else (2 if spec == "ray" else 1)
-        with Labeller(fac, backend=backend, workers=workers, chunk_size=250) as lab:
-            lab.label(x[:50], qg[:50])  # warm-up: worker start and first QP setups
+        with Labeller(fac, backend=backend, workers=workers, chunk_size=250,
+                      pin=not a.no_pin) as lab:
+            lab.start(x[first], qg[first])  # every worker started, every goal set up in each
+            load0 = os.getloadavg()[0]
             r = lab.label(x, qg)
+            load1 = os.getloadavg()[0]
         key = spec
         out[f"labels_per_s_{key}"] = round(r.labels_per_s, 1)
+        out[f"labels_per_cpu_s_{key}"] = round(r.labels_per_cpu_s, 1)
+        out[f"seconds_{key}"] = round(r.seconds, 3)
+        out[f"cpu_seconds_{key}"] = round(r.cpu_seconds, 3)
+        out[f"load_avg_1min_{key}"] = [round(load0, 2), round(load1, 2)]
         out[f"failed_{key}"] = r.n_failed
         if ref is None:
             ref = r.action
         out[f"max_diff_vs_first_{key}"] = float(np.abs(r.action - ref).max())
-        print(f"{key}: {r.labels_per_s:.0f} labels/s", file=sys.stderr)
+        print(f"{key}: {r.labels_per_s:.0f} labels/s, {r.labels_per_cpu_s:.0f} per CPU-second",
+              file=sys.stderr)
     print(json.dumps(out))
     return out
 

@@ -104,3 +104,26 @@ def test_bad_input():
         Labeller(GravityPDTeacher, backend="gpu")
     with pytest.raises(ValueError, match="must be"):
         Labeller(GravityPDTeacher, backend="serial").label(np.zeros((3, 12)), np.zeros((2, 4)))
+
+
+def test_start_starts_and_pins_every_worker():
+    import os
+
+    x, qg = _data(120, 3)
+    ref = Labeller(GravityPDTeacher, backend="serial", chunk_size=30).label(x, qg)
+    cpus = sorted(os.sched_getaffinity(0))
+    with Labeller(GravityPDTeacher, backend="local", workers=2, chunk_size=30) as lab:
+        assert lab.start(x[:3], qg[:3]) > 0
+        procs = list(lab._pool._processes.values())
+        assert len(procs) == 2  # both started before the first batch
+        if lab.pin:
+            pinned = [os.sched_getaffinity(pr.pid) for pr in procs]
+            assert all(len(a) == 1 for a in pinned)
+            assert sorted(next(iter(a)) for a in pinned) == [cpus[k % len(cpus)] for k in range(2)]
+        out = lab.label(x, qg)
+    np.testing.assert_array_equal(out.action, ref.action)
+    assert out.cpu_seconds > 0 and out.labels_per_cpu_s > 0
+    with Labeller(GravityPDTeacher, backend="local", workers=2, chunk_size=30, pin=False) as lab:
+        lab.start()
+        procs = list(lab._pool._processes.values())
+        assert all(os.sched_getaffinity(pr.pid) == set(cpus) for pr in procs)

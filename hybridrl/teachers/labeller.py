@@ -41,6 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 _TEACHER = None  # the per-process teacher of a local worker
+_BARRIER = None  # the pool's barrier for Labeller.start (one warm-up task per worker)
 
 
 @contextmanager
@@ -99,12 +100,34 @@ def _worker_context():
     return ctx
 
 
-def _init_worker(factory):
-    global _TEACHER
+def _init_worker(factory, slot=None, cpus=None, barrier=None):
+    """A local worker: one torch thread, pinned to one CPU when ``cpus`` is given (the
+    ``slot``-th worker of its pool, a shared counter, takes ``cpus[slot % len(cpus)]``), its
+    teacher built once."""
+    global _TEACHER, _BARRIER
     import torch
 
     torch.set_num_threads(1)
+    if cpus and slot is not None and hasattr(os, "sched_setaffinity"):
+        with slot.get_lock():
+            k = slot.value
+            slot.value += 1
+        try:
+            os.sched_setaffinity(0, {cpus[k % len(cpus)]})
+        except OSError:  # a CPU set the worker may not use (cgroup limits): leave it unpinned
+            pass
+    _BARRIER = barrier
     _TEACHER = factory()
+
+
+def _start_worker(x, qg, d):
+    """``Labeller.start``'s task: wait until every worker holds one such task (so each runs
+    exactly one), then label the warm-up rows (their goals' QPs set up in this worker)."""
+    if _BARRIER is not None:
+        _BARRIER.wait(timeout=600)
+    if x is not None and len(x):
+        _call(_TEACHER, x, qg, d)
+    return os.getpid()
 
 
 def _maybe_die(cid, kill):
@@ -131,8 +154,9 @@ def _rows(d, ids):
 
 def _label_chunk(cid, x, qg, kill=None, d=None, jac=False):
     _maybe_die(cid, kill)
+    c0 = time.thread_time()
     a, ok, J = _call(_TEACHER, x, qg, d, jac)
-    return cid, np.asarray(a), np.asarray(ok, dtype=bool), J
+    return cid, np.asarray(a), np.asarray(ok, dtype=bool), J, time.thread_time() - c0
 
 
 @dataclass
@@ -144,6 +168,7 @@ class LabelResult:
     seconds: float
     restarts: int  # workers replaced during this call
     jac: np.ndarray | None = None  # [M, 2N, 4N] d action / d x_slow (``jacobian=True``)
+    cpu_seconds: float = float("nan")  # the workers' thread CPU time in their teachers' calls
 
     @property
     def n_failed(self) -> int:
@@ -153,20 +178,29 @@ class LabelResult:
     def labels_per_s(self) -> float:
         return len(self.ok) / max(self.seconds, 1e-12)
 
+    @property
+    def labels_per_cpu_s(self) -> float:
+        """Labels per second of a worker's own CPU time: what one core gives when the worker
+        has it to itself (insensitive to other processes' load; not to their cache traffic)."""
+        return len(self.ok) / max(self.cpu_seconds, 1e-12)
+
 
 class Labeller:
     """Parallel teacher labelling.  See the module docstring.
 
     factory: picklable zero-argument callable returning a teacher with ``label``.
     backend: "serial" | "local" | "ray"; workers: number of worker processes/actors (default:
-    the machine's CPU count); chunk_size: states per task.
+    the machine's CPU count); chunk_size: states per task.  pin: local workers pinned one to a
+    CPU (``os.sched_setaffinity``, worker k on the k-th CPU this process may use, cycling), so
+    that workers do not migrate and share caches; off where the platform has no affinity
+    call.  ``start`` starts every worker before the first batch (and can set up goals in all).
     """
 
     BACKENDS = ("serial", "local", "ray")
 
     def __init__(self, factory, backend: str = "local", workers: int | None = None,
                  chunk_size: int = 256, ray_address: str | None = None,
-                 ray_init_kwargs: dict | None = None, max_restarts: int = 8):
+                 ray_init_kwargs: dict | None = None, max_restarts: int = 8, pin: bool = True):
         if backend not in self.BACKENDS:
             raise ValueError(f"backend={backend!r} is not one of {self.BACKENDS}")
         if chunk_size < 1:
@@ -180,7 +214,9 @@ class Labeller:
         self.ray_address = ray_address
         self.ray_init_kwargs = dict(ray_init_kwargs or {})
         self.max_restarts = int(max_restarts)
+        self.pin = bool(pin) and hasattr(os, "sched_setaffinity")
         self._pool = None
+        self._barrier = None
         self._actors = None
         self._serial = None
         self._kill = None  # test hook, see _maybe_die
@@ -232,24 +268,26 @@ class Labeller:
         t0 = time.perf_counter()
         M = len(x)
         if M == 0:
-            return LabelResult(np.zeros((0, qg.shape[1])), np.zeros(0, bool), 0.0, 0)
+            return LabelResult(np.zeros((0, qg.shape[1])), np.zeros(0, bool), 0.0, 0, cpu_seconds=0.0)
         if chunk_size is not None and int(chunk_size) < 1:
             raise ValueError(f"chunk_size={chunk_size!r} must be >= 1")
         chunks = self._chunks(x, qg, chunk_size)
         run = {"serial": self._run_serial, "local": self._run_local, "ray": self._run_ray}
         self._jac = bool(jacobian)
         done, restarts = run[self.backend](x, qg, d, chunks)
-        a0, _, j0 = next(iter(done.values()))
+        a0, _, j0, _ = next(iter(done.values()))
         action = np.zeros((M, a0.shape[1]), dtype=a0.dtype)
         ok = np.zeros(M, dtype=bool)
         jac = np.zeros((M, *j0.shape[1:]), dtype=np.float32) if jacobian else None
+        cpu = 0.0
         for cid, ids in enumerate(chunks):
-            a, o, J = done[cid]
+            a, o, J, c = done[cid]
             action[ids] = a
             ok[ids] = o
+            cpu += c
             if jacobian:
                 jac[ids] = J
-        return LabelResult(action, ok, time.perf_counter() - t0, restarts, jac)
+        return LabelResult(action, ok, time.perf_counter() - t0, restarts, jac, cpu)
 
     # ------------------------------------------------------------------------------------------
     def _run_serial(self, x, qg, d, chunks):
@@ -257,13 +295,49 @@ class Labeller:
             self._serial = self.factory()
         done = {}
         for cid, ids in enumerate(chunks):
+            c0 = time.thread_time()
             a, o, J = _call(self._serial, x[ids], qg[ids], _rows(d, ids), self._jac)
-            done[cid] = (np.asarray(a), np.asarray(o, dtype=bool), J)
+            done[cid] = (np.asarray(a), np.asarray(o, dtype=bool), J, time.thread_time() - c0)
         return done, 0
 
     def _new_pool(self):
-        return ProcessPoolExecutor(max_workers=self.workers, mp_context=_worker_context(),
-                                   initializer=_init_worker, initargs=(self.factory,))
+        ctx = _worker_context()
+        cpus = sorted(os.sched_getaffinity(0)) if self.pin else None
+        slot = ctx.Value("i", 0) if self.pin else None
+        self._barrier = ctx.Barrier(self.workers)
+        return ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx,
+                                   initializer=_init_worker,
+                                   initargs=(self.factory, slot, cpus, self._barrier))
+
+    def start(self, x=None, q_goal=None, d_hat=None) -> float:
+        """Start every worker and build its teacher now (not inside the first ``label`` call);
+        with x [M, 6N] and q_goal [M, 2N], every worker also labels those rows, so that their
+        goals' QPs (linearization and solver setup, per worker) are set up in all of them (one
+        row per goal is enough).  -> seconds taken."""
+        t0 = time.perf_counter()
+        arr = (lambda v: None if v is None else
+               np.asarray(v.detach().cpu() if hasattr(v, "detach") else v, dtype=np.float64))
+        x, qg, d = arr(x), arr(q_goal), arr(d_hat)
+        if (x is None) != (qg is None):
+            raise ValueError("start needs both x and q_goal, or neither")
+        if self.backend == "serial":
+            if self._serial is None:
+                self._serial = self.factory()
+            if x is not None and len(x):
+                _call(self._serial, x, qg, d)
+        elif self.backend == "local":
+            if self._pool is None:
+                self._pool = self._new_pool()
+            futs = [self._pool.submit(_start_worker, x, qg, d) for _ in range(self.workers)]
+            for f in futs:
+                f.result()
+        else:  # ray: every actor created and given the warm-up rows
+            import ray
+
+            refs = [a.label.remote(-1, x, qg, None, d) for a in self._ray_actors()
+                    if x is not None and len(x)]
+            ray.get(refs)
+        return time.perf_counter() - t0
 
     def _run_local(self, x, qg, d, chunks):
         done, restarts = {}, 0
@@ -280,8 +354,8 @@ class Labeller:
                 finished, remaining = wait(remaining, return_when=FIRST_COMPLETED)
                 for f in finished:
                     try:
-                        cid, a, o, J = f.result()
-                        done[cid] = (a, o, J)
+                        cid, a, o, J, c = f.result()
+                        done[cid] = (a, o, J, c)
                     except BrokenProcessPool:
                         broken = True
             if broken:
@@ -295,7 +369,8 @@ class Labeller:
             pending_ids = [cid for cid in range(len(chunks)) if cid not in done]
         return done, restarts
 
-    def _run_ray(self, x, qg, d, chunks):
+    def _ray_actors(self):
+        """The Ray actors (Ray started and the actors created on first use)."""
         import ray
 
         if not ray.is_initialized():
@@ -304,9 +379,16 @@ class Labeller:
                 kw["num_cpus"] = self.workers
             kw.update(self.ray_init_kwargs)
             ray.init(address=self.ray_address, **kw)
-        Actor = ray.remote(num_cpus=1)(_RayTeacher)
         if self._actors is None:
+            Actor = ray.remote(num_cpus=1)(_RayTeacher)
             self._actors = [Actor.remote(self.factory) for _ in range(self.workers)]
+        return self._actors
+
+    def _run_ray(self, x, qg, d, chunks):
+        import ray
+
+        Actor = ray.remote(num_cpus=1)(_RayTeacher)
+        self._ray_actors()
         done, restarts = {}, 0
         queue = list(range(len(chunks)))
         inflight = {}
@@ -322,8 +404,8 @@ class Labeller:
             for ref in ready:
                 w, cid = inflight.pop(ref)
                 try:
-                    _, a, o, J = ray.get(ref)
-                    done[cid] = (a, o, J)
+                    _, a, o, J, c = ray.get(ref)
+                    done[cid] = (a, o, J, c)
                 except ray.exceptions.RayActorError as err:
                     restarts += 1
                     if restarts > self.max_restarts:
@@ -347,5 +429,6 @@ class _RayTeacher:
 
     def label(self, cid, x, qg, kill=None, d=None, jac=False):
         _maybe_die(cid, kill)
+        c0 = time.thread_time()
         a, ok, J = _call(self.teacher, x, qg, d, jac)
-        return cid, np.asarray(a), np.asarray(ok, dtype=bool), J
+        return cid, np.asarray(a), np.asarray(ok, dtype=bool), J, time.thread_time() - c0
