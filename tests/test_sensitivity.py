@@ -64,7 +64,9 @@ def _compare(lab, x, q, d_hat=None):
     n = lab.p.n
     a, J, ok, sens = lab.label_with_jacobian(x, q, d_hat, info=True)
     a_plain, ok_plain = lab.label(x, q, d_hat)
-    np.testing.assert_allclose(a, a_plain, rtol=0, atol=1e-12)
+    # the same QPs, reached with a different solver history (set up in the first call, updated
+    # in the second), which PIQP's solutions reflect at round-off level (3e-12 at tau = 0.999)
+    np.testing.assert_allclose(a, a_plain, rtol=0, atol=1e-10)
     np.testing.assert_array_equal(ok, ok_plain)
     assert np.isfinite(J[ok]).all()
     idx, h = _slow_index(n), np.tile(FD_STEP, n)

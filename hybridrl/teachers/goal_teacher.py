@@ -284,7 +284,7 @@ class GoalLabeller:
         """``label`` with the label's Jacobian with respect to the slow state (MPC teacher).
 
         x: [M, 6N], q_goal: [M, 2N], d_hat: [M, 2N] or None, as ``label``.  -> (action [M, 2N]
-        normalized (identical to ``label``'s), jac [M, 2N, 4N], ok [M] bool), where
+        normalized (``label``'s, to the solver's round-off), jac [M, 2N, 4N], ok [M] bool), where
 
             jac[m, j, 4 i + c] = d action_j / d x_slow_{4 i + c},   c = 0..3: theta_i (rad),
                                  theta'_i (rad/s), L_i (m), L'_i (m/s)

@@ -15,6 +15,12 @@ sees runs of the same reference.  Labels come back in input order.  Backends:
 * ``"ray"``: Ray actors, started locally with ``ray.init()`` by default or on an existing
   cluster with ``ray_address=...``, so that labelling scales past one machine.
 
+Throughput: one task is a chunk of up to ``chunk_size`` rows of one goal (one worker call, one
+QP reused for all of them); local workers are pinned one to a CPU (``pin``), and
+``Labeller.start`` starts every worker, and can set up given goals in each, before the first
+batch (otherwise a worker is spawned, imports and linearizes inside the first calls).
+``LabelResult.labels_per_cpu_s`` is the rate per core of the workers' own CPU time.
+
 A worker that dies mid-batch is replaced and only its unfinished chunks are relabelled:
 nothing is lost and nothing is labelled twice (completed chunks are kept by chunk id).
 
@@ -268,7 +274,8 @@ class Labeller:
         t0 = time.perf_counter()
         M = len(x)
         if M == 0:
-            return LabelResult(np.zeros((0, qg.shape[1])), np.zeros(0, bool), 0.0, 0, cpu_seconds=0.0)
+            return LabelResult(np.zeros((0, qg.shape[1])), np.zeros(0, bool), 0.0, 0,
+                               cpu_seconds=0.0)
         if chunk_size is not None and int(chunk_size) < 1:
             raise ValueError(f"chunk_size={chunk_size!r} must be >= 1")
         chunks = self._chunks(x, qg, chunk_size)

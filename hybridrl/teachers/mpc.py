@@ -136,7 +136,8 @@ from .pressure import FeedbackLinearizingLoop
 from .qp import BACKENDS, StageQP, terminal_weight
 
 
-DEFAULT_SOLVER_SETTINGS = {"preconditioner_iter": 2, "preconditioner_reuse_on_update": True}
+DEFAULT_SOLVER_SETTINGS = {"preconditioner_iter": 2, "preconditioner_reuse_on_update": True,
+                           "tau": 0.999}
 # exact-penalty weights of the soft state boxes, per unit of violation [theta (1/rad), L (1/m)],
 # and the slack above which a box counts as relaxed [rad, m]; see the module docstring
 SOFT_LINEAR = (1e7, 1e8)
@@ -216,7 +217,11 @@ class TwoTimescaleMPC:
         # (docs/results_mpc.md); and the Ruiz scaling of the setup kept on update(): it depends
         # only on the matrices P, A, G (the cost is not scaled), which update() never changes,
         # so recomputing it on every solve gave the same scaling (identical solutions, measured)
-        # at the cost of the passes; pass {} for PIQP's defaults.
+        # at the cost of the passes; and the interior point's fraction to the boundary tau =
+        # 0.999 instead of 0.99 (longer steps): median iterations 8 -> 6 on the closed-loop N = 3
+        # problems, first inputs within 0.006 Pa and 1e-7 N m of the tau = 0.99 solutions (the
+        # same spread as between other settings at the default tolerances), settled outcomes
+        # identical per goal (docs/results_mpc.md); pass {} for PIQP's defaults.
         self.solver_settings = (dict(DEFAULT_SOLVER_SETTINGS) if solver_settings is None
                                 else dict(solver_settings))
         n = p_model.n
