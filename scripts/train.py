@@ -123,6 +123,11 @@ def build_context(cfg: dict, run_dir: Path, teacher_api=None):
     return ctx
 
 
+# keys a resumed run may change: the frame budget of SAC + HER / fine-tuning (a stream run
+# continues from its last checkpoint to the new budget)
+EXTENDABLE = (("budget", "sac_frames"), ("algo", "frames"))
+
+
 def run_pipeline(cfg: dict, run_dir: str | Path, teacher_api=None) -> dict:
     """Validate, train, evaluate, export.  Returns the summary (also written to
     ``run_dir/summary.json``)."""
@@ -140,8 +145,17 @@ def run_pipeline(cfg: dict, run_dir: str | Path, teacher_api=None) -> dict:
     saved = run_dir / "config.yaml"
     if cfg.get("resume") and saved.exists():
         old = OmegaConf.to_container(OmegaConf.load(saved))
-        diff = sorted(k for k in set(old) | set(cfg) if k not in ("resume", "run_dir", "progress")
-                      and old.get(k) != cfg.get(k))
+
+        def comparable(c):  # a run may be extended: its frame budget may change on resume
+            c = {k: (dict(v) if isinstance(v, dict) else v) for k, v in c.items()}
+            for grp, key in EXTENDABLE:
+                if isinstance(c.get(grp), dict):
+                    c[grp].pop(key, None)
+            return c
+
+        old_c, new_c = comparable(old), comparable(dict(cfg))
+        diff = sorted(k for k in set(old_c) | set(new_c)
+                      if k not in ("resume", "run_dir", "progress") and old_c.get(k) != new_c.get(k))
         if diff:
             raise ConfigError(f"resume=true with a config that differs from the run's in {diff}")
     OmegaConf.save(OmegaConf.create(cfg), saved)

@@ -310,6 +310,13 @@ def test_sac_her_stream_collects_updates_and_resumes(tmp_path):
     # resume: the finished run's checkpoint (weights only) and buffer load; nothing is redone
     s2, _ = run(tmp_path, "sacs", args + ["resume=true"])
     assert s2["training"]["updates"] == tr["updates"] and s2["training"]["frames"] == tr["frames"]
+    # a finished run may be extended: only the frame budget may change on resume
+    with pytest.raises(train.ConfigError, match="algo"):
+        run(tmp_path, "sacs", args + ["resume=true", "algo.lr=1e-3"])
+    s3, _ = run(tmp_path, "sacs", [a for a in args if not a.startswith("algo.frames")]
+                + ["algo.frames=320", "resume=true"])
+    assert s3["training"]["frames"] >= 320 and s3["training"]["updates"] > tr["updates"]
+    assert len(s3["training"]["curve"]) > len(tr["curve"])
 
 
 def test_her_buffer_relabels_goal_and_reward():
