@@ -641,7 +641,7 @@ def plot_rq6(curves: dict, stem, title: str | None = None) -> dict:
     """curves: {label: (points [{frames, success}], episodes per point, paper plateau or None)}
     -> settled success vs frames, Wilson 95 % bands, the paper's plateau as a dashed line in the
     same colour."""
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    fig, ax = plt.subplots(figsize=(9.0, 4.0))
     out = {}
     for i, (name, (pts, n, paper)) in enumerate(curves.items()):
         xs = np.array([pt["frames"] for pt in pts], dtype=float)
@@ -659,7 +659,7 @@ def plot_rq6(curves: dict, stem, title: str | None = None) -> dict:
     ax.set_ylabel("settled success (%)")
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # outside: no curve hidden
     ax.set_title(title or "RQ6: SAC + HER learning curves (dashed: the paper's plateau)")
     return {"curves": out, "files": save(fig, stem)}
 
