@@ -342,6 +342,25 @@ def prepare_batch(batch: TensorDict, goal_input: GoalInput, dwell_bonus: float =
                         ("next", S.TERMINATED))
 
 
+def store_episodes(rb, env, goal_input: GoalInput, data: TensorDict) -> TensorDict:
+    """Whole episodes [M] into the replay buffer, in the form its relabelling reads (joint
+    goals, or the settle window for ``SettleRelabel``); returns what was stored."""
+    if goal_input.space == "joint":
+        data = to_joint_goals(env, data)
+    elif isinstance(getattr(rb, "reward_fn", None), SettleRelabel):
+        data.set(WINDOW, settle_window(data, env.settle_steps))
+    rb.extend(data)
+    return data
+
+
+def normalize_once(cfg: dict, st: dict, agent: SACAgent, rb, env, goal_input: GoalInput) -> None:
+    """``algo.obs_norm=task``: set the input normalization from the buffer before the first
+    update (recorded in the run state ``st``, so a resumed run keeps its loaded statistics)."""
+    if cfg["algo"].get("obs_norm", "none") == "task" and not st.get("obs_norm_set"):
+        set_task_normalization(agent.actor, rb.storage[:len(rb)], env, goal_input)
+        st["obs_norm_set"] = True
+
+
 def train_online(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInput, rb,
                  tag: str, warmup_updates: int = 0, dwell_bonus: float = 0.0,
                  random_frames: int = 0) -> dict:
@@ -368,12 +387,7 @@ def train_online(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
         env = ctx.make_env(B, int(cfg["seed"]) * 7_777 + k)
         pol = ExplorePolicy(agent.actor, goal_input, st["frames"] < random_frames, gen)
         ro = C.rollout(env, pol, episodes_offset=st["episodes"], round_index=-1)
-        data = ro.data
-        if goal_input.space == "joint":
-            data = to_joint_goals(env, data)
-        elif isinstance(getattr(rb, "reward_fn", None), SettleRelabel):
-            data.set(WINDOW, settle_window(data, env.settle_steps))
-        rb.extend(data)
+        data = store_episodes(rb, env, goal_input, ro.data)
         n_new = int(data.batch_size[0])
         ep_return = float(data.get(("next", S.REWARD)).sum()) / B
         st["frames"] += n_new
@@ -381,9 +395,8 @@ def train_online(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
         st["batches"] += 1
         losses = []
         n_upd = max(1, int(utd * n_new)) if len(rb) >= bs else 0
-        if n_upd and a.get("obs_norm", "none") == "task" and not st.get("obs_norm_set"):
-            set_task_normalization(agent.actor, rb.storage[:len(rb)], env, goal_input)
-            st["obs_norm_set"] = True
+        if n_upd:
+            normalize_once(cfg, st, agent, rb, env, goal_input)
         frozen = 0
         for _ in range(n_upd):
             batch = prepare_batch(rb.sample(bs), goal_input, dwell_bonus)
@@ -559,15 +572,9 @@ def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
             data.set(S.ROUND, torch.full_like(d, -1))
             data.set(S.WEIGHT, torch.ones(d.shape))
             st["episodes"] += n_ep
-            if goal_input.space == "joint":
-                data = to_joint_goals(env, data)
-            elif isinstance(getattr(rb, "reward_fn", None), SettleRelabel):
-                data.set(WINDOW, settle_window(data, env.settle_steps))
-            rb.extend(data)
+            store_episodes(rb, env, goal_input, data)
         if len(rb) >= bs:
-            if a.get("obs_norm", "none") == "task" and not st.get("obs_norm_set"):
-                set_task_normalization(agent.actor, rb.storage[:len(rb)], env, goal_input)
-                st["obs_norm_set"] = True
+            normalize_once(cfg, st, agent, rb, env, goal_input)
             credit += ups
             while credit >= 1.0:
                 batch = prepare_batch(rb.sample(bs), goal_input)
