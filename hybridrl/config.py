@@ -325,14 +325,9 @@ class SACConfig(OffPolicyConfig):
 
 
 @dataclass
-class SACHERConfig(SACConfig):
-    name: str = key(choices=("sac_her",))
-    init_random_frames: int = key(ge=0)
-    her_ratio: float = key(ge=0, le=1)
-    her_strategy: str = key(choices=("future", "final", "episode", "random"))
-    her_settle: str = key(choices=("exact", "none"))
-    obs_norm: str = key(choices=("task", "none"))
-    goal_space: str = key(choices=("task", "joint"))
+class SACStreamConfig(SACConfig):
+    """The collection-loop keys SAC + HER and SAC fine-tuning share (``algo.collect=stream``:
+    lock-step auto-resetting envs, ``train_stream``)."""
     collect: str = key(choices=("episodes", "stream"))
     updates_per_step: float = key(gt=0)
     precision: str = key(choices=("auto", "bf16", "fp32"))
@@ -345,9 +340,21 @@ class SACHERConfig(SACConfig):
 
 
 @dataclass
-class SACFinetuneConfig(SACConfig):
+class SACHERConfig(SACStreamConfig):
+    name: str = key(choices=("sac_her",))
+    init_random_frames: int = key(ge=0)
+    her_ratio: float = key(ge=0, le=1)
+    her_strategy: str = key(choices=("future", "final", "episode", "random"))
+    her_settle: str = key(choices=("exact", "none"))
+    obs_norm: str = key(choices=("task", "none"))
+    goal_space: str = key(choices=("task", "joint"))
+
+
+@dataclass
+class SACFinetuneConfig(SACStreamConfig):
     name: str = key(choices=("sac_finetune",))
     actor_in: Optional[str] = key(check=_existing_path)
+    obs_norm: str = key(choices=("actor", "none"))
     dataset_in: Optional[str] = key(check=_existing_path)
     # the bounds of the actor's clamp (hybridrl.policy.LOG_STD_MIN, LOG_STD_MAX)
     init_log_std: Optional[float] = key(ge=-10.0, le=2.0, null="keep the head as cloned")
@@ -367,6 +374,11 @@ class TD3BCConfig(OffPolicyConfig):
     policy_delay: int = key(ge=1)
     bc_target: str = key(choices=("executed", "teacher"))
     demo_keep: str = key(choices=DEMO_KEEP)
+    obs_norm: str = key(choices=("actor", "none"))
+    eval_every: int = key(ge=0)
+    eval_episodes: int = key(ge=1)
+    eval_seed: int = key(ge=0)
+    precision: str = key(choices=("auto", "bf16", "fp32"))
 
 
 ALGO_SCHEMAS = {"bc": DemoConfig, "dagger": DaggerConfig, "sac_her": SACHERConfig,

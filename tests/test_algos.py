@@ -156,7 +156,8 @@ def chain(tmp_path_factory):
     ck = Path(out["dagger"][1]) / "checkpoints" / "round_2.pt"
     out["td3bc"] = run(tmp, "td3bc", ["algo=td3bc", f"algo.dataset_in={agg}", "algo.updates=20",
                                       "algo.log_every=10", "algo.batch_size=64",
-                                      "algo.critic_widths=[32]"])
+                                      "algo.critic_widths=[32]", "algo.eval_every=10",
+                                      "algo.eval_episodes=2", "algo.precision=bf16"])
     out["sac_finetune"] = run(tmp, "ft", ["algo=sac_finetune", f"algo.dataset_in={agg}",
                                           f"algo.actor_in={ck}", "algo.frames=60", "algo.envs=2",
                                           "algo.batch_size=32", "algo.warmup_updates=5",
@@ -215,13 +216,42 @@ def test_td3bc_and_finetune_read_the_dagger_aggregate(chain):
     s, d = chain["td3bc"]
     _assert_run_outputs(d, s, "td3bc.pt")
     assert s["transitions"] == chain["dagger"][0]["rounds"][-1]["aggregate"]
-    assert s["updates"] == 20
+    assert s["updates"] == 20 and s["precision"] == "bf16"
+    # the learning curve: the initial actor, then every eval_every updates, the last included
+    assert [p["updates"] for p in s["curve"]] == [0, 10, 20]
+    assert all(0 <= p["success"] <= 1 for p in s["curve"])
     s, d = chain["sac_finetune"]
     _assert_run_outputs(d, s, "sac_finetune.pt")
     assert s["replay_seeded"] == chain["dagger"][0]["rounds"][-1]["aggregate"]
     assert s["training"]["frames"] >= 60
     # the critic warmed up first: exactly warmup_updates updates with the actor frozen
     assert s["training"]["first"]["frozen_updates"] == 5 < s["training"]["first"]["updates"]
+
+
+@pytest.mark.parametrize("warmup", [5, 10_000])
+def test_sac_finetune_stream_from_an_onnx_export(chain, tmp_path, warmup):
+    """algo.collect=stream fine-tuning of an exported student: the first ``warmup_updates``
+    updates leave the actor as cloned (with more warm-up than updates the fine-tuned export
+    acts exactly as its source), and after the warm-up the actor moves."""
+    from hybridrl.policy import load_policy
+
+    src = Path(chain["dagger"][1]) / "export" / "student.onnx"
+    s, d = run(tmp_path, f"fts{warmup}", [
+        "algo=sac_finetune", f"algo.actor_in={src}", "algo.collect=stream", "algo.frames=240",
+        "algo.envs=4", "algo.batch_size=32", f"algo.warmup_updates={warmup}",
+        "algo.buffer_size=5000", "algo.critic_widths=[32]", "algo.flush_every=2",
+        "algo.eval_every=120", "algo.eval_episodes=2", "algo.checkpoint_every=0"])
+    tr = s["training"]
+    assert tr["collect"] == "stream" and tr["frames"] >= 240 and tr["updates"] > 5
+    assert tr["frozen_updates"] == min(warmup, tr["updates"])
+    assert [p["frames"] for p in tr["curve"]][0] == 0  # the first point: the cloned actor
+    obs = torch.randn(64, 14)
+    a_src = load_policy(src)(obs)
+    a_ft = load_policy(d / "export" / "student.onnx")(obs)
+    if warmup > tr["updates"]:
+        assert torch.allclose(a_src, a_ft, atol=1e-6)
+    else:
+        assert (a_src - a_ft).abs().max() > 1e-4
 
 
 def test_sac_her_smoke_relabels(tmp_path):

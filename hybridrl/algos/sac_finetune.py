@@ -2,13 +2,16 @@
 rose from -594 to -51 per episode while settled success fell to 14-15 %).
 
 The actor starts from ``algo.actor_in`` (a student checkpoint, e.g. a DAgger run's
-``checkpoints/round_k.pt``; if null, a BC fit on ``algo.dataset_in`` or on fresh teacher
-demonstrations).  The replay buffer is seeded with ``algo.dataset_in`` (any schema dataset, e.g.
+``checkpoints/round_k.pt``, or an exported ``.onnx`` such as ``models/n2_dagger_student.onnx``;
+if null, a BC fit on ``algo.dataset_in`` or on fresh teacher demonstrations).  The replay buffer is seeded with ``algo.dataset_in`` (any schema dataset, e.g.
 a DAgger aggregate) when given.  The fresh critics are warmed up for ``algo.warmup_updates``
 gradient steps with the actor frozen, then the actor is unfrozen (TorchRL ``SACLoss``, same
 machinery as ``sac_her``).  ``algo.init_log_std`` (default -3) resets the cloned actor's
 exploration noise (``set_log_std``).  ``algo.dwell_bonus`` adds a training-only reward per step inside
-10 mm (the protocol's evaluation never sees it).
+10 mm (the protocol's evaluation never sees it).  ``algo.obs_norm=actor`` (default): the critic
+applies the cloned actor's input normalization.  ``algo.collect=stream``: the lock-step loop of
+SAC + HER (``train_stream``: many envs, large-batch updates, a learning curve whose first point is
+the cloned actor), else the episode loop (``train_online``).
 """
 
 from __future__ import annotations
@@ -18,15 +21,18 @@ from pathlib import Path
 import torch
 
 from ..data import schema as S
-from ..policy import load_checkpoint, save_checkpoint
+from ..policy import actor_from_onnx, load_checkpoint, save_checkpoint
 from . import bc
 from . import common as C
-from .sac_her import GoalInput, SACAgent, make_her_buffer, train_online
+from .sac_her import GoalInput, SACAgent, make_her_buffer, train_online, train_stream
 
 
 def cloned_actor(cfg: dict, ctx: C.Context):
     """The actor to fine-tune: ``algo.actor_in`` or a BC fit.  -> (actor, source)."""
     src = cfg["algo"].get("actor_in")
+    if src and Path(src).suffix == ".onnx":  # an exported student (its weights, no code)
+        actor, _ = actor_from_onnx(src)
+        return actor, str(src)
     if src:
         actor, _ = load_checkpoint(src)
         return actor, str(src)
@@ -68,9 +74,10 @@ def run(cfg: dict, ctx: C.Context) -> dict:
                          env.obs_dim, ctx.params.n)
         rb.extend(data)
         seeded = int(data.batch_size[0])
-    hist = train_online(cfg, ctx, agent, gi, rb, "sac_finetune",
-                        warmup_updates=int(a["warmup_updates"]),
-                        dwell_bonus=float(a.get("dwell_bonus", 0.0)))
+    train = train_stream if a.get("collect", "episodes") == "stream" else train_online
+    hist = train(cfg, ctx, agent, gi, rb, "sac_finetune",
+                 warmup_updates=int(a["warmup_updates"]),
+                 dwell_bonus=float(a.get("dwell_bonus", 0.0)))
     actor = agent.actor.eval()
     ck = Path(ctx.run_dir) / "checkpoints" / "sac_finetune.pt"
     save_checkpoint(actor, ck, {"source": source})

@@ -247,7 +247,9 @@ class SACAgent:
                                out_keys=["loc", "scale"])
         self.policy = ProbabilisticActor(mod, in_keys=["loc", "scale"], spec=spec,
                                          distribution_class=TanhNormal, return_log_prob=False)
-        feats = self.actor if a.get("obs_norm", "none") == "task" else None
+        # obs_norm=task (SAC + HER: set by normalize_once) or actor (fine-tuning: the cloned
+        # actor's own BC normalization): the critic sees the actor's normalized features
+        feats = self.actor if a.get("obs_norm", "none") in ("task", "actor") else None
         q = ValueOperator(QNet(in_dim, 2 * n, a["critic_widths"], features=feats),
                           in_keys=["observation", "action"])
         self.loss = SACLoss(self.policy, q, num_qvalue_nets=2, loss_function="l2",
@@ -470,7 +472,8 @@ def _transition(td: TensorDict, a: torch.Tensor, nxt: TensorDict) -> TensorDict:
 
 
 def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInput, rb,
-                 tag: str, random_frames: int = 0) -> dict:
+                 tag: str, random_frames: int = 0, warmup_updates: int = 0,
+                 dwell_bonus: float = 0.0) -> dict:
     """SAC + HER on ``algo.envs`` auto-resetting envs stepped in lock-step (``algo.collect=
     stream``, in the style of FastTD3 and parallel Q-learning: thousands of envs, a few large
     updates per env step).
@@ -486,7 +489,9 @@ def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
     counters, buffer) is written every ``algo.checkpoint_every`` frames; ``resume`` continues
     from it with fresh episodes (the running ones are not saved).  ``algo.keep_best``: the
     returned actor is the one of the best learning-curve point (ties: the earliest), not the
-    last (SAC's deterministic success can fall back after a peak).
+    last (SAC's deterministic success can fall back after a peak).  ``warmup_updates``: the
+    first updates train the critics only, the actor frozen (fine-tuning a cloned actor);
+    ``dwell_bonus``: a training-only reward per step inside 10 mm (``prepare_batch``).
     """
     import time
 
@@ -577,8 +582,11 @@ def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
             normalize_once(cfg, st, agent, rb, env, goal_input)
             credit += ups
             while credit >= 1.0:
-                batch = prepare_batch(rb.sample(bs), goal_input)
-                window["losses"].append(agent.update(batch, precision=precision))
+                batch = prepare_batch(rb.sample(bs), goal_input, dwell_bonus)
+                train_actor = st["updates"] >= warmup_updates
+                window["losses"].append(agent.update(batch, train_actor=train_actor,
+                                                     precision=precision))
+                st["frozen_updates"] = st.get("frozen_updates", 0) + int(not train_actor)
                 st["updates"] += 1
                 window["updates"] += 1
                 credit -= 1.0
@@ -620,6 +628,7 @@ def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
         agent.actor.load_state_dict(best["state"])
     hist = st["history"]
     return {"frames": st["frames"], "updates": st["updates"], "episodes": st["episodes"],
+            "frozen_updates": st.get("frozen_updates", 0),
             "wall_s": round(st["wall_s"], 1), "precision": precision, "collect": "stream",
             "frames_per_s": st["frames"] / max(st["wall_s"], 1e-9),
             "updates_per_s": st["updates"] / max(st["wall_s"], 1e-9),

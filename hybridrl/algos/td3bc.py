@@ -7,6 +7,11 @@ demonstrations, every episode kept).  The actor is the deterministic ``StudentAc
 lambda = alpha / mean|Q|.  ``algo.bc_target``: ``executed`` uses the dataset's executed action
 (plain TD3+BC), ``teacher`` replaces it by the teacher's label (the critic then evaluates the
 label as if it had been executed: an approximation, exact on teacher demonstrations).
+``algo.precision``: the losses' forward under bf16 autocast (``auto``/``bf16``; the critics'
+output layers stay float32, ``QNet``) or float32.  ``algo.obs_norm=actor`` (default): the critic applies the actor's input normalization.
+``algo.eval_every``: every this many updates the actor is scored in closed loop on
+``algo.eval_episodes`` goals of the training-side ``algo.eval_seed`` (the learning curve; the
+returned actor is always the last one, offline RL does not select by online success).
 Resumable per ``log_every`` block (``checkpoints/td3bc_state.pt``).
 """
 
@@ -25,6 +30,7 @@ from ..data import schema as S
 from ..policy import save_checkpoint
 from . import common as C
 from . import demos as D
+from .fitting import autocast, resolve_precision
 from .sac_her import QNet
 
 
@@ -60,7 +66,11 @@ def run(cfg: dict, ctx: C.Context) -> dict:
     actor.set_normalization(data.get(S.OBS))
     spec = Bounded(low=-torch.ones(2 * n), high=torch.ones(2 * n), shape=(2 * n,))
     pol = TensorDictModule(actor, in_keys=["observation"], out_keys=["action"])
-    q = ValueOperator(QNet(obs_dim, 2 * n, a["critic_widths"]), in_keys=["observation", "action"])
+    # obs_norm=actor: the critic applies the actor's input normalization (the dataset's
+    # statistics); raw SI inputs left the SAC critics blind to centimetre goal errors
+    feats = actor if a.get("obs_norm", "none") == "actor" else None
+    q = ValueOperator(QNet(obs_dim, 2 * n, a["critic_widths"], features=feats),
+                      in_keys=["observation", "action"])
     loss = TD3BCLoss(pol, q, action_spec=spec, alpha=float(a["alpha"]),
                      policy_noise=float(a["policy_noise"]), noise_clip=float(a["noise_clip"]),
                      loss_function="l2")
@@ -71,7 +81,20 @@ def run(cfg: dict, ctx: C.Context) -> dict:
     opt_q = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=lr)
     run_dir = Path(ctx.run_dir)
     ck = run_dir / "checkpoints" / "td3bc_state.pt"
-    st = {"updates": 0, "history": []}
+    st = {"updates": 0, "history": [], "curve": []}
+    eval_every = int(a.get("eval_every", 0))
+
+    def evaluate_now():  # the learning curve: closed-loop success of the current actor
+        actor.eval()
+        r = C.eval_student(ctx, actor, int(a["eval_episodes"]), int(a["eval_seed"]),
+                           batch=int(a["eval_episodes"]))
+        actor.train()
+        pt = {"updates": st["updates"], "success": r["success"]["rate"],
+              "collision": r["collision"]["rate"]}
+        st["curve"].append(pt)
+        ctx.log("td3bc/eval_success", pt["success"], st["updates"])
+        ctx.log("td3bc/eval_collision", pt["collision"], st["updates"])
+
     if ctx.resume and ck.exists():
         saved = torch.load(ck, map_location="cpu", weights_only=True)
         loss.load_state_dict(saved["loss"])
@@ -84,14 +107,22 @@ def run(cfg: dict, ctx: C.Context) -> dict:
     M = int(flat.batch_size[0])
     U, bs, every = int(a["updates"]), int(a["batch_size"]), int(a.get("log_every", 500))
     delay = int(a.get("policy_delay", 2))
+    precision = resolve_precision(a.get("precision", "fp32"), torch.device("cpu"))
     bar = ctx.progress("td3bc updates", U)
     bar.update(st["updates"])
     while st["updates"] < U:
+        if eval_every and (not st["curve"] or st["updates"] - st["curve"][-1]["updates"]
+                           >= eval_every):
+            evaluate_now()
         g = torch.Generator().manual_seed(int(cfg["seed"]) * 7 + st["updates"])
         block = []
-        for _ in range(min(every, U - st["updates"])):
+        n_block = min(every, U - st["updates"])
+        if eval_every:  # blocks end at the curve's points
+            n_block = min(n_block, eval_every - st["updates"] % eval_every)
+        for _ in range(n_block):
             idx = torch.randint(M, (bs,), generator=g)
-            out = loss(flat[idx])
+            with autocast(precision, torch.device("cpu")):
+                out = loss(flat[idx])
             upd_actor = st["updates"] % delay == 0
             opt_q.zero_grad(set_to_none=True)
             opt_a.zero_grad(set_to_none=True)
@@ -117,11 +148,15 @@ def run(cfg: dict, ctx: C.Context) -> dict:
         C.torch_save_atomic({"loss": loss.state_dict(), "opt_a": opt_a.state_dict(),
                              "opt_q": opt_q.state_dict(), "st": st}, ck)
     bar.close()
+    if eval_every and (not st["curve"] or st["curve"][-1]["updates"] < st["updates"]):
+        evaluate_now()
+        C.torch_save_atomic({"loss": loss.state_dict(), "opt_a": opt_a.state_dict(),
+                             "opt_q": opt_q.state_dict(), "st": st}, ck)
     actor.eval()
     path = run_dir / "checkpoints" / "td3bc.pt"
     save_checkpoint(actor, path, {"source": source})
     with torch.no_grad():
         rms = float(((actor(data.get(S.OBS)) - data.get(S.TEACHER_ACTION)) ** 2).mean().sqrt())
     return {"actor": actor, "dataset_in": source, "transitions": M, "updates": st["updates"],
-            "last": st["history"][-1] if st["history"] else {},
-            "action_rms_vs_teacher": rms, "checkpoint": str(path)}
+            "last": st["history"][-1] if st["history"] else {}, "curve": st["curve"],
+            "action_rms_vs_teacher": rms, "precision": precision, "checkpoint": str(path)}
