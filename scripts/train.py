@@ -157,7 +157,16 @@ def run_pipeline(cfg: dict, run_dir: str | Path, teacher_api=None) -> dict:
         diff = sorted(k for k in set(old_c) | set(new_c)
                       if k not in ("resume", "run_dir", "progress") and old_c.get(k) != new_c.get(k))
         if diff:
-            raise ConfigError(f"resume=true with a config that differs from the run's in {diff}")
+            keys = []
+            for k in diff:  # name the keys inside a group, with both values
+                o, n = old_c.get(k), new_c.get(k)
+                if isinstance(o, dict) and isinstance(n, dict):
+                    keys += [f"{k}.{j} (run: {o.get(j)!r}, now: {n.get(j)!r})"
+                             for j in sorted(set(o) | set(n)) if o.get(j) != n.get(j)]
+                else:
+                    keys.append(f"{k} (run: {o!r}, now: {n!r})")
+            raise ConfigError("resume=true with a config that differs from the run's: "
+                              + ", ".join(keys))
     OmegaConf.save(OmegaConf.create(cfg), saved)
     t0 = time.perf_counter()
     ctx = build_context(cfg, run_dir, teacher_api)

@@ -341,7 +341,7 @@ def test_sac_her_stream_collects_updates_and_resumes(tmp_path):
     s2, _ = run(tmp_path, "sacs", args + ["resume=true"])
     assert s2["training"]["updates"] == tr["updates"] and s2["training"]["frames"] == tr["frames"]
     # a finished run may be extended: only the frame budget may change on resume
-    with pytest.raises(train.ConfigError, match="algo"):
+    with pytest.raises(train.ConfigError, match=r"algo\.lr \(run: 0\.0003, now: 0\.001\)"):
         run(tmp_path, "sacs", args + ["resume=true", "algo.lr=1e-3"])
     s3, _ = run(tmp_path, "sacs", [a for a in args if not a.startswith("algo.frames")]
                 + ["algo.frames=320", "resume=true"])

@@ -111,7 +111,7 @@ def test_resume_at_a_round_boundary_gives_the_same_aggregate(tmp_path, monkeypat
     # a changed config cannot resume the run
     bad = config(TINY + ov + ["resume=true", "fit.lr=0.5"])
     bad["run_dir"] = str(tmp_path / "resumed")
-    with pytest.raises(train.ConfigError, match="fit"):
+    with pytest.raises(train.ConfigError, match=r"fit\.lr \(run: .*, now: 0\.5\)"):
         train.run_pipeline(bad, tmp_path / "resumed", teacher_api=StandInAPI)
 
 
