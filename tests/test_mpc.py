@@ -438,17 +438,24 @@ def test_start_outside_the_collision_box_is_relaxed_and_reported(mode):
     assert np.all(np.abs(m.last_tau.numpy()) <= p.tau_max)
 
 
-def test_partial_update_equals_full_update_and_fresh_setup():
-    """The hot path hands update() only what changed (b every solve; the bounds only when a box
-    moved): the same solutions as passing every array, and as a solver set up afresh."""
+def _recorded_solves(steps: int) -> list:
+    """The MPC's solve records (``TwoTimescaleMPC.record``) of ``steps`` steps from home toward
+    TARGET at N = 3."""
     p = P3
     rec = []
     mpc = TwoTimescaleMPC(p)
     mpc.record = rec
     mpc.reset(1)
     x = _state_at(p, torch.tensor([[0.0, p.L_rest] * p.n], dtype=torch.float64))
-    for _ in range(24):
+    for _ in range(steps):
         x = step(p, x, mpc.act(x, TARGET))
+    return rec
+
+
+def test_partial_update_equals_full_update_and_fresh_setup():
+    """The hot path hands update() only what changed (b every solve; the bounds only when a box
+    moved): the same solutions as passing every array, and as a solver set up afresh."""
+    rec = _recorded_solves(24)
     assert len(rec) == 6 and len({id(e["qp"]) for e in rec}) == 1
     full = rec[0]["qp"].like()
     for k, e in enumerate(rec):
@@ -490,3 +497,114 @@ def test_affine_terms_float_and_batched_paths_agree():
     singles = np.stack([mpc._affine_term(qp, xs[i], dx0[i]) for i in range(B)])  # floats
     assert np.abs(batched).max() > 0
     np.testing.assert_allclose(singles, batched, rtol=1e-12, atol=1e-15)
+
+
+# ---------------------------------------------------------------------------------------------
+# the batch-1 path (numpy and floats) and the hot path's box check
+
+@pytest.mark.parametrize("loop", ["modeled", "naive_pi"])
+def test_batch1_float_path_equals_torch_path(loop):
+    """One float64 CPU arm takes ``_act_one`` (numpy/floats, no torch op per step); it gives the
+    torch path's inputs, commands and QP data, on a moving reference with preview (reference
+    velocity, box projection, relinearization) and with a stateful pressure loop; the paths
+    may alternate on one controller."""
+    from hybridrl.teachers.pressure import make_pressure_loop
+
+    p = P3
+    T = 48
+    q0 = torch.tensor([[0.0, p.L_rest] * p.n], dtype=torch.float64)
+    ramp = q0 + torch.linspace(0, 1, T, dtype=torch.float64)[:, None] * torch.tensor(
+        [[0.3, 0.0, 0.2, 0.03, -0.2, 0.0]], dtype=torch.float64)  # L_2 ramps beyond L_max
+    runs = {}
+    for mode in ("fast", "torch", "alternate"):
+        mpc = TwoTimescaleMPC(p, reference_preview=True, pressure_loop=make_pressure_loop(loop))
+        mpc.record = rec = []
+        mpc.reset(1)
+        x = _state_at(p, q0)
+        us = []
+        for k in range(T):
+            mpc.fast = mode == "fast" or (mode == "alternate" and (k // 3) % 2 == 0)
+            tgt = ramp[k:k + 1]
+            assert mpc._float_step(x, tgt) == mpc.fast
+            u = mpc.act(x, tgt)
+            assert u.shape == (1, p.nq) and u.dtype == torch.float64
+            us.append(u)
+            x = step(p, x, u)
+        assert mpc.relinearizations >= 2 and mpc.n_failures == 0
+        runs[mode] = (torch.cat(us), rec, mpc)
+    u_t, rec_t, m_t = runs["torch"]
+    scale = u_t.abs().amax(0) + 1e-12
+    for mode in ("fast", "alternate"):
+        u_f, rec_f, m_f = runs[mode]
+        assert float(((u_f - u_t).abs() / scale).max()) <= 1e-12
+        assert len(rec_f) == len(rec_t)
+        for a, b in zip(rec_f, rec_t):
+            for k in ("dx0", "u_lo", "u_hi", "x_lo", "x_hi", "x_ref", "d_aff"):
+                if a[k] is None:
+                    assert b[k] is None
+                else:
+                    np.testing.assert_allclose(a[k], b[k], rtol=1e-12, atol=1e-15)
+        torch.testing.assert_close(m_f.last_tau, m_t.last_tau, rtol=1e-12, atol=0)
+        torch.testing.assert_close(m_f.last_P_cmd, m_t.last_P_cmd, rtol=1e-12, atol=0)
+
+
+def test_batch1_path_is_not_taken_where_it_does_not_apply():
+    """Batches, float32, autograd, an estimator or an observer, ``fast=False``: the torch path."""
+    from hybridrl.teachers.estimator import DisturbanceEstimator
+
+    p = P3
+    x = _state_at(p, TARGET)
+    m = TwoTimescaleMPC(p)
+    m.reset(1)
+    assert m._float_step(x, TARGET)
+    assert not m._float_step(x.float(), TARGET)
+    assert not m._float_step(x.clone().requires_grad_(True), TARGET)
+    m.fast = False
+    assert not m._float_step(x, TARGET)
+    m2 = TwoTimescaleMPC(p, estimator=DisturbanceEstimator(p))
+    m2.reset(1)
+    assert not m2._float_step(x, TARGET)
+    m3 = TwoTimescaleMPC(p)
+    m3.reset(2)
+    assert not m3._float_step(x.repeat(2, 1), TARGET.repeat(2, 1))
+    # a float32 target on a float64 state takes the batch-1 path and equals the torch path
+    m4, m5 = TwoTimescaleMPC(p), TwoTimescaleMPC(p)
+    m5.fast = False
+    for m_ in (m4, m5):
+        m_.reset(1)
+    t32 = TARGET.float()
+    for _ in range(5):
+        ua, ub = m4.act(x, t32), m5.act(x, t32)
+        torch.testing.assert_close(ua, ub, rtol=1e-12, atol=0)
+
+
+def test_box_check_rewrites_bounds_only_when_a_box_changed():
+    """set_data compares the boxes' bytes: equal boxes (new arrays, same values) leave the
+    bounds alone; changed, strided or list boxes are rewritten, and every
+    variant gives the solution of a fresh setup on the same data."""
+    e = _recorded_solves(8)[-1]
+    qp = e["qp"]
+    base = (e["dx0"], e["u_lo"], e["u_hi"], e["x_lo"], e["x_hi"], None, e["d_aff"])
+    ref = qp.like().solve(*base)
+    qp.solve(*base)
+    copies = tuple(a.copy() if isinstance(a, np.ndarray) else a for a in base)
+    qp.set_data(*copies)
+    assert not qp._bounds_changed  # same values in new arrays: nothing to hand to update()
+    sol = qp.solve(*copies)
+    np.testing.assert_allclose(sol.du, ref.du, rtol=0, atol=1e-9 * np.abs(ref.du).max())
+    nc = np.repeat(e["u_lo"], 2)[::2]  # a strided view with the same values
+    assert not nc.flags.c_contiguous
+    for name, u_lo in (("strided", nc), ("list", list(e["u_lo"]))):
+        qp.set_data(*base)
+        qp.set_data(base[0], u_lo, *base[2:])
+        assert qp._bounds_changed, name  # not keyed: rewritten every time
+        sol = qp.solve(base[0], u_lo, *base[2:])
+        np.testing.assert_allclose(sol.du, ref.du, rtol=0, atol=1e-9 * np.abs(ref.du).max())
+    # a changed box is rewritten and honoured, then the old one again
+    u_hi = e["u_hi"].copy()
+    u_hi[1::2] = np.minimum(u_hi[1::2], 0.0)
+    s = qp.solve(e["dx0"], e["u_lo"], u_hi, e["x_lo"], e["x_hi"], None, e["d_aff"])
+    assert s.ok and np.all(s.du[:, 1::2] <= 1e-6)
+    sol = qp.solve(*base)
+    assert not qp._bounds_changed
+    np.testing.assert_allclose(sol.du, ref.du, rtol=0, atol=1e-9 * np.abs(ref.du).max())

@@ -114,6 +114,13 @@ restarts from its own initial point), and the QP is small enough that it is not 
 re-linearization costs about 60-90 ms (``linearize_slow``'s forward-mode Jacobians) plus about
 2-5 ms of solver setup, paid once per reference; the hot path is update() + solve().
 ``act_normalized`` advances the controller like ``act`` (call one of the two per step).
+
+Batch one (``fast``, default True).  One float64 CPU arm without autograd, estimator or observer
+takes ``_act_one``: the same steps in numpy and Python floats (reference velocity, length
+projection, outer step, the pressure loop's ``flow_floats``), with no torch op per call.  Its
+inputs equal the torch path's to round-off (bitwise in the closed loops of
+``tests/test_mpc.py`` and ``scripts/bench_mpc.py``); the state is shared, so the paths may
+alternate.  Every other call takes the torch path, which is unchanged.
 Timings: ``solve_times``/``solve_cpu_times`` (each QP solve, wall / thread CPU, s) and
 ``outer_times`` (each env's whole outer step); ``record`` (a list) collects every solve's data.
 """
@@ -132,7 +139,7 @@ from ..plant.kresling import crease_force
 from ..plant.linearize import discretize, linearize_slow
 from ..plant.params import ArmParams
 from .feedforward import feedforward
-from .pressure import FeedbackLinearizingLoop
+from .pressure import _FLOAT_LOOPS, FeedbackLinearizingLoop
 from .qp import BACKENDS, StageQP, terminal_weight
 
 
@@ -211,6 +218,7 @@ class TwoTimescaleMPC:
                              f"{self.soft_linear}, {self.soft_quadratic}")
         self.slack_tol = (float(slack_tol[0]), float(slack_tol[1]))
         self.max_ref_rate = (float(max_ref_rate[0]), float(max_ref_rate[1]))
+        self._ref_rate_lim = np.tile(self.max_ref_rate, p_model.n)  # [2N] (rad/s, m/s)
         # PIQP settings beyond kkt_solver/num_threads.  Default: 2 Ruiz equilibration passes
         # instead of 10, which takes the median interior-point iterations from 9 to 7 on the
         # closed-loop problems at N = 3 and moves the first input by < 1 Pa and < 1e-7 N m
@@ -248,6 +256,8 @@ class TwoTimescaleMPC:
             self._soft_mu = np.where(is_L, self.soft_quadratic[1], self.soft_quadratic[0])
             self._soft_tol = np.where(is_L, self.slack_tol[1], self.slack_tol[0])
             self._soft_is_L = is_L
+        # act() on one float64 CPU arm runs in numpy and floats (``_act_one``); False: always torch
+        self.fast = True
         self.record = None  # set to a list to record every solve (benchmarks)
         self.qp_hook = None  # test hook: f(env, StageQP) called before every solve
         self.relinearizations = 0  # lifetime count of linearizations (solver rebuilds)
@@ -270,6 +280,7 @@ class TwoTimescaleMPC:
         self._ref_vel = None
         self.last_tau = None
         self.last_P_cmd = None
+        self._P_floats = self._tau_floats = None  # the held commands as floats (batch-1 path)
         self.failures = np.zeros(batch, dtype=np.int64)
         self.slack_active = np.zeros(batch, dtype=np.int64)  # solves with a relaxed state box
         self.fallbacks = np.zeros(batch, dtype=np.int64)  # hard solves that failed -> soft solve
@@ -351,46 +362,48 @@ class TwoTimescaleMPC:
         d = np.abs(q_ref - self._q_lin[i])
         return bool(d[0::2].max() > self.relin_tol[0] or d[1::2].max() > self.relin_tol[1])
 
-    def _feedforward(self, target: torch.Tensor, x: torch.Tensor):
-        """(tau_0, P_0) [B, N] at the targets (cached per env while its target is unchanged)."""
+    def _feedforward(self, tg: np.ndarray, xs: np.ndarray):
+        """(tau_0, P_0) [B, N] (numpy) at the targets tg [B, 2N] (cached per env while its
+        target is unchanged); xs [B, 6N] the state (for the hysteresis compensation)."""
         p = self.p
         if self.hysteresis_comp:
-            s = x.unflatten(-1, (p.n, 6))
-            return feedforward(p, target, z=s[..., 5], hysteresis_comp=True, L=s[..., 2])
-        tgt = target.numpy()
-        miss = [i for i in range(self.batch) if self._ff_cache[i] is None
-                or not np.array_equal(self._ff_cache[i][0], tgt[i])]
+            s = torch.from_numpy(xs).unflatten(-1, (p.n, 6))
+            tau0, P0 = feedforward(p, torch.from_numpy(tg), z=s[..., 5], hysteresis_comp=True,
+                                   L=s[..., 2])
+            return tau0.numpy(), P0.numpy()
+        cache = self._ff_cache
+        miss = [i for i in range(self.batch) if cache[i] is None
+                or not np.array_equal(cache[i][0], tg[i])]
         if miss:
-            tau0, P0 = feedforward(p, target[miss])
+            tau0, P0 = feedforward(p, torch.from_numpy(tg[miss]))
             for j, i in enumerate(miss):
-                self._ff_cache[i] = (tgt[i].copy(), tau0[j].numpy().copy(), P0[j].numpy().copy())
-        tau0 = np.stack([self._ff_cache[i][1] for i in range(self.batch)])
-        P0 = np.stack([self._ff_cache[i][2] for i in range(self.batch)])
-        return torch.from_numpy(tau0), torch.from_numpy(P0)
+                cache[i] = (tg[i].copy(), tau0[j].numpy().copy(), P0[j].numpy().copy())
+        if self.batch == 1:
+            return cache[0][1][None], cache[0][2][None]
+        tau0 = np.stack([cache[i][1] for i in range(self.batch)])
+        P0 = np.stack([cache[i][2] for i in range(self.batch)])
+        return tau0, P0
 
-    def _reference_velocity(self, target: torch.Tensor) -> np.ndarray:
-        """Finite difference of successive targets, q_d' [B, 2N] (numpy); zero on the first call
-        and on channels that changed faster than ``max_ref_rate`` (rad/s, m/s): a jump (new goal),
-        not a trajectory."""
-        t = target.numpy()
+    def _reference_velocity(self, t: np.ndarray) -> np.ndarray:
+        """Finite difference of successive targets t [B, 2N] (numpy), q_d' [B, 2N]; zero on the
+        first call and on channels that changed faster than ``max_ref_rate`` (rad/s, m/s): a
+        jump (new goal), not a trajectory."""
         prev, self._prev_target = self._prev_target, t.copy()
         if prev is None or prev.shape != t.shape:
             return np.zeros_like(t)
         v = (t - prev) / self.dt
-        lim = np.tile(self.max_ref_rate, self.p.n)
-        return np.where(np.abs(v) > lim, 0.0, v)
+        return np.where(np.abs(v) > self._ref_rate_lim, 0.0, v)
 
-    def _outer(self, x: torch.Tensor, target: torch.Tensor, d_hat):
+    def _outer(self, x: np.ndarray, tg: np.ndarray, d_hat):
+        """One outer step of every env: x [B, 6N], tg [B, 2N] (the box-projected target) and
+        d_hat [B, 2N] or None, numpy float64."""
         p, n = self.p, self.p.n
-        tau0, P0 = self._feedforward(target, x)
-        tau_ff, P_ff = tau0.numpy().astype(float), P0.numpy().astype(float)
+        tau_ff, P_ff = self._feedforward(tg, x)
         if d_hat is not None:
-            d = d_hat.numpy()
-            tau_ff = tau_ff - d[:, 0::2]
-            P_ff = P_ff - d[:, 1::2] / p.area
+            tau_ff = tau_ff - d_hat[:, 0::2]
+            P_ff = P_ff - d_hat[:, 1::2] / p.area
         B = self.batch
-        xs = x.numpy().reshape(B, n, 6)
-        tg = target.numpy()
+        xs = x.reshape(B, n, 6)
         if self.last_tau is None:
             self._tau = np.clip(tau_ff, -p.tau_max, p.tau_max)
             self._P = np.clip(P_ff, 0.0, p.P_max)
@@ -550,6 +563,8 @@ class TwoTimescaleMPC:
                              f"and {tuple(target.shape)}")
         if x.shape[0] != self.batch:
             raise ValueError(f"batch {x.shape[0]} != reset batch {self.batch}; call reset first")
+        if self._float_step(x, target):
+            return self._act_one(x, target)
         xd = x.detach().to(torch.float64, copy=False).cpu()
         td = target.detach().to(torch.float64, copy=False).cpu()
         d_hat = None
@@ -560,7 +575,7 @@ class TwoTimescaleMPC:
         if self.observer is not None:
             d_obs = self.observer.update(xd, self._u_prev)
             d_hat = d_obs if d_hat is None else d_hat + d_obs
-        vel = self._reference_velocity(td)
+        vel = self._reference_velocity(td.numpy())
         if self._k % self.every == 0:
             self._ref_vel = vel
             # reference lengths outside the extension box are projected onto it: beyond it the
@@ -568,15 +583,54 @@ class TwoTimescaleMPC:
             # meaningless; the joint angles are kept (the QP's collision box then binds)
             tq = td.clone()
             tq[:, 1::2] = tq[:, 1::2].clamp(p.L_min, p.L_max)
-            self._outer(xd, tq, d_hat)
+            self._outer(xd.numpy(), tq.numpy(), None if d_hat is None else d_hat.numpy())
             self.last_tau = torch.from_numpy(self._tau.copy())
             self.last_P_cmd = torch.from_numpy(self._P.copy())
+            self._P_floats = None
         self._k += 1
         mdot = self.pressure_loop.flow(p, xd, self.last_P_cmd)
         u = torch.stack([self.last_tau, mdot], -1).flatten(-2)
         if self.observer is not None:
             self._u_prev = u
         return u.to(dtype=x.dtype, device=x.device)
+
+    def _float_step(self, x: torch.Tensor, target: torch.Tensor) -> bool:
+        """Whether this call takes the batch-1 path: one float64 CPU arm without autograd, no
+        estimator or observer (their updates are torch code), and a pressure loop with
+        ``flow_floats``."""
+        return (self.fast and x.shape[0] == 1 and x.dtype is torch.float64
+                and target.is_floating_point() and x.is_cpu and target.is_cpu
+                and not (x.requires_grad or target.requires_grad)
+                and self.estimator is None and self.observer is None
+                and type(self.pressure_loop) in _FLOAT_LOOPS)
+
+    def _act_one(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """``act`` for one arm (``_float_step``) in numpy and Python floats: the same
+        reference velocity, box projection, outer step and pressure loop (``flow_floats``,
+        the same eq. (4) inversion channel by channel) as the torch path, without a torch op
+        per step.  x [1, 6N], target [1, 2N] -> u [1, 2N] float64."""
+        p = self.p
+        xn = x.detach().numpy()
+        tn = target.detach().numpy()
+        if tn.dtype != np.float64:
+            tn = tn.astype(np.float64)
+        vel = self._reference_velocity(tn)
+        if self._k % self.every == 0:
+            self._ref_vel = vel
+            tq = tn.copy()  # lengths projected onto the box, as on the torch path
+            np.clip(tq[:, 1::2], p.L_min, p.L_max, out=tq[:, 1::2])
+            self._outer(xn, tq, None)
+            self.last_tau = torch.from_numpy(self._tau.copy())
+            self.last_P_cmd = torch.from_numpy(self._P.copy())
+            self._P_floats = None
+        self._k += 1
+        if self._P_floats is None:  # the held commands as floats, once per outer step
+            self._P_floats, self._tau_floats = self._P[0].tolist(), self._tau[0].tolist()
+        mdot = self.pressure_loop.flow_floats(p, xn[0].tolist(), self._P_floats)
+        u = np.empty((1, p.nq))
+        u[0, 0::2] = self._tau_floats
+        u[0, 1::2] = mdot
+        return torch.from_numpy(u)
 
     def act_normalized(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """One controller step (as ``act``), returned as the student's action a [B, 2N] in

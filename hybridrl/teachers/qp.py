@@ -73,6 +73,7 @@ BACKENDS = ("piqp", "qpsolvers")
 _KKT_KEYS = ("x", "y", "z_bl", "s_bl", "z_bu", "s_bu", "z_u", "s_u")
 KKT_CACHE_SIZE = 8  # reduced-KKT factorizations a caller's cache keeps (about 0.2 MB each at N = 3)
 _PIQP_SOLVED = None  # piqp.PIQP_SOLVED, bound on first use (piqp is imported lazily)
+_NDARRAY, _F64 = np.ndarray, np.dtype(np.float64)
 
 
 @dataclass
@@ -197,7 +198,8 @@ class StageQP:
         # the stage block's bounds, written once per change of the boxes and broadcast to every
         # stage; the slacks' entries (s >= 0) and the soft components' (+-inf) never change
         self._row_l, self._row_u = self._xl_st[0].copy(), self._xu_st[0].copy()
-        self._box_key = None  # copies of the last (u_lo, u_hi, x_lo, x_hi), None: rewrite
+        self._box_key = None  # the bytes of the last (u_lo, u_hi, x_lo, x_hi), None: rewrite
+        self._box_key_len = 8 * 2 * (nu + nx)
         self._bounds_changed = True  # x_l, x_u, h differ from what the solver holds
         self.bounds_hook = None  # test hook: f(x_l, x_u) -> None, edits the arrays in place
         # keep each solution's primal-dual point and data in QPSolution.kkt (for sensitivity();
@@ -292,15 +294,25 @@ class StageQP:
             self._c_nonzero = self._c_changed = True
         # the boxes are stage-invariant and, for a constant reference and feedforward, the same
         # from solve to solve: the bounds (and h) are rewritten, and handed to update(), only
-        # when one of the four boxes changed (a copy of them is the key)
-        key = self._box_key
-        if (key is None or not (np.array_equal(key[0], u_lo) and np.array_equal(key[1], u_hi)
-                                and np.array_equal(key[2], x_lo) and np.array_equal(key[3], x_hi))):
+        # when one of the four boxes changed.  The key is the boxes' bytes (float64 arrays of
+        # their full sizes; any other input is rewritten every time): one C call instead of
+        # four comparisons on the hot path
+        key = None
+        if (type(u_lo) is _NDARRAY and type(u_hi) is _NDARRAY and type(x_lo) is _NDARRAY
+                and type(x_hi) is _NDARRAY and u_lo.dtype is _F64 and u_hi.dtype is _F64
+                and x_lo.dtype is _F64 and x_hi.dtype is _F64):
+            try:
+                key = b"".join((u_lo, u_hi, x_lo, x_hi))
+            except (TypeError, BufferError):  # not contiguous
+                key = None
+            if len(key or b"") != self._box_key_len:
+                key = None
+        if key is None or key != self._box_key:
             u_lo = np.asarray(u_lo, dtype=float)
             u_hi = np.asarray(u_hi, dtype=float)
             x_lo = np.broadcast_to(np.asarray(x_lo, dtype=float), (nx,))
             x_hi = np.broadcast_to(np.asarray(x_hi, dtype=float), (nx,))
-            self._box_key = (u_lo.copy(), u_hi.copy(), x_lo.copy(), x_hi.copy())
+            self._box_key = key  # None: compare false next time
             row_l, row_u = self._row_l, self._row_u  # one stage block [du, dx, s]
             row_l[:nu] = u_lo / self.s
             row_u[:nu] = u_hi / self.s
@@ -392,21 +404,24 @@ class StageQP:
         status = self._solver.solve()
         res = self._solver.result
         info = res.info
-        kw = dict(iterations=info.iter, t_setup=info.setup_time, t_update=info.update_time,
-                  t_solve=info.solve_time)
         if status != _PIQP_SOLVED:
-            return self._fail(str(status), **kw)
-        w = res.x
-        if not np.isfinite(w).all():
-            return self._fail("non-finite solution", **kw)
-        du, dx, sl = self._unpack(w)
+            return self._fail(str(status), iterations=info.iter, t_setup=info.setup_time,
+                              t_update=info.update_time, t_solve=info.solve_time)
+        w = res.x  # a view of the solver's result (overwritten by its next solve)
+        # a NaN or inf anywhere makes the sum non-finite; a finite sum settles it in one call
+        if not math.isfinite(w.sum()) and not np.isfinite(w).all():
+            return self._fail("non-finite solution", iterations=info.iter,
+                              t_setup=info.setup_time, t_update=info.update_time,
+                              t_solve=info.solve_time)
+        du, dx, sl = self._unpack(w)  # new arrays
         kkt = {}
         if self.keep_kkt:
             kkt = {k: np.array(getattr(res, k), dtype=float) for k in _KKT_KEYS}
             for k in ("s_bl", "s_bu", "s_u"):  # PIQP reports 1e30 as an infinite bound's slack
                 kkt[k][kkt[k] >= 1e29] = np.inf
             kkt.update(self._data_copy())
-        return QPSolution(True, "solved", du, dx, sl, kkt=kkt, **kw)
+        return QPSolution(True, "solved", du, dx, sl, info.iter, math.nan, math.nan,
+                          info.setup_time, info.update_time, info.solve_time, kkt=kkt)
 
     def _solve_qpsolvers(self) -> QPSolution:
         import qpsolvers
