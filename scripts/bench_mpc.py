@@ -1,8 +1,14 @@
 """Outer-solve time of the two-timescale MPC: cached (PIQP update) vs rebuilt (qpsolvers) QP.
 
-Closed-loop runs of the N-segment plant (``hybridrl.plant.step``, 5 ms) from home toward random
-feasible targets under ``TwoTimescaleMPC`` (PIQP, ``sparse_multistage`` KKT, update() + solve),
-one thread.  Every outer QP met in those runs is recorded and then solved again, from the same
+Closed-loop runs of one N-segment arm (5 ms steps) from home toward random feasible targets under
+``TwoTimescaleMPC`` (PIQP, ``sparse_multistage`` KKT, update() + solve), one thread.  The plant is
+stepped by ``plant.scalar.scalar_step`` (``--plant scalar``, the default: the compiled batch-1
+step a single-arm loop runs) or by ``hybridrl.plant.step`` at batch 1 (``--plant torch``, the
+loop of the results before issue 13 item 3); the two agree to round-off.  The plant step is not
+timed; what runs between two solves (the plant, the controller's inner-loop calls) decides how
+cold the solver's caches are, so the choice moves the timings: the output names the plant path
+(``plant``) and the controller path (``controller_path``: one float64 CPU arm without
+estimator or observer takes ``TwoTimescaleMPC``'s numpy/float batch-1 path).  Every outer QP met in those runs is recorded and then solved again, from the same
 data, through the rebuilt path (sparse matrices assembled and ``qpsolvers.solve_qp`` set up from
 scratch every call, same solver and KKT backend), so both columns time the same problems.
 
@@ -15,6 +21,7 @@ linearize or set up a new solver (the first of each reference) are reported sepa
 the hot-path columns.
 
     python scripts/bench_mpc.py --n 3 --solves 600
+    python scripts/bench_mpc.py --n 3 --solves 600 --plant torch  # the torch plant between solves
     python scripts/bench_mpc.py --n 4 --soft off --no-affine     # the controller before issue 3's follow-up
 
 Also reported: failed solves, colliding steps (all, and between adjacent bellows), relaxed solves
@@ -43,6 +50,7 @@ from hybridrl.plant import collision_report, step
 from hybridrl.plant.kinematics import collision_potential, touching_angle
 from hybridrl.plant.linearize import equilibrium_state, holding_inputs
 from hybridrl.plant.params import presets
+from hybridrl.plant.scalar import scalar_step
 from hybridrl.teachers.mpc import TwoTimescaleMPC
 
 
@@ -69,6 +77,21 @@ def sample_targets(p, n_targets: int, gen: torch.Generator, margin: float = 0.25
     return torch.stack(out[:n_targets])
 
 
+PLANTS = ("scalar", "torch")
+
+
+def make_advance(p, plant: str):
+    """The closed loop's plant step, ``advance(x [1, 6N], u [1, 2N]) -> x' [1, 6N]`` (torch,
+    float64): ``"scalar"`` through ``plant.scalar.scalar_step`` (numba, one native call),
+    ``"torch"`` through ``hybridrl.plant.step``."""
+    if plant == "torch":
+        return lambda x, u: step(p, x, u)
+    if plant != "scalar":
+        raise ValueError(f"plant={plant!r}; allowed: {PLANTS}")
+    sstep = scalar_step(p)
+    return lambda x, u: torch.from_numpy(sstep(x.numpy()[0], u.numpy()[0])[None])
+
+
 def _stats(v):
     v = np.asarray(v, dtype=float) * 1e3
     v = v[np.isfinite(v)]
@@ -93,6 +116,13 @@ def main():
                     help="soft state boxes: the exact-penalty QP only when the hard one fails "
                          "(default), always, or never (hard boxes)")
     ap.add_argument("--no-affine", action="store_true", help="no affine linearization-error term")
+    ap.add_argument("--plant", choices=PLANTS, default="scalar",
+                    help="how the closed loop steps the one-arm plant between controller calls: "
+                         "'scalar' (default) plant.scalar.scalar_step, one compiled call per 5 ms "
+                         "step, what a single-arm loop runs; 'torch' hybridrl.plant.step at batch 1 "
+                         "(thousands of torch ops per step, which evict the solver's caches; the "
+                         "loop of the results before issue 13 item 3). The controller and its "
+                         "timings are the same either way; the trajectories agree to round-off")
     a = ap.parse_args()
     settings = {}
     for kv in a.solver_setting:
@@ -115,19 +145,25 @@ def main():
     colliding = failures = relaxed = colliding_adj = 0
     viol = dict(theta_rad=0.0, L_m=0.0)
     final_err = []
+    advance = make_advance(p, a.plant)
     with tqdm(total=n_ep * a.episode_steps, desc=f"closed loop N={a.n}", unit="step") as bar:
         for e in range(n_ep):
             mpc.reset(1)
             mpc.record = record
             tgt = targets[e:e + 1]
             x = x_home.clone()
+            xs = []
             for _ in range(a.episode_steps):
-                x = step(p, x, mpc.act(x, tgt))
-                q = x.unflatten(-1, (p.n, 6))[..., [0, 2]].flatten(-2)
-                adj, non = collision_report(p, q)
-                colliding += int((adj | non).sum())
-                colliding_adj += int(adj.sum())
-                bar.update(1)
+                x = advance(x, mpc.act(x, tgt))
+                xs.append(x)
+            bar.update(a.episode_steps)
+            # collisions of every step of the run, in one batched call after it (per step, these
+            # torch calls ran between the controller's solves)
+            qs = torch.cat(xs).unflatten(-1, (p.n, 6))[..., [0, 2]].flatten(-2)
+            adj, non = collision_report(p, qs)
+            colliding += int((adj | non).sum())
+            colliding_adj += int(adj.sum())
+            q = qs[-1:]
             failures += mpc.n_failures
             relaxed += mpc.n_slack_active
             viol = {k: max(v, mpc.max_violation[k]) for k, v in viol.items()}
@@ -176,7 +212,8 @@ def main():
         met_wall=bool(cached.get("n") and cached["median_ms"] < 1.0 and cached["p95_ms"] < 2.0),
         met_cpu=bool(cached.get("n") and cached["cpu"]["median_ms"] < 1.0 and cached["cpu"]["p95_ms"] < 2.0),
         load_avg_1min=os.getloadavg()[0], cpus=os.cpu_count(), machine=platform.processor() or platform.machine(),
-        kkt_solver="sparse_multistage", threads=1, solver_settings=settings,
+        kkt_solver="sparse_multistage", threads=1, solver_settings=settings, plant=a.plant,
+        controller_path="numpy/float batch-1 path" if mpc._float_step(x, tgt) else "torch path",
     )
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -215,7 +252,9 @@ def markdown(r):
     lines = [
         f"Outer-solve time, N = {r['n']}, H = {r['horizon']}, one thread, {c['n']} hot-path solves "
         f"from {r['episodes']} closed-loop runs (load average {r['load_avg_1min']:.1f} on "
-        f"{r['cpus']} cores).",
+        f"{r['cpus']} cores); plant stepped by the {r['plant']} path "
+        f"({'plant.scalar.scalar_step' if r['plant'] == 'scalar' else 'hybridrl.plant.step, batch 1'}), "
+        f"controller on its {r['controller_path']}.",
         "",
         "| path | median wall (ms) | p95 wall (ms) | median CPU (ms) | p95 CPU (ms) |",
         "|---|---|---|---|---|",

@@ -280,6 +280,7 @@ def test_argument_errors():
 
 @pytest.mark.parametrize("script,args", [
     ("scripts/bench_mpc.py", ["--n", "2", "--solves", "12", "--episode-steps", "24"]),
+    ("scripts/bench_mpc.py", ["--n", "2", "--solves", "12", "--episode-steps", "24", "--plant", "torch"]),
     ("scripts/experiments/rq5_mpc_cost.py", ["--quick"]),
 ])
 def test_scripts_run_end_to_end(script, args, tmp_path):
@@ -292,6 +293,8 @@ def test_scripts_run_end_to_end(script, args, tmp_path):
     else:
         assert res["cached"]["n"] > 0 and res["rebuilt"]["n"] == res["cached"]["n"]
         assert res["failures"] == 0 and res["cached_rebuilt_max_rel_diff_du0"] < 1e-4
+        assert res["plant"] == ("torch" if "torch" in args else "scalar")
+        assert res["controller_path"] == "numpy/float batch-1 path"
 
 
 def test_reference_preview_tracks_a_ramp_tighter():
