@@ -1,0 +1,114 @@
+seed: 0
+run_dir: /work/runs/n2_sac_ft_2M
+resume: false
+progress: true
+threads: 1
+student:
+  widths:
+  - 512
+  - 512
+  encode: none
+  activation: relu
+  goal_error: false
+fit:
+  lr: 0.001
+  lr_schedule: cosine
+  lr_min: 1.0e-05
+  batch_size: 2048
+  epochs: 100
+  target_clip: 0.999
+  w_h: 6.0
+  val_frac: 0.1
+  select: last
+  device: auto
+  precision: auto
+  threads: null
+  warm_start: true
+  tube_radius: 0.0
+  tube_weight: 1.0
+  select_every: 5
+  select_episodes: 100
+env:
+  obs_pressure: false
+  obs_sincos: false
+  pressure_model: dynamic
+  max_steps: 500
+  history: 1
+  history_stride: 1
+  history_actions: true
+  compile_plant: true
+  train_plants:
+  - nominal
+labeller:
+  backend: local
+  workers: null
+  chunk_size: 256
+eval:
+  teacher: false
+  final: true
+  export: true
+algo:
+  name: sac_finetune
+  actor_in: /work/runs/n2_bc_paper/checkpoints/bc.pt
+  dataset_in: /work/runs/n2_bc_paper/data/round_0
+  init_log_std: -3.0
+  warmup_updates: 2000
+  frames: 2000000
+  envs: 256
+  batch_size: 4096
+  utd: 0.25
+  lr: 0.0003
+  gamma: 0.99
+  tau: 0.005
+  alpha_init: 0.01
+  critic_widths:
+  - 256
+  - 256
+  buffer_size: 1000000
+  dwell_bonus: 0.0
+  demo_keep: settled
+  log_every: 50000
+  obs_norm: actor
+  collect: stream
+  updates_per_step: 1
+  precision: auto
+  flush_every: 16
+  eval_every: 100000
+  eval_episodes: 200
+  keep_best: false
+  eval_seed: 90000
+  checkpoint_every: 500000
+arm:
+  'n': 2
+task:
+  name: raw
+  sampler: raw
+teacher:
+  name: mpc
+  supported_n:
+  - 1
+  - 2
+  - 3
+  canon: null
+  ik_starts: yaw
+  estimator: false
+  gate_radius: 0.03
+  hysteresis_comp: false
+  horizon: 25
+budget:
+  name: paper
+  demo_episodes: 3400
+  demo_max_steps: 200
+  dagger_rounds: 2
+  dagger_episodes: 1000
+  label_stride: 1
+  epochs: 100
+  round_eval_episodes: 500
+  eval_episodes: 500
+  eval_seeds:
+  - 1000
+  - 2000
+  eval_batch: 500
+  rollout_batch: 500
+  sac_frames: 2000000
+  td3bc_updates: 200000
