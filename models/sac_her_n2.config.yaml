@@ -49,7 +49,7 @@ eval:
   export: true
 algo:
   name: sac_her
-  frames: 5000000
+  frames: 10000000
   envs: 256
   init_random_frames: 2000
   batch_size: 4096
@@ -109,5 +109,5 @@ budget:
   - 2000
   eval_batch: null
   rollout_batch: 500
-  sac_frames: 5000000
+  sac_frames: 10000000
   td3bc_updates: 2000
