@@ -3,8 +3,8 @@ rose from -594 to -51 per episode while settled success fell to 14-15 %).
 
 The actor starts from ``algo.actor_in`` (a student checkpoint, e.g. a DAgger run's
 ``checkpoints/round_k.pt``, or an exported ``.onnx`` such as ``models/n2_dagger_student.onnx``;
-if null, a BC fit on ``algo.dataset_in`` or on fresh teacher demonstrations).  The replay buffer is seeded with ``algo.dataset_in`` (any schema dataset, e.g.
-a DAgger aggregate) when given.  The fresh critics are warmed up for ``algo.warmup_updates``
+if null, a BC fit on ``algo.dataset_in`` or on fresh teacher demonstrations).  The replay buffer
+is seeded with ``algo.dataset_in`` (any schema dataset, e.g. a DAgger aggregate) when given.  The fresh critics are warmed up for ``algo.warmup_updates``
 gradient steps with the actor frozen, then the actor is unfrozen (TorchRL ``SACLoss``, same
 machinery as ``sac_her``).  ``algo.init_log_std`` (default -3) resets the cloned actor's
 exploration noise (``set_log_std``).  ``algo.dwell_bonus`` adds a training-only reward per step inside

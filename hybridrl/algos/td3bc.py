@@ -8,7 +8,8 @@ lambda = alpha / mean|Q|.  ``algo.bc_target``: ``executed`` uses the dataset's e
 (plain TD3+BC), ``teacher`` replaces it by the teacher's label (the critic then evaluates the
 label as if it had been executed: an approximation, exact on teacher demonstrations).
 ``algo.precision``: the losses' forward under bf16 autocast (``auto``/``bf16``; the critics'
-output layers stay float32, ``QNet``) or float32.  ``algo.obs_norm=actor`` (default): the critic applies the actor's input normalization.
+output layers stay float32, ``QNet``) or float32.  ``algo.obs_norm=actor`` (default): the
+critic applies the actor's input normalization.
 ``algo.eval_every``: every this many updates the actor is scored in closed loop on
 ``algo.eval_episodes`` goals of the training-side ``algo.eval_seed`` (the learning curve; the
 returned actor is always the last one, offline RL does not select by online success).
@@ -95,6 +96,10 @@ def run(cfg: dict, ctx: C.Context) -> dict:
         ctx.log("td3bc/eval_success", pt["success"], st["updates"])
         ctx.log("td3bc/eval_collision", pt["collision"], st["updates"])
 
+    def save_state():  # the run state a resume continues from
+        C.torch_save_atomic({"loss": loss.state_dict(), "opt_a": opt_a.state_dict(),
+                             "opt_q": opt_q.state_dict(), "st": st}, ck)
+
     if ctx.resume and ck.exists():
         saved = torch.load(ck, map_location="cpu", weights_only=True)
         loss.load_state_dict(saved["loss"])
@@ -145,13 +150,11 @@ def run(cfg: dict, ctx: C.Context) -> dict:
         st["history"].append(summ)
         for k, v in summ.items():
             ctx.log(f"td3bc/{k}", v, st["updates"])
-        C.torch_save_atomic({"loss": loss.state_dict(), "opt_a": opt_a.state_dict(),
-                             "opt_q": opt_q.state_dict(), "st": st}, ck)
+        save_state()
     bar.close()
     if eval_every and (not st["curve"] or st["curve"][-1]["updates"] < st["updates"]):
         evaluate_now()
-        C.torch_save_atomic({"loss": loss.state_dict(), "opt_a": opt_a.state_dict(),
-                             "opt_q": opt_q.state_dict(), "st": st}, ck)
+        save_state()
     actor.eval()
     path = run_dir / "checkpoints" / "td3bc.pt"
     save_checkpoint(actor, path, {"source": source})

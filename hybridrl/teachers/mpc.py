@@ -575,24 +575,31 @@ class TwoTimescaleMPC:
         if self.observer is not None:
             d_obs = self.observer.update(xd, self._u_prev)
             d_hat = d_obs if d_hat is None else d_hat + d_obs
-        vel = self._reference_velocity(td.numpy())
-        if self._k % self.every == 0:
-            self._ref_vel = vel
-            # reference lengths outside the extension box are projected onto it: beyond it the
-            # Kresling geometry (eq. 1) stiffens without bound and the holding pressure is
-            # meaningless; the joint angles are kept (the QP's collision box then binds)
-            tq = td.clone()
-            tq[:, 1::2] = tq[:, 1::2].clamp(p.L_min, p.L_max)
-            self._outer(xd.numpy(), tq.numpy(), None if d_hat is None else d_hat.numpy())
-            self.last_tau = torch.from_numpy(self._tau.copy())
-            self.last_P_cmd = torch.from_numpy(self._P.copy())
-            self._P_floats = None
-        self._k += 1
+        self._advance(xd.numpy(), td.numpy(), None if d_hat is None else d_hat.numpy())
         mdot = self.pressure_loop.flow(p, xd, self.last_P_cmd)
         u = torch.stack([self.last_tau, mdot], -1).flatten(-2)
         if self.observer is not None:
             self._u_prev = u
         return u.to(dtype=x.dtype, device=x.device)
+
+    def _advance(self, xn: np.ndarray, tn: np.ndarray, d_hat: np.ndarray | None) -> None:
+        """The step both ``act`` paths share (numpy float64): the reference velocity and, on
+        every ``every``-th call, the outer step, whose held commands become ``last_tau`` and
+        ``last_P_cmd``.  xn [B, 6N], tn [B, 2N], d_hat [B, 2N] or None."""
+        p = self.p
+        vel = self._reference_velocity(tn)
+        if self._k % self.every == 0:
+            self._ref_vel = vel
+            # reference lengths outside the extension box are projected onto it: beyond it the
+            # Kresling geometry (eq. 1) stiffens without bound and the holding pressure is
+            # meaningless; the joint angles are kept (the QP's collision box then binds)
+            tq = tn.copy()
+            np.clip(tq[:, 1::2], p.L_min, p.L_max, out=tq[:, 1::2])
+            self._outer(xn, tq, d_hat)
+            self.last_tau = torch.from_numpy(self._tau.copy())
+            self.last_P_cmd = torch.from_numpy(self._P.copy())
+            self._P_floats = None  # the batch-1 path's float copies are stale
+        self._k += 1
 
     def _float_step(self, x: torch.Tensor, target: torch.Tensor) -> bool:
         """Whether this call takes the batch-1 path: one float64 CPU arm without autograd, no
@@ -614,16 +621,7 @@ class TwoTimescaleMPC:
         tn = target.detach().numpy()
         if tn.dtype != np.float64:
             tn = tn.astype(np.float64)
-        vel = self._reference_velocity(tn)
-        if self._k % self.every == 0:
-            self._ref_vel = vel
-            tq = tn.copy()  # lengths projected onto the box, as on the torch path
-            np.clip(tq[:, 1::2], p.L_min, p.L_max, out=tq[:, 1::2])
-            self._outer(xn, tq, None)
-            self.last_tau = torch.from_numpy(self._tau.copy())
-            self.last_P_cmd = torch.from_numpy(self._P.copy())
-            self._P_floats = None
-        self._k += 1
+        self._advance(xn, tn, None)
         if self._P_floats is None:  # the held commands as floats, once per outer step
             self._P_floats, self._tau_floats = self._P[0].tolist(), self._tau[0].tolist()
         mdot = self.pressure_loop.flow_floats(p, xn[0].tolist(), self._P_floats)

@@ -420,8 +420,9 @@ class StageQP:
             for k in ("s_bl", "s_bu", "s_u"):  # PIQP reports 1e30 as an infinite bound's slack
                 kkt[k][kkt[k] >= 1e29] = np.inf
             kkt.update(self._data_copy())
-        return QPSolution(True, "solved", du, dx, sl, info.iter, math.nan, math.nan,
-                          info.setup_time, info.update_time, info.solve_time, kkt=kkt)
+        return QPSolution(True, "solved", du, dx, sl, iterations=info.iter,
+                          t_setup=info.setup_time, t_update=info.update_time,
+                          t_solve=info.solve_time, kkt=kkt)
 
     def _solve_qpsolvers(self) -> QPSolution:
         import qpsolvers
