@@ -255,8 +255,8 @@ def export(actor: StudentActor, path_stem, metadata: dict | None = None,
     of the .pt2 archive, ``metadata_props`` of the ONNX model).  Both are made from one
     ExportedProgram (the ONNX file by torch's dynamo exporter, opset 18), so neither goes
     through TorchScript, which torch 2.13 deprecates.  int8: also write ``<stem>_int8.onnx``,
-    ONNX Runtime's dynamic int8 quantization of the weights (score it in closed loop before
-    using it).  Returns {"pt2", "onnx", "json"} paths (and "onnx_int8").
+    ONNX Runtime's dynamic int8 quantization of the weights, 7-bit range so that it is right on
+    CPUs without VNNI (``hybridrl.quantize``; score it in closed loop before using it).  Returns {"pt2", "onnx", "json"} paths (and "onnx_int8").
     """
     stem = Path(path_stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
@@ -284,17 +284,17 @@ def export(actor: StudentActor, path_stem, metadata: dict | None = None,
     if int8:
         import logging
 
-        from onnxruntime.quantization import QuantType, quantize_dynamic
+        from .quantize import WEIGHT_RANGE, quantize_dynamic_portable
 
         q = stem.parent / f"{stem.name}_int8.onnx"
-        q_meta = json.dumps({**meta, "quantization": "dynamic int8 weights (onnxruntime)"},
-                            sort_keys=True, default=str)
+        q_meta = json.dumps({**meta, "quantization": "dynamic int8 weights per channel "
+                             f"(onnxruntime), {WEIGHT_RANGE}"}, sort_keys=True, default=str)
 
         def write_q(p):
             level = logging.getLogger().level
             logging.getLogger().setLevel(logging.ERROR)  # its pre-processing advice
             try:
-                quantize_dynamic(str(ox), str(p), weight_type=QuantType.QInt8)
+                quantize_dynamic_portable(ox, p)
             finally:
                 logging.getLogger().setLevel(level)
             _write_onnx_metadata(p, q_meta)

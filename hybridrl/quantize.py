@@ -8,6 +8,15 @@ Variants (``VARIANTS``):
 
 * ``int8_dynamic``: per-channel int8 weights, activations quantized per call from their own
   range (ONNX Runtime ``quantize_dynamic``; MatMulInteger).  No calibration.
+
+Every int8 variant stores its weights in the 7-bit range (ONNX Runtime's ``reduce_range``,
+recorded as ``weight_range`` in the metadata).  On an x86 CPU without VNNI (AVX2 only, e.g. AMD
+Zen 3) ONNX Runtime multiplies u8 activations by s8 weights with ``vpmaddubsw``, whose 16-bit
+pair sums saturate at 255 * 127 * 2 > 32767; full-range weights then give actions 0.46 away from
+the float network (a [128, 128] student, tests/test_policy_export.py), where the VNNI and AMX
+kernels accumulate in 32 bits and are exact.  With 7-bit weights no pair sum can saturate, so
+the same file is right on every x86 CPU (measured on AVX2: max action gap 0.023 against 0.46;
+u8 x u8 weights gave 0.021 but run a slower kernel on VNNI CPUs).
 * ``int8_static``: per-channel int8 weights and int8 activations with ranges calibrated on
   observations the policy meets (QDQ format, ``quantize_static``, MinMax or Percentile).  Only
   the linear layers are quantized: the input normalization, the (sin, cos) encoding, the goal
@@ -40,6 +49,18 @@ from pathlib import Path
 import numpy as np
 
 VARIANTS = ("int8_dynamic", "int8_static", "fp32_folded")
+WEIGHT_RANGE = "7-bit (reduce_range: no 16-bit saturation without VNNI)"
+
+
+def quantize_dynamic_portable(onnx_in, onnx_out, per_channel: bool = True,
+                              nodes_to_exclude=()) -> None:
+    """ONNX Runtime's dynamic int8 quantization with 7-bit weights (module docstring: exact on
+    CPUs without VNNI as well as with it).  onnx_in / onnx_out: paths."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    quantize_dynamic(str(onnx_in), str(onnx_out), per_channel=per_channel, reduce_range=True,
+                     weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"],
+                     nodes_to_exclude=list(nodes_to_exclude))
 CALIB_METHODS = ("minmax", "percentile")
 
 
@@ -75,7 +96,7 @@ def quantize(onnx_in, onnx_out, variant: str, calib_obs: np.ndarray | None = Non
     """
     import onnx
     from onnxruntime.quantization import (CalibrationMethod, QuantFormat, QuantType,
-                                          quantize_dynamic, quantize_static)
+                                          quantize_static)
 
     from .policy import _atomic_file, _write_onnx_metadata
 
@@ -108,8 +129,8 @@ def quantize(onnx_in, onnx_out, variant: str, calib_obs: np.ndarray | None = Non
                              source=onnx_in.name)
     exclude = sorted(({linear[0]} if "first" in keep_fp32 else set())
                      | ({linear[-1]} if "last" in keep_fp32 else set()))
-    record = {"variant": variant, "weights": "int8 per channel", "source": onnx_in.name,
-              "runtime": "onnxruntime", "float_layers": exclude}
+    record = {"variant": variant, "weights": "int8 per channel", "weight_range": WEIGHT_RANGE,
+              "source": onnx_in.name, "runtime": "onnxruntime", "float_layers": exclude}
     level = logging.getLogger().level
     logging.getLogger().setLevel(logging.ERROR)  # ONNX Runtime's pre-processing advice
     try:
@@ -118,9 +139,8 @@ def quantize(onnx_in, onnx_out, variant: str, calib_obs: np.ndarray | None = Non
 
             def write(p):
                 # the dynamic quantizer splits a Gemm into <name>_MatMul + <name>_Add first
-                quantize_dynamic(str(onnx_in), str(p), per_channel=True,
-                                 weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"],
-                                 nodes_to_exclude=exclude + [f"{e}_MatMul" for e in exclude])
+                quantize_dynamic_portable(onnx_in, p, nodes_to_exclude=exclude
+                                          + [f"{e}_MatMul" for e in exclude])
         else:
             if calib_obs is None or len(calib_obs) < 64:
                 raise ValueError("int8_static needs calib_obs: at least 64 observations [M, D]")
@@ -143,7 +163,7 @@ def quantize(onnx_in, onnx_out, variant: str, calib_obs: np.ndarray | None = Non
                                 activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
                                 op_types_to_quantize=["MatMul", "Gemm"],
                                 nodes_to_exclude=exclude, calibrate_method=method,
-                                extra_options=extra)
+                                reduce_range=True, extra_options=extra)
 
         def write_all(p):
             write(p)
@@ -157,4 +177,4 @@ def quantize(onnx_in, onnx_out, variant: str, calib_obs: np.ndarray | None = Non
     return record
 
 
-__all__ = ["CALIB_METHODS", "VARIANTS", "quantize"]
+__all__ = ["CALIB_METHODS", "VARIANTS", "WEIGHT_RANGE", "quantize", "quantize_dynamic_portable"]
