@@ -41,6 +41,7 @@ from tqdm import tqdm
 from hybridrl.plant import bodies, gravity, presets, split_state, step
 from hybridrl.plant.integrate import compiled_step
 from hybridrl.plant.linearize import equilibrium_state
+from hybridrl.sysinfo import cpu_info
 
 MUJOCO_DT = 1e-3  # s, MuJoCo timestep (the reference's substep)
 MUJOCO_MIN = (3, 2, 7)  # mujoco.rollout takes one MjData per thread from 3.2.7 on
@@ -303,7 +304,8 @@ def main():
     batches = sorted(extra | {args.batch})
     out = {"n": p.n, "threads": torch.get_num_threads(), "dtype": args.dtype, "dt_s": p.dt,
            "substeps": p.substeps, "rigid_every": p.rigid_every, "batch": args.batch,
-           "cpus": os.cpu_count(), "load_avg_start": [round(v, 2) for v in os.getloadavg()]}
+           "cpus": os.cpu_count(), "cpu": cpu_info(),
+           "load_avg_start": [round(v, 2) for v in os.getloadavg()]}
     try:
         import hybridrl.envs  # noqa: F401
         have_env = not args.no_env

@@ -49,6 +49,7 @@ def main(argv=None) -> int:
 
     from hybridrl.algos.fitting import cpu_has_bf16, fit_threads, train_step
     from hybridrl.policy import StudentActor
+    from hybridrl.sysinfo import cpu_info
 
     cores = os.cpu_count() or 1
     threads = sorted(set(a.threads or [1, cores]))
@@ -82,7 +83,7 @@ def main(argv=None) -> int:
                 cpu[c].append(c1 - c0)
     out = {"n": a.n, "widths": a.widths, "encode": a.encode, "batch": a.batch,
            "steps": a.steps, "repeats": a.repeats, "cores": cores,
-           "torch": torch.__version__, "cpu_bf16": cpu_has_bf16()}
+           "torch": torch.__version__, "cpu_bf16": cpu_has_bf16(), "cpu": cpu_info()}
     n_samples = a.steps * a.batch
     for (p, t) in cells:
         k = f"{p}_{t}t"

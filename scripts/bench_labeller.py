@@ -25,6 +25,7 @@ import torch
 
 from hybridrl.envs import HybridArmEnv
 from hybridrl.plant import presets
+from hybridrl.sysinfo import cpu_info
 from hybridrl.teachers.goal_teacher import TeacherFactory, make_teacher_policy
 from hybridrl.teachers.labeller import Labeller
 
@@ -61,7 +62,7 @@ def main(argv=None):
     p = presets(a.n)
     x, qg = states(p, a.states, a.seed)
     fac = TeacherFactory(p.to_dict(), {"name": "mpc"})
-    out = {"n": a.n, "states": len(x), "cpus": os.cpu_count(),
+    out = {"n": a.n, "states": len(x), "cpus": os.cpu_count(), "cpu": cpu_info(),
            "load_avg_1min": os.getloadavg()[0]}
     _, first = np.unique(qg, axis=0, return_index=True)  # one row per goal
     out["goals"] = len(first)

@@ -51,6 +51,7 @@ from hybridrl.plant.kinematics import collision_potential, touching_angle
 from hybridrl.plant.linearize import equilibrium_state, holding_inputs
 from hybridrl.plant.params import presets
 from hybridrl.plant.scalar import scalar_step
+from hybridrl.sysinfo import cpu_info
 from hybridrl.teachers.mpc import TwoTimescaleMPC
 
 
@@ -212,6 +213,7 @@ def main():
         met_wall=bool(cached.get("n") and cached["median_ms"] < 1.0 and cached["p95_ms"] < 2.0),
         met_cpu=bool(cached.get("n") and cached["cpu"]["median_ms"] < 1.0 and cached["cpu"]["p95_ms"] < 2.0),
         load_avg_1min=os.getloadavg()[0], cpus=os.cpu_count(), machine=platform.processor() or platform.machine(),
+        cpu=cpu_info(),
         kkt_solver="sparse_multistage", threads=1, solver_settings=settings, plant=a.plant,
         controller_path="numpy/float batch-1 path" if mpc._float_step(x, tgt) else "torch path",
     )
@@ -252,7 +254,7 @@ def markdown(r):
     lines = [
         f"Outer-solve time, N = {r['n']}, H = {r['horizon']}, one thread, {c['n']} hot-path solves "
         f"from {r['episodes']} closed-loop runs (load average {r['load_avg_1min']:.1f} on "
-        f"{r['cpus']} cores); plant stepped by the {r['plant']} path "
+        f"{r['cpus']} cores, {(r.get('cpu') or {}).get('model')}); plant stepped by the {r['plant']} path "
         f"({'plant.scalar.scalar_step' if r['plant'] == 'scalar' else 'hybridrl.plant.step, batch 1'}), "
         f"controller on its {r['controller_path']}.",
         "",

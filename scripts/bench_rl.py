@@ -48,6 +48,7 @@ def main(argv=None) -> int:
         ap.error(f"--updates-per-step={a.updates_per_step} must be > 0")
 
     from hybridrl.config import compose
+    from hybridrl.sysinfo import cpu_info
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from train import run_pipeline
@@ -71,7 +72,7 @@ def main(argv=None) -> int:
     hist = [h for h in tr.get("history", []) if h.get("updates_per_s", 0) > 0]
     out = {"n": a.n, "envs": a.envs, "batch": a.batch, "updates_per_step": a.updates_per_step,
            "precision": tr["precision"], "threads": a.threads, "frames": tr["frames"],
-           "windows_steady": len(hist)}
+           "windows_steady": len(hist), "cpu": cpu_info()}
     if hist:
         fps = statistics.median(h["frames_per_s"] for h in hist)
         ups = statistics.median(h["updates_per_s"] for h in hist)

@@ -135,6 +135,7 @@ def main(argv=None):
     from hybridrl.plant import presets
     from hybridrl.policy import load_policy
     from hybridrl.quantize import quantize
+    from hybridrl.sysinfo import cpu_info
 
     src = Path(cfg["policy"])
     try:
@@ -228,7 +229,7 @@ def main(argv=None):
     print(f"recommended: {rec_name or 'none (every variant loses more than max_drop points)'}",
           file=sys.stderr)
     out = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in cfg.items()},
-           "n": n, "task": task, "rows": rows, "recommended": rec_name,
+           "n": n, "task": task, "rows": rows, "recommended": rec_name, "cpu": cpu_info(),
            "wall_seconds": time.perf_counter() - t_start,
            "command": "python scripts/quantize.py " + " ".join(sys.argv[1:] if argv is None
                                                                else argv)}

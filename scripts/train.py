@@ -136,6 +136,7 @@ def run_pipeline(cfg: dict, run_dir: str | Path, teacher_api=None) -> dict:
     from hybridrl.algos import ALGOS
     from hybridrl.algos.common import export_student, final_evaluation, write_json
     from hybridrl.policy import config_hash
+    from hybridrl.sysinfo import cpu_info
 
     validate(cfg)
     if cfg.get("threads"):
@@ -177,7 +178,7 @@ def run_pipeline(cfg: dict, run_dir: str | Path, teacher_api=None) -> dict:
         summary = {"algo": cfg["algo"]["name"], "arm": cfg["arm"]["n"], "task": cfg["task"]["name"],
                    "teacher": cfg["teacher"]["name"], "profile": cfg["budget"].get("name"),
                    "seed": cfg["seed"], "config_hash": config_hash(cfg), "run_dir": str(run_dir),
-                   "train_seconds": t_train, **out}
+                   "train_seconds": t_train, "cpu": cpu_info(), **out}
         if out.get("policy_wrapper") == "joint":
             summary["evaluation_note"] = ("joint-space goals: the student's input is not the "
                                           "env observation; see joint_goal_eval")
@@ -286,7 +287,9 @@ def human_summary(summary: dict) -> str:
                      f"{100 * r['high']:.1f}] on {n} goals ({seeds}); collisions {kc} of {n}")
     w = summary.get("wall_seconds")
     if w is not None:
-        lines.append(f"  wall time {int(w // 60)} min {int(w % 60)} s")
+        cpu = summary.get("cpu") or {}
+        on = f" on {cpu.get('model')}, {cpu.get('usable_cpus')} CPUs" if cpu else ""
+        lines.append(f"  wall time {int(w // 60)} min {int(w % 60)} s{on}")
     ex = summary.get("export") or {}
     if ex.get("onnx"):
         lines.append(f"  export: {ex.get('onnx')} (and {ex.get('pt2')}, {ex.get('json')})")

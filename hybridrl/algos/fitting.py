@@ -44,6 +44,7 @@ from tensordict import TensorDict
 
 from ..data import schema as S
 from ..policy import StudentActor
+from ..sysinfo import cpu_info
 from .runfiles import torch_save_atomic
 
 PRECISIONS = ("auto", "bf16", "fp32")
@@ -54,14 +55,9 @@ PRECISIONS = ("auto", "bf16", "fp32")
 # ----------------------------------------------------------------------------------------------
 def cpu_has_bf16() -> bool:
     """True when this CPU multiplies bf16 natively (AMX tiles or AVX512-BF16): the flags of
-    /proc/cpuinfo (Linux), else oneDNN's own check."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-        return ("amx_bf16" in flags) or ("avx512_bf16" in flags)
-    except OSError:
-        return bool(getattr(torch.backends.mkldnn, "is_available", lambda: False)()) and \
-            hasattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported") and \
-            bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    /proc/cpuinfo (Linux), else oneDNN's own check (``hybridrl.sysinfo.cpu_info``'s
+    ``bf16_fast``)."""
+    return cpu_info()["bf16_fast"]
 
 
 def resolve_precision(precision: str, device: torch.device) -> str:

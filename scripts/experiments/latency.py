@@ -67,6 +67,7 @@ import bench_policy  # noqa: E402  (scripts/bench_policy.py: the students' laten
 from hybridrl.plant import presets, step  # noqa: E402
 from hybridrl.plant.linearize import equilibrium_state  # noqa: E402
 from hybridrl.policy import StudentActor, actor_from_onnx, export, load_policy  # noqa: E402
+from hybridrl.sysinfo import cpu_info  # noqa: E402
 from hybridrl.teachers.lqr import LQR  # noqa: E402
 from hybridrl.teachers.pid import DecoupledPID  # noqa: E402
 
@@ -379,8 +380,10 @@ def main(argv=None):
 
 
 def _finish(res: dict, out, t_start: float) -> dict:
-    """Stamp the end load and wall time, write ``res`` to ``out`` and print it as JSON."""
+    """Stamp the end load, the CPU (``cpu_info``) and wall time, write ``res`` to ``out`` and
+    print it as JSON."""
     res["load_avg_end"] = list(os.getloadavg())
+    res["cpu"] = cpu_info()
     res["wall_seconds"] = time.perf_counter() - t_start
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
