@@ -36,6 +36,21 @@ INFO_FLAGS = ("settled", "collision", "collision_adjacent", "collision_non_adjac
 DIST = "dist"
 
 
+# The measured-state noise model at ``sensor_noise=1`` (S scales every entry; S = 0: exact
+# measurements).  Values for hardware of this class (docs/model.md, "Sensor noise"):
+#  * theta: 14-bit absolute magnetic joint encoder (AS5048A class), quantized to 2 pi / 2^14;
+#  * theta_dot: the velocity an encoder difference over one 5 ms step gives, whose error is the
+#    difference of two uniform quantization errors (std Delta_theta / (dt sqrt 6) = 0.031 rad/s),
+#    as white Gaussian noise;
+#  * L: a 12-bit reading of the 25 mm stroke (linear potentiometer / magnetic linear encoder),
+#    quantized to 25 mm / 2^12 = 6.1 um;  L_dot: its one-step difference, 0.5 mm/s std;
+#  * P: a 100 kPa-range piezoresistive gauge sensor (Honeywell ABP class), 0.1 % of its span
+#    (100 Pa) white noise.
+# The Bouc-Wen state z is not measured (no observation carries it).
+SENSOR_NOISE = {"theta_lsb": 2 * math.pi / 2**14, "theta_dot_std": 0.031,
+                "L_lsb": 0.025 / 2**12, "L_dot_std": 5e-4, "P_std": 100.0}
+
+
 def default_state_bounds(p: ArmParams) -> dict:
     """Physical bounds beyond which a state counts as diverged (SI units).
 
@@ -163,6 +178,16 @@ class HybridArmEnv(EnvBase):
         history_actions: the frames carry the action applied (default) or the state alone.
         compile_plant: step the plant with ``plant.integrate.compiled_step`` (torch.compile;
             the first step compiles, tens of seconds; about 2.6x the eager plant at batch 4096).
+        payload_step: env step K at which ``params.payload`` attaches (a load picked up during
+            the motion); before it the plant is ``params`` without the payload, and episodes
+            start at home at rest on that unloaded plant.  0 (default): loaded from the start.
+        sensor_noise: S, the scale of the measurement noise model ``SENSOR_NOISE`` applied to
+            what the policy sees (the observation's x_slow, p_ee from the measured joints, P and
+            ``obs_state``); reward, distance, settling and collisions stay those of the true
+            state.  0 (default): exact measurements.
+        obs_state: append the measured plant state [theta, theta_dot, L, L_dot, P] per segment
+            (5N, SI units; layout key ``x_meas``) to the observation: what an observer in the
+            policy's loop needs (``hybridrl.robust``).
     """
 
     batch_locked = True
@@ -175,7 +200,8 @@ class HybridArmEnv(EnvBase):
                  tol: float = 0.010, settle_steps: int = 20, collision_margin: float = 0.15,
                  state_bounds: dict | None = None, pressure_model: str = "dynamic",
                  history: int = 1, history_stride: int = 1, history_actions: bool = True,
-                 compile_plant: bool = False):
+                 compile_plant: bool = False, payload_step: int = 0, sensor_noise: float = 0.0,
+                 obs_state: bool = False):
         if isinstance(params, bool) or not isinstance(params, (int, ArmParams)):
             raise TypeError(f"params must be an ArmParams or an int N, got {type(params).__name__}")
         p = presets(params) if isinstance(params, int) else params
@@ -200,6 +226,14 @@ class HybridArmEnv(EnvBase):
         for name, v in (("history", history), ("history_stride", history_stride)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}={v!r} must be an integer >= 1")
+        if isinstance(payload_step, bool) or not isinstance(payload_step, int) or payload_step < 0:
+            raise ValueError(f"payload_step={payload_step!r} must be an integer >= 0 (env steps)")
+        if not (isinstance(sensor_noise, (int, float)) and math.isfinite(sensor_noise)
+                and sensor_noise >= 0):
+            raise ValueError(f"sensor_noise={sensor_noise!r} must be a finite number >= 0")
+        if sensor_noise > 0 and history > 1:
+            raise ValueError(f"sensor_noise={sensor_noise!r} with history={history}: history "
+                             "frames carry the true state; use one or the other")
         if pressure_model == "ideal" and action_mode != "normalized":
             raise ValueError("pressure_model='ideal' commands pressure directly and needs "
                              f"action_mode='normalized' (got {action_mode!r})")
@@ -209,6 +243,14 @@ class HybridArmEnv(EnvBase):
         self.compile_plant = bool(compile_plant)
         # the plant step: eager, or compiled on the first step (``plant.integrate.CompiledStep``)
         self._plant_step = compiled_step(p) if self.compile_plant else partial(plant_step, p)
+        self.payload_step = int(payload_step) if p.payload > 0 else 0
+        self.sensor_noise = float(sensor_noise)
+        self.obs_state = bool(obs_state)
+        p_start = p  # the plant episodes start on (its home equilibrium)
+        if self.payload_step > 0:
+            p_start = p.replace(payload=0.0)
+            self._plant_step_unloaded = compiled_step(p_start) if self.compile_plant \
+                else partial(plant_step, p_start)
         self.action_mode = action_mode
         self.dtype = dtype
         self.max_steps = max_steps
@@ -235,7 +277,7 @@ class HybridArmEnv(EnvBase):
         # home: theta = 0, L = L_rest, at rest with the holding pressures (float64, then cast)
         q_home = torch.zeros(p.nq, dtype=torch.float64)
         q_home[1::2] = p.L_rest
-        x_home, u_home = equilibrium_state(p, q_home)
+        x_home, u_home = equilibrium_state(p_start, q_home)
         kw = dict(dtype=dtype, device=self.device)
         self.x_home = x_home.to(**kw)
         self.q_home = q_home.to(**kw)
@@ -267,6 +309,9 @@ class HybridArmEnv(EnvBase):
             end += n
         if self.history > 1:
             out["history"] = slice(end, end + (self.history - 1) * self.frame_dim)
+            end += (self.history - 1) * self.frame_dim
+        if self.obs_state:
+            out["x_meas"] = slice(end, end + 5 * n)
         return out
 
     @property
@@ -341,18 +386,44 @@ class HybridArmEnv(EnvBase):
             return self._slow_obs(x)
         return torch.cat([self._slow_obs(x), (a / self._a_scale).to(x.dtype)], -1)
 
+    def _measure(self, x: torch.Tensor) -> torch.Tensor:
+        """The measured state [B, 6N] of the true state x: ``SENSOR_NOISE`` scaled by
+        ``sensor_noise`` (module docstring; z is returned as it is but never observed)."""
+        S = self.sensor_noise
+        if S == 0:
+            return x
+        n, c = self.params.n, SENSOR_NOISE
+        s = x.unflatten(-1, (n, 6))
+
+        def noise(std):
+            return S * std * torch.randn(s.shape[:-1], generator=self.rng, dtype=x.dtype,
+                                         device=x.device)
+
+        def quantize(v, lsb):
+            return torch.round(v / (S * lsb)) * (S * lsb)
+
+        m = torch.stack([quantize(s[..., 0], c["theta_lsb"]), s[..., 1] + noise(c["theta_dot_std"]),
+                         quantize(s[..., 2], c["L_lsb"]), s[..., 3] + noise(c["L_dot_std"]),
+                         s[..., 4] + noise(c["P_std"]), s[..., 5]], -1)
+        return m.flatten(-2)
+
     def _observe(self, x: torch.Tensor, goal: torch.Tensor, hist: torch.Tensor | None = None):
         """x: [B, 6N], goal: [B, 3], hist: [B, (H-1)s, F] (history > 1) -> (observation [B, D],
-        p_ee [B, 3], q [B, 2N])."""
+        p_ee [B, 3], q [B, 2N]) of the true state; the observation is built from its
+        measurement (``_measure``)."""
         p = self.params
         q = self._q(x)
         p_ee = forward_kinematics(p, q)
-        parts = [self._slow_obs(x), p_ee, goal]
+        xm = self._measure(x)
+        p_ee_m = p_ee if xm is x else forward_kinematics(p, self._q(xm))
+        parts = [self._slow_obs(xm), p_ee_m, goal]
         if self.obs_pressure:
-            parts.append(x[..., 4::6] / p.P_max)
+            parts.append(xm[..., 4::6] / p.P_max)
         if self.history > 1:
             s = self.history_stride
             parts.append(hist[:, s - 1::s].flatten(1))
+        if self.obs_state:
+            parts.append(xm.unflatten(-1, (p.n, 6))[..., :5].flatten(-2))
         return torch.cat(parts, -1), p_ee, q
 
     def _in_bounds(self, x: torch.Tensor) -> torch.Tensor:
@@ -459,7 +530,20 @@ class HybridArmEnv(EnvBase):
             u = torch.stack([tau, torch.zeros_like(tau)], -1).flatten(-2)
         else:
             u = self._plant_input(x_safe, a)
-        x_new = self._plant_step(x_safe, u)
+        if self.payload_step > 0:
+            # the payload attaches at env step payload_step: envs before it step the unloaded plant
+            loaded = (td.get(EPISODE_STEP).squeeze(-1) >= self.payload_step)
+            if bool(loaded.all()):
+                x_new = self._plant_step(x_safe, u)
+            elif not bool(loaded.any()):
+                x_new = self._plant_step_unloaded(x_safe, u)
+            else:
+                x_new = torch.empty_like(x_safe)
+                i1, i0 = loaded.nonzero().flatten(), (~loaded).nonzero().flatten()
+                x_new[i1] = self._plant_step(x_safe[i1], u[i1])
+                x_new[i0] = self._plant_step_unloaded(x_safe[i0], u[i0])
+        else:
+            x_new = self._plant_step(x_safe, u)
         if P_cmd is not None:
             x_new = x_new.clone()
             x_new[..., 4::6] = P_cmd

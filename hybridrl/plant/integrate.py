@@ -90,7 +90,9 @@ def _bouc_wen(beta: float, z: torch.Tensor, dpsi: torch.Tensor, one=None) -> tor
     """
     if one is None:
         one = _consts_one(z.dtype, z.device)
-    s = torch.copysign(one, dpsi)
+    # s = sign(dpsi) with s = +1 at dpsi = 0 (where z is returned unchanged for either sign:
+    # s w_new = s s z), written as a where so that the ONNX exporter has an op for it
+    s = torch.where(dpsi < 0, -one, one)
     w = s * z
     w_lin = torch.addcmul(w, dpsi, s, value=2.0 * beta)
     wp = w.clamp_min(0.0)

@@ -52,6 +52,8 @@ channels (a load beyond the actuator cannot be rejected) and +-A P_max on bellow
 
 from __future__ import annotations
 
+from functools import partial
+
 import torch
 
 from ..plant.dynamics import mass_matrix
@@ -59,6 +61,45 @@ from ..plant.integrate import step as plant_step
 from ..plant.params import ArmParams
 
 CHANNELS = ("joints", "all")
+
+
+def observer_update(p: ArmParams, d_hat, x_prev, u_prev, x, mask, gain, lim, jump_limit: float,
+                    dt: float, step_fn):
+    """One update of the observer (module docstring), as a pure function of tensors.
+
+    d_hat: [B, 2N] estimate, x_prev: [B, 6N] state of the previous call, u_prev: [B, 2N] input
+    applied since, x: [B, 6N] measured state now; mask, gain, lim: [2N] (channels, dt / T_o,
+    limits); step_fn(x, u) -> x': the nominal model's step.  Returns the new d_hat [B, 2N].
+    ``DisturbanceObserver`` and the exported robust policy (``hybridrl.robust``) both call it.
+    """
+    # the prediction carries the current estimate (joints: added to the torque input;
+    # bellows: as the pressure A^-1 d_hat_L that exerts it, eq. 5's A_i P_i), so that
+    # the residual is the estimate's error and vanishes at the true constant load: a
+    # plain one-step residual is biased (about half the load on the bellows, through
+    # their crease and air-spring modes, and the channels leak into one another through
+    # M).  The plant saturates the torque input at tau_max (``plant.integrate.step``)
+    # where a load does not: the part of tau + d_hat beyond the limit is added back to
+    # the residual to first order, so the estimate does not wind up at the limit
+    d = d_hat * mask
+    x0 = x_prev.clone()
+    x0[:, 4::6] += d[:, 1::2] / p.area
+    u0 = u_prev.clone()
+    tau_aug = u0[:, 0::2] + d[:, 0::2]
+    u0[:, 0::2] = tau_aug.clamp(-p.tau_max, p.tau_max)
+    x_pred = step_fn(x0, u0)
+    s, sp = x.unflatten(-1, (p.n, 6)), x_pred.unflatten(-1, (p.n, 6))
+    qd = torch.stack([s[..., 1], s[..., 3]], -1).flatten(-2)       # measured q'_k
+    qd_pred = torch.stack([sp[..., 1], sp[..., 3]], -1).flatten(-2)  # nominal model's
+    q = torch.stack([s[..., 0], s[..., 2]], -1).flatten(-2)
+    M = mass_matrix(p, q)  # eq. (5)
+    r = (M @ (qd - qd_pred).unsqueeze(-1)).squeeze(-1) / dt
+    corr = torch.stack([tau_aug - u0[:, 0::2], torch.zeros_like(tau_aug)], -1).flatten(-2)
+    r = r + corr  # the saturated part, on the joint channels (no in-place write: exportable)
+    innov = r * mask  # tau_ext - d_hat to first order
+    ok = torch.isfinite(r).all(-1) & (r.abs() <= jump_limit * lim).all(-1)
+    step = gain * torch.where(ok.unsqueeze(-1), innov, torch.zeros_like(innov))
+    d = d_hat + step
+    return torch.maximum(torch.minimum(d, lim), -lim)
 
 
 class DisturbanceObserver:
@@ -124,32 +165,8 @@ class DisturbanceObserver:
             self.reset(x.shape[0])
         xd = x.detach().to(torch.float64)
         if self._x_prev is not None and u_prev is not None:
-            # the prediction carries the current estimate (joints: added to the torque input;
-            # bellows: as the pressure A^-1 d_hat_L that exerts it, eq. 5's A_i P_i), so that
-            # the residual is the estimate's error and vanishes at the true constant load: a
-            # plain one-step residual is biased (about half the load on the bellows, through
-            # their crease and air-spring modes, and the channels leak into one another through
-            # M).  The plant saturates the torque input at tau_max (``plant.integrate.step``)
-            # where a load does not: the part of tau + d_hat beyond the limit is added back to
-            # the residual to first order, so the estimate does not wind up at the limit
-            d = self._d * self._mask
-            x0 = self._x_prev.clone()
-            x0[:, 4::6] += d[:, 1::2] / p.area
-            u0 = u_prev.detach().to(torch.float64).clone()
-            tau_aug = u0[:, 0::2] + d[:, 0::2]
-            u0[:, 0::2] = tau_aug.clamp(-p.tau_max, p.tau_max)
-            x_pred = plant_step(p, x0, u0)
-            s, sp = xd.unflatten(-1, (p.n, 6)), x_pred.unflatten(-1, (p.n, 6))
-            qd = torch.stack([s[..., 1], s[..., 3]], -1).flatten(-2)       # measured q'_k
-            qd_pred = torch.stack([sp[..., 1], sp[..., 3]], -1).flatten(-2)  # nominal model's
-            q = torch.stack([s[..., 0], s[..., 2]], -1).flatten(-2)
-            M = mass_matrix(p, q)  # eq. (5)
-            r = (M @ (qd - qd_pred).unsqueeze(-1)).squeeze(-1) / self.dt
-            r[:, 0::2] += tau_aug - u0[:, 0::2]
-            innov = r * self._mask  # tau_ext - d_hat to first order
-            ok = torch.isfinite(r).all(-1) & (r.abs() <= self.jump_limit * self._lim).all(-1)
-            step = self._gain * torch.where(ok.unsqueeze(-1), innov, torch.zeros_like(innov))
-            d = self._d + step
-            self._d = torch.maximum(torch.minimum(d, self._lim), -self._lim)
+            self._d = observer_update(p, self._d, self._x_prev, u_prev.detach().to(torch.float64),
+                                      xd, self._mask, self._gain, self._lim, self.jump_limit,
+                                      self.dt, partial(plant_step, p))
         self._x_prev = xd.clone()
         return self._d
