@@ -8,6 +8,7 @@ import torch
 
 from hybridrl.plant import presets, step
 from hybridrl.plant.dynamics import rigid_terms
+from hybridrl.plant.linearize import equilibrium_state
 from hybridrl.plant.scalar import scalar_step
 
 from test_integrate import _perturbed_states
@@ -48,6 +49,41 @@ def test_scalar_step_follows_the_torch_step_through_the_stops(n):
     err = ((got - xt).abs() / scale).max()
     assert err < 1e-9, f"scalar step differs from the torch step by {float(err):.2e} (scaled)"
     assert (got[:2, 2::6] > p.L_max - 2e-4).all()  # held on the upper stop
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_scalar_step_matches_the_torch_step_at_many_states(n):
+    """One step from 300 states near home (theta = 0, L = L_rest, holding pressures) with noise
+    on every component, z in [-0.5, 0.5] and inputs anywhere in (a few beyond) the limits; in
+    the last 100 states each bellows is at random on L_min or L_max moving into it, or free.
+    The float64 torch step to round-off, component by component."""
+    p = presets(n)
+    g = torch.Generator().manual_seed(100 + n)
+    B, F64 = 300, torch.float64
+    q = torch.zeros(p.nq, dtype=F64)
+    q[1::2] = p.L_rest
+    x0, u0 = equilibrium_state(p, q)
+    x, u = x0.repeat(B, 1), u0.repeat(B, 1)
+    noise = torch.tensor([1e-2, 1e-2, 1e-3, 1e-2, 1e3, 0.0] * n, dtype=F64)
+    x = x + noise * torch.randn(B, p.nx, generator=g, dtype=F64)
+    x[:, 5::6] = torch.rand(B, n, generator=g, dtype=F64) - 0.5
+    lim = torch.tensor([p.tau_max, p.mdot_max] * n, dtype=F64)
+    u = (2 * torch.rand(B, p.nq, generator=g, dtype=F64) - 1) * lim
+    u[B - 110:B - 100] *= 3.0  # saturated inputs
+    side = torch.randint(0, 3, (100, n), generator=g)
+    speed = torch.rand(100, n, generator=g, dtype=F64)
+    stop = x[B - 100:]
+    for s, L_s, sign in ((0, p.L_max, 1.0), (1, p.L_min, -1.0)):
+        on = side == s
+        stop[:, 2::6][on] = L_s
+        stop[:, 3::6][on] = sign * (stop[:, 3::6][on].abs() + speed[on])
+        u[B - 100:, 1::2][on] = sign * p.mdot_max * (0.5 + 0.5 * speed[on])
+    ss = scalar_step(p)
+    got = torch.stack([ss(x[i], u[i]) for i in range(B)])
+    want = step(p, x, u)
+    scale = torch.tensor([1.0, 1.0, 1e-3, 1e-2, 1e5, 1.0] * n, dtype=F64)
+    err = ((got - want).abs() / scale).view(B, n, 6).amax((0, 1))
+    assert (err < 1e-10).all(), f"scaled max |diff| per [th, th', L, L', P, z]: {err.tolist()}"
 
 
 def test_scalar_step_refuses_batches():
