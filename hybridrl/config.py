@@ -428,6 +428,8 @@ class EvaluateConfig:
     batch: Optional[int] = key(ge=1, null="all episodes at once", default=None)
     mass_scale: float = key(gt=0, default=1.0)
     payload: float = key(ge=0, default=0.0)
+    payload_step: int = key(ge=0, default=0)
+    sensor_noise: float = key(ge=0, default=0.0)
     teacher_name: str = key(choices=("mpc", "lqr"), default="mpc")
     estimator: bool = key(default=False)
     gate_radius: float = key(gt=0, default=0.03)
@@ -436,6 +438,27 @@ class EvaluateConfig:
     action_gap: bool = key(default=False)
     out: Optional[str] = key(check=_out_dir, null="no file", default=None)
     threads: int = key(ge=1, default=1)
+
+
+def _student_onnx(v) -> str | None:
+    if not str(v).endswith(".onnx"):
+        return "must be the .onnx export of a student (hybridrl.policy.export)"
+    return None if os.path.isfile(v) else "no such file"
+
+
+@dataclass
+class ExportRobustConfig:
+    """scripts/export_robust.py: a student composed with the disturbance observer
+    (``hybridrl.robust``)."""
+    student: str = key(check=_student_onnx, allowed="the path of a student's .onnx export",
+                       default="models/n2_dagger_student_small.onnx")
+    out: str = key(check=_out_dir, allowed="an output stem (.pt2, .onnx, .json are written)",
+                   default="outputs/robust/robust_student")
+    T_o: float = key(ge=0.005, default=0.04)
+    T_o_bellows: float = key(ge=0.005, default=0.10)
+    channels: str = key(choices=("all", "joints"), default="all")
+    onnx: bool = key(default=True)
+    overwrite: bool = key(default=False)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -444,6 +444,10 @@ class LoadedPolicy:
     or ``"onnx"``.  TorchScript exports (``.pt``, written before torch deprecated TorchScript)
     are refused with the command that re-exports the ``.onnx`` beside them.
 
+    A *stateful* file (``hybridrl.robust``: inputs observation [B, D] and carry [B, C], outputs
+    action and carry_next; ``stateful`` true, ``carry_dim`` C from its metadata) is called as
+    ``policy(obs, carry) -> (action, carry_next)`` with ``initial_carry(B)`` (zeros) at reset.
+
     ONNX files: a batch of one (one decision of one arm) runs through an ``IOBinding`` of
     preallocated [1, D] input and [1, 2N] output buffers (``run_one``), which skips the
     per-call validation, feed dictionary and output allocation of ``InferenceSession.run``
@@ -463,6 +467,7 @@ class LoadedPolicy:
             self.module = self.program.module()
             self.metadata = json.loads(extra["metadata.json"] or "{}")
             self.kind = "exported_program"
+            self.stateful = "carry_dim" in self.metadata
         elif path.suffix == ".onnx":
             import onnxruntime as ort
 
@@ -478,10 +483,25 @@ class LoadedPolicy:
             self.metadata = json.loads(meta.get("metadata.json", "{}"))
             self.input_name = self.session.get_inputs()[0].name
             self.kind = "onnx"
-            self._bind_one()
+            self.stateful = len(self.session.get_inputs()) == 2
+            if self.stateful:
+                self.carry_name = self.session.get_inputs()[1].name
+                self._binding = None
+            else:
+                self._bind_one()
         else:
             raise ValueError(f"policy file {path} must end in one of {POLICY_SUFFIXES}")
         self.action_mode = self.metadata.get("action_mode", "normalized")
+        if self.stateful and not isinstance(self.metadata.get("carry_dim"), int):
+            raise ValueError(f"{path} takes (observation, carry) but its metadata gives no "
+                             "integer carry_dim")
+        self.carry_dim = int(self.metadata["carry_dim"]) if self.stateful else 0
+
+    def initial_carry(self, batch: int) -> torch.Tensor:
+        """A stateful policy's carry at reset: zeros [batch, carry_dim] (float32)."""
+        if not self.stateful:
+            raise ValueError(f"{self.path} is not a stateful policy (no carry)")
+        return torch.zeros(int(batch), self.carry_dim)
 
     def _bind_one(self) -> None:
         """The batch-of-one binding: input [1, D] and output [1, A] numpy buffers bound as
@@ -515,7 +535,27 @@ class LoadedPolicy:
             self.session.run_with_iobinding(self._binding)
             return self._y1.copy()
 
-    def __call__(self, obs) -> torch.Tensor:
+    def _call_stateful(self, obs, carry):
+        if carry is None:
+            raise ValueError(f"{self.path} is a stateful policy: call it as (observation, carry)"
+                             " -> (action, carry_next), carry = initial_carry(B) at reset")
+        if self.kind != "onnx":
+            with torch.no_grad():
+                a, c = self.module(torch.as_tensor(obs, dtype=torch.float32),
+                                   torch.as_tensor(carry, dtype=torch.float32))
+            return a, c
+        x = np.asarray(obs.detach().cpu() if isinstance(obs, torch.Tensor) else obs,
+                       dtype=np.float32)
+        c = np.asarray(carry.detach().cpu() if isinstance(carry, torch.Tensor) else carry,
+                       dtype=np.float32)
+        a, c2 = self.session.run(None, {self.input_name: x, self.carry_name: c})
+        return torch.from_numpy(a), torch.from_numpy(c2)
+
+    def __call__(self, obs, carry=None):
+        """obs [B, D] -> action [B, 2N]; a stateful policy (``stateful``): (obs, carry [B, C])
+        -> (action, carry_next)."""
+        if self.stateful:
+            return self._call_stateful(obs, carry)
         if self.kind != "onnx":
             with torch.no_grad():
                 return self.module(torch.as_tensor(obs, dtype=torch.float32))

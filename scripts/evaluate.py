@@ -11,6 +11,9 @@ Keys (Hydra-style ``key=value`` overrides):
   episodes   number of goals (500 per evaluation seed in the paper)
   seed       goal seed (evaluation seeds are 1000 and 2000)
   mass_scale, payload   plant perturbation (the policy's model stays nominal)
+  payload_step  env step at which the payload attaches (default 0: loaded from the start)
+  sensor_noise  scale S of the measurement noise model on what the policy sees (default 0;
+             hybridrl.envs.goal_env.SENSOR_NOISE, docs/model.md)
   estimator, gate_radius   teacher integral action and its gate (m)
   ik_starts  teacher IK starts: yaw (default, as conf/teacher/mpc.yaml) | home | null (paper)
   diagnose   true: also print the failure diagnostic (needs the goals' canonical postures)
@@ -118,9 +121,19 @@ def build(cfg: dict):
         p = presets(n)
         pol = PolicyAdapter(lp)
         meta = {"policy": str(path), "kind": lp.kind, **{k: meta.get(k) for k in
-                                                           ("N", "task", "algo", "config_hash")}}
+                                                           ("N", "task", "algo", "config_hash",
+                                                            "robust")}}
     sampler = GOAL_SAMPLERS[task](p)  # goals of the nominal task
     plant = p.replace(mass_scale=float(cfg["mass_scale"]), payload=float(cfg["payload"]))
+    if cfg["sensor_noise"] > 0 and cfg["policy"] == "teacher":
+        raise ConfigError(f"sensor_noise={cfg['sensor_noise']}: the noise model acts on the "
+                          "observation and the teacher reads the plant state; allowed: 0 with "
+                          "policy=teacher")
+    if cfg["sensor_noise"] > 0 and int(env_kwargs.get("history", 1)) > 1:
+        raise ConfigError(f"sensor_noise={cfg['sensor_noise']}: {cfg['policy']} observes "
+                          f"history={env_kwargs['history']} frames of the true state; allowed: 0")
+    env_kwargs.update(payload_step=int(cfg["payload_step"]),
+                      sensor_noise=float(cfg["sensor_noise"]))
     return p, plant, task, pol, sampler, env_kwargs, meta
 
 

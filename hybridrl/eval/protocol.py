@@ -36,17 +36,25 @@ OUTCOMES = {SETTLED: "settled", COLLISION: "collision", DIVERGED: "diverged", TI
 
 class PolicyAdapter:
     """Wrap ``fn(observation [B, D]) -> action [B, 2N]`` (a student, an exported file) as a
-    protocol policy acting on the env's ``observation`` key."""
+    protocol policy acting on the env's ``observation`` key.  A stateful ``fn`` (one with
+    ``stateful`` true and ``initial_carry(B)``: ``hybridrl.robust``'s exports) is called as
+    ``fn(observation, carry) -> (action, carry_next)``, its carry zeroed at ``reset``."""
 
     def __init__(self, fn, action_mode: str = "normalized"):
         self.fn = fn
         self.action_mode = action_mode
+        self.stateful = bool(getattr(fn, "stateful", False))
+        self.carry = None
 
     def reset(self, td) -> None:
-        pass
+        if self.stateful:
+            self.carry = self.fn.initial_carry(td.batch_size[0])
 
     @torch.no_grad()
     def act(self, td) -> torch.Tensor:
+        if self.stateful:
+            a, self.carry = self.fn(td.get("observation"), self.carry)
+            return a
         return self.fn(td.get("observation"))
 
 

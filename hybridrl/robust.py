@@ -1,0 +1,430 @@
+"""Robust students: a student composed with the disturbance observer, as one stateful policy.
+
+A student distilled on the nominal plant sags under a tip load: the teacher's action depends on
+(state, goal, d_hat), the student sees (state, goal).  ``RobustPolicy`` puts the teacher's own
+observer (``hybridrl.teachers.observer``, on the nominal model) in the student's loop and
+corrects the student's commands as the teacher's feedforward is corrected,
+
+    tau = a_tau tau_max - d_hat_theta,     P_cmd = (a_P + 1) / 2 P_max - d_hat_L / A,
+
+(``../shared/studies/dob_student_probe.md``: no retraining).  It is one function of the
+observation and a carry, so that it exports as one graph any ONNX runtime runs:
+
+    (observation [B, D], carry [B, C]) -> (action [B, 2N], carry_next [B, C]),   C = 10N + 1
+
+    carry = [d_hat (2N, q order: N m on joints, N on bellows) | x_prev (6N, the state of the
+             previous call) | u_prev (2N, the plant input [tau_i, mdot_i] applied since) |
+             valid (1: 0 at reset)]
+
+zeros at reset.  The observation is the env's with ``obs_state=True``: the student's own
+observation first (its first ``student_obs_dim`` entries), the measured [theta, theta_dot, L,
+L_dot, P] per segment last (``x_meas``, SI units).  What the sensors do not give is computed
+here as the arm's own controller would:
+
+* the Bouc-Wen state z (not measurable) by eq. (3)'s exact update for the measured twist
+  increment phi(L_k) - phi(L_{k-1}) from the previous estimate (z = 0 at home, as the env
+  starts);
+* the valve flow of the inner pressure loop, mdot = ``feedback_linearizing_flow`` of the
+  commanded pressure at the measured state (the env's lambda_P), which with the clipped torque
+  is the applied input u the next update needs.
+
+On the first call after a reset (valid = 0) the observer only stores the state (its estimate
+stays 0), as ``DisturbanceObserver.update(x, None)``.  The observer's model step is the plant's
+own (``plant.integrate``, the branch-free form that traces to one graph).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from .actions import action_to_commands, commands_to_action
+from .plant.chamber import feedback_linearizing_flow
+from .plant.dynamics import _chain_constants
+from .plant.integrate import _bouc_wen, _consts, _geometry, _step_core
+from .plant.params import ArmParams
+from .plant.scalar import _AREA, _BETA, _TAUMAX, _njit
+from .plant.scalar import _bouc_wen as _sc_bouc_wen
+from .plant.scalar import _clip as _sc_clip
+from .plant.scalar import _geometry as _sc_geometry
+from .plant.scalar import rigid as _sc_rigid
+from .plant.scalar import step_kernel as _sc_step_kernel
+from .teachers.observer import CHANNELS, observer_update
+
+# the observer's time constants for the student's loop (s), joints / bellows: the probe's sweep
+# (../shared/studies/dob_student_probe.md) found the teacher's 10 / 50 ms too fast for it
+T_O_STUDENT, T_O_BELLOWS_STUDENT = 0.04, 0.10
+
+
+def carry_dim(n: int) -> int:
+    """C = 10N + 1 (module docstring)."""
+    return 10 * n + 1
+
+
+def carry_layout(n: int) -> dict:
+    """Slices of the carry [B, C] by name (module docstring)."""
+    return {"d_hat": [0, 2 * n], "x_prev": [2 * n, 8 * n], "u_prev": [8 * n, 10 * n],
+            "valid": [10 * n, 10 * n + 1]}
+
+
+class RobustPolicy(nn.Module):
+    """``student`` (observation [B, D_s] -> normalized action [B, 2N]) inside the disturbance
+    observer on the nominal model ``p`` (module docstring).
+
+    student_obs_dim: D_s, the student's observation width (its entries come first).
+    T_o, T_o_bellows: the observer's time constants (s); lambda_P: the env's pressure-loop gain
+    (1/s); channels: ``"all"`` | ``"joints"`` (as ``DisturbanceObserver``).  The observer runs
+    in ``dtype`` (float32 default: ONNX Runtime has no float64 Acos, and float32 keeps the
+    estimate to ~1e-4 of the float64 one over an episode), the student in float32.
+    """
+
+    def __init__(self, student: nn.Module, p: ArmParams, student_obs_dim: int,
+                 T_o: float = T_O_STUDENT, T_o_bellows: float = T_O_BELLOWS_STUDENT,
+                 lambda_P: float = 50.0, channels: str = "all", jump_limit: float = 20.0,
+                 dtype: torch.dtype = torch.float32):
+        super().__init__()
+        if not (T_o >= p.dt and T_o_bellows >= p.dt):
+            raise ValueError(f"T_o={T_o!r} and T_o_bellows={T_o_bellows!r} s must be >= dt = "
+                             f"{p.dt} s (the filter's step)")
+        if channels not in CHANNELS:
+            raise ValueError(f"channels={channels!r}; allowed: {CHANNELS}")
+        if not (lambda_P > 0 and jump_limit > 0):
+            raise ValueError(f"lambda_P={lambda_P!r} and jump_limit={jump_limit!r} must be > 0")
+        self.student = student.eval()
+        self.p, self.n = p, p.n
+        self.student_obs_dim = int(student_obs_dim)
+        self.T_o, self.T_o_bellows, self.channels = float(T_o), float(T_o_bellows), channels
+        self.lambda_P, self.jump_limit, self.dtype = float(lambda_P), float(jump_limit), dtype
+        n = p.n
+        mask = torch.zeros(p.nq, dtype=dtype)
+        mask[0::2] = 1.0
+        if channels == "all":
+            mask[1::2] = 1.0
+        self.register_buffer("mask", mask)
+        self.register_buffer("gain", torch.tensor([p.dt / T_o, p.dt / T_o_bellows] * n,
+                                                  dtype=dtype))
+        self.register_buffer("lim", torch.tensor([p.tau_max, p.area * p.P_max] * n, dtype=dtype))
+        self._h = p.dt / p.substeps
+        self._K = _consts(p, dtype, torch.device("cpu"), self._h)
+        self._segs = _chain_constants(p)
+        # one eager call fills the plant's cached constants (``_consts_one``, ``_eye3``, ...):
+        # filled first inside ``torch.export``'s trace they would hold fake tensors afterwards
+        with torch.no_grad():
+            self(torch.zeros(1, self.student_obs_dim + 5 * n), torch.zeros(1, carry_dim(n)))
+
+    @property
+    def carry_dim(self) -> int:
+        return carry_dim(self.n)
+
+    def config(self) -> dict:
+        return {"T_o": self.T_o, "T_o_bellows": self.T_o_bellows, "lambda_P": self.lambda_P,
+                "channels": self.channels, "jump_limit": self.jump_limit,
+                "observer_dtype": str(self.dtype).replace("torch.", ""),
+                "student_obs_dim": self.student_obs_dim, "carry_dim": self.carry_dim,
+                "carry_layout": carry_layout(self.n)}
+
+    def _model_step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The nominal model's step (``plant.integrate.step`` without its Python-side checks
+        and thread split, branch-free: one traced graph).  x: [B, 6N], u: [B, 2N]."""
+        p = self.p
+        return _step_core(p, self._K, self._segs, x, u, self._h, p.substeps, p.rigid_every,
+                          branch_free=True)
+
+    def forward(self, obs: torch.Tensor, carry: torch.Tensor):
+        """obs [B, D] (float32), carry [B, C] -> (action [B, 2N] float32, carry_next [B, C]
+        in the carry's dtype)."""
+        p, n, dt = self.p, self.n, self.dtype
+        lay = carry_layout(n)
+        c = carry.to(dt)
+        d = c[:, lay["d_hat"][0]:lay["d_hat"][1]]
+        x_prev = c[:, lay["x_prev"][0]:lay["x_prev"][1]]
+        u_prev = c[:, lay["u_prev"][0]:lay["u_prev"][1]]
+        valid = c[:, lay["valid"][0]:lay["valid"][1]] > 0.5  # [B, 1]
+        m = obs[:, obs.shape[1] - 5 * n:].to(dt).unflatten(-1, (n, 5))  # measured x_meas
+        th, thd, L, Ld, P = m.unbind(-1)  # [B, N] each
+        # z: eq. (3) for the measured twist increment (0 at reset)
+        sp = x_prev.unflatten(-1, (n, 6))
+        K = self._K
+        phi_now, _ = _geometry(p, L, K)
+        phi_prev, _ = _geometry(p, sp[..., 2], K)
+        z = _bouc_wen(p.beta_bw, sp[..., 5], phi_now - phi_prev, K.one)
+        z = torch.where(valid, z, torch.zeros_like(z))
+        x = torch.stack([th, thd, L, Ld, P, z], -1).flatten(-2)  # [B, 6N]
+        d_new = observer_update(p, d, x_prev, u_prev, x, self.mask, self.gain, self.lim,
+                                self.jump_limit, p.dt, self._model_step)
+        d = torch.where(valid, d_new, d)
+        a_s = self.student(obs[:, :self.student_obs_dim].to(torch.float32)).to(dt)
+        tau, P_cmd = action_to_commands(p, a_s)
+        a = commands_to_action(p, tau - d[:, 0::2], P_cmd - d[:, 1::2] / p.area, clip=True)
+        # the input the plant gets: the clipped torque and the inner loop's valve flow
+        tau_c, P_c = action_to_commands(p, a)
+        mdot = feedback_linearizing_flow(p, L, Ld, P, P_c, self.lambda_P)
+        u = torch.stack([tau_c, mdot], -1).flatten(-2)
+        carry_next = torch.cat([d, x, u, torch.ones_like(d[:, :1])], -1).to(carry.dtype)
+        return a.to(torch.float32), carry_next
+
+
+def robust_metadata(student_meta: dict, rp: RobustPolicy, source: str) -> dict:
+    """The sidecar of a robust export: the student's metadata (N, task, limits, action map),
+    its observation extended by ``obs_state`` (the measured state, ``x_meas`` last), the
+    signature and the carry, and the observer's configuration under ``"robust"``."""
+    n, d_s = rp.n, rp.student_obs_dim
+    meta = {k: v for k, v in student_meta.items()
+            if k not in ("network", "input", "output", "quantization", "variant")}
+    meta["obs_options"] = {**student_meta.get("obs_options", {}), "obs_state": True}
+    meta["obs_layout"] = {**student_meta.get("obs_layout", {}), "x_meas": [d_s, d_s + 5 * n]}
+    meta["obs_dim"] = d_s + 5 * n
+    meta.update({"input": ["observation", "carry"], "output": ["action", "carry_next"],
+                 "action_mode": "normalized", "carry_dim": rp.carry_dim,
+                 "student_network": student_meta.get("network"),
+                 "robust": {**rp.config(), "student": source,
+                            "observer": "hybridrl.teachers.observer.observer_update on the "
+                                        "nominal model (plant.integrate, branch-free)",
+                            "correction": "tau - d_hat_theta, P_cmd - d_hat_L / A"}})
+    return meta
+
+
+def export_robust(student_path, path_stem, T_o: float = T_O_STUDENT,
+                  T_o_bellows: float = T_O_BELLOWS_STUDENT, channels: str = "all",
+                  lambda_P: float | None = None, onnx: bool = True) -> dict:
+    """Compose the exported student ``student_path`` (an ``.onnx`` of ``hybridrl.policy``) with
+    the observer and write ``<stem>.pt2``, ``<stem>.onnx`` (signature of the module docstring,
+    batch dynamic, opset 18) and ``<stem>.json``.  lambda_P: the env's pressure-loop gain
+    (default: the env's).  onnx=False writes the .pt2 and .json only (the ONNX conversion of
+    the unrolled 20-substep model takes minutes).  Returns {"pt2", "onnx", "json"} paths."""
+    from pathlib import Path
+
+    import inspect
+    import json
+
+    from .envs.goal_env import HybridArmEnv
+    from .plant import presets
+    from .policy import (_MAX_BATCH, _atomic_file, _quiet_export, _write_onnx_metadata,
+                         actor_from_onnx)
+
+    if lambda_P is None:  # the env's own default: one source
+        lambda_P = inspect.signature(HybridArmEnv.__init__).parameters["lambda_P"].default
+    actor, smeta = actor_from_onnx(student_path)
+    p = presets(int(smeta["N"]))
+    rp = RobustPolicy(actor, p, actor.obs_dim, T_o=T_o, T_o_bellows=T_o_bellows,
+                      lambda_P=float(lambda_P),
+                      channels=channels).eval()
+    meta = robust_metadata(smeta, rp, Path(student_path).name)
+    meta_s = json.dumps(meta, sort_keys=True, default=str)
+    stem = Path(path_stem)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    pt2, ox, js = (stem.with_suffix(s) for s in (".pt2", ".onnx", ".json"))
+    D, C = meta["obs_dim"], rp.carry_dim
+    B = torch.export.Dim("B", min=1, max=_MAX_BATCH)
+    with torch.no_grad(), _quiet_export():
+        ep = torch.export.export(rp, (torch.zeros(2, D), torch.zeros(2, C)),
+                                 dynamic_shapes=({0: B}, {0: B}))
+    _atomic_file(pt2, lambda f: torch.export.save(ep, str(f), extra_files={"metadata.json": meta_s}))
+    out = {"pt2": str(pt2), "json": str(js)}
+    if onnx:
+        def write_onnx(f):
+            with torch.no_grad(), _quiet_export():
+                torch.onnx.export(ep, f=str(f), dynamo=True, input_names=["observation", "carry"],
+                                  output_names=["action", "carry_next"], opset_version=18,
+                                  external_data=False, verbose=False)
+            _write_onnx_metadata(f, meta_s)
+
+        _atomic_file(ox, write_onnx)
+        out["onnx"] = str(ox)
+    _atomic_file(js, lambda f: f.write_text(json.dumps(meta, indent=2, sort_keys=True,
+                                                       default=str)))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the fast runtime: the same composition for one arm, observer in compiled scalar code
+# ---------------------------------------------------------------------------------------------
+# ONNX Runtime runs the exported graph node by node; the observer's model step unrolls 20
+# substeps into ~7,400 nodes, about 11 ms per call at batch 1 (docs/results.md section 6), which
+# is fine for a batch of arms (12 ms for 500) but not for one arm's 5 ms control period.  For
+# one arm the observer's arithmetic is a few microseconds of scalar code: the same equations in
+# float64 through the plant's own compiled step (``plant.scalar``), with only the student's
+# network left to ONNX Runtime (its folded graph, through preallocated bound buffers).
+@_njit
+def _fast_pre(m, carry, n, C, d_th, pitch, link, mass, com, inertia, mask, gain, lim, jump, dt,
+              x, d, work):
+    """m: measured [5N], carry [10N + 1] -> x [6N] (z estimated), d [2N] (updated)."""
+    valid = carry[10 * n] > 0.5
+    for i in range(n):
+        Lm = m[5 * i + 2]
+        z = 0.0
+        if valid:
+            phi_now = _sc_geometry(Lm, C)[0]
+            phi_prev = _sc_geometry(carry[2 * n + 6 * i + 2], C)[0]
+            z = _sc_bouc_wen(C[_BETA], carry[2 * n + 6 * i + 5], phi_now - phi_prev)
+        for j in range(5):
+            x[6 * i + j] = m[5 * i + j]
+        x[6 * i + 5] = z
+    for k in range(2 * n):
+        d[k] = carry[k]
+    if not valid:
+        return
+    x0 = work[:6 * n]
+    u0 = work[6 * n:8 * n]
+    tau_aug = work[8 * n:9 * n]
+    th, L, thd, Ld = (work[9 * n:10 * n], work[10 * n:11 * n], work[11 * n:12 * n],
+                      work[12 * n:13 * n])
+    for k in range(6 * n):
+        x0[k] = carry[2 * n + k]
+    for k in range(2 * n):
+        u0[k] = carry[8 * n + k]
+    tmax = C[_TAUMAX]
+    for i in range(n):
+        x0[6 * i + 4] += d[2 * i + 1] * mask[2 * i + 1] / C[_AREA]
+        tau_aug[i] = u0[2 * i] + d[2 * i] * mask[2 * i]
+        u0[2 * i] = _sc_clip(tau_aug[i], -tmax, tmax)
+    xp = _sc_step_kernel(x0, u0, C, d_th, pitch, link, mass, com, inertia)
+    for i in range(n):
+        th[i], thd[i], L[i], Ld[i] = x[6 * i], x[6 * i + 1], x[6 * i + 2], x[6 * i + 3]
+    M, _ = _sc_rigid(th, L, thd, Ld, C, pitch, link, mass, com, inertia)  # split order
+    ok = True
+    r = work[13 * n:15 * n]
+    for a in range(2 * n):
+        sa = a // 2 + (n if a % 2 else 0)
+        acc = 0.0
+        for b in range(2 * n):
+            sb = b // 2 + (n if b % 2 else 0)
+            dq = x[6 * (b // 2) + 1 + 2 * (b % 2)] - xp[6 * (b // 2) + 1 + 2 * (b % 2)]
+            acc += M[sa, sb] * dq
+        r[a] = acc / dt
+        if a % 2 == 0:
+            r[a] += tau_aug[a // 2] - u0[a]
+        if not (math.isfinite(r[a]) and abs(r[a]) <= jump * lim[a]):
+            ok = False
+    if ok:
+        for a in range(2 * n):
+            v = d[a] + gain[a] * (r[a] * mask[a])
+            d[a] = min(max(v, -lim[a]), lim[a])
+
+
+@_njit
+def _fast_post(a_s, d, x, n, tau_max, P_max, area, V_dead, kappa, P_atm, RgT, mdot_max, lam,
+               a, carry):
+    """a_s: the student's action [2N] -> a [2N] (corrected), carry [10N + 1] (next)."""
+    for i in range(n):
+        t = a_s[2 * i] * tau_max - d[2 * i]
+        pc = (a_s[2 * i + 1] + 1.0) * 0.5 * P_max - d[2 * i + 1] / area
+        a0 = min(max(t / tau_max, -1.0), 1.0)
+        a1 = min(max(2.0 * pc / P_max - 1.0, -1.0), 1.0)
+        a[2 * i], a[2 * i + 1] = a0, a1
+        P_c = (a1 + 1.0) * 0.5 * P_max
+        L, Ld, P = x[6 * i + 2], x[6 * i + 3], x[6 * i + 4]
+        V = V_dead + area * L
+        mdot = (V * lam * (P_c - P) + kappa * (P + P_atm) * area * Ld) / (kappa * RgT)
+        carry[8 * n + 2 * i] = a0 * tau_max
+        carry[8 * n + 2 * i + 1] = min(max(mdot, -mdot_max), mdot_max)
+    for k in range(2 * n):
+        carry[k] = d[k]
+    for k in range(6 * n):
+        carry[2 * n + k] = x[k]
+    carry[10 * n] = 1.0
+
+
+def student_from_robust_onnx(path):
+    """The ``StudentActor`` inside a robust ONNX export (its ``student.*`` initializers, its
+    config from the metadata's ``student_network``) -> (actor, metadata)."""
+    import json
+
+    import onnx
+    from onnx import numpy_helper
+
+    from .policy import StudentActor
+
+    model = onnx.load(str(path))
+    meta = json.loads({e.key: e.value for e in model.metadata_props}["metadata.json"])
+    actor = StudentActor.from_config(meta["student_network"])
+    sd = {i.name[len("student."):]: torch.from_numpy(numpy_helper.to_array(i).copy())
+          for i in model.graph.initializer if i.name.startswith("student.")}
+    missing, unexpected = actor.load_state_dict(sd, strict=False)
+    if set(missing) - {"theta_idx", "rest_idx"} or unexpected:
+        raise ValueError(f"{path}: student initializers do not match student_network: missing "
+                         f"{sorted(set(missing) - {'theta_idx', 'rest_idx'})}, unexpected "
+                         f"{sorted(unexpected)}")
+    return actor.eval(), meta
+
+
+class FastRobustPolicy:
+    """One arm's decisions of a robust export (``export_robust``) at low latency: the observer
+    in compiled float64 scalar code (``plant.scalar``'s step), the student through ONNX Runtime
+    (its folded graph, ``policy.export_folded``, bound buffers).  Same signature as the exported
+    graph; ``step(obs [D], carry [C]) -> (action [2N], carry_next [C])`` in numpy for one arm,
+    and ``__call__(obs [B, D], carry [B, C])`` row by row (``stateful``, ``initial_carry``, for
+    ``eval.protocol.PolicyAdapter``).  ``student``: an ``.onnx`` to run instead of the folded
+    graph (e.g. an int8 variant of the same network; score it in closed loop).  threads: ONNX
+    Runtime intra-op threads."""
+
+    stateful = True
+
+    def __init__(self, path, threads: int = 1, student=None):
+        import tempfile
+        from pathlib import Path
+
+        import numpy as np
+
+        from .plant import presets
+        from .plant.scalar import _pack
+        from .policy import export_folded, load_policy
+
+        actor, meta = student_from_robust_onnx(path)
+        self.metadata, self.action_mode = meta, "normalized"
+        rb = meta["robust"]
+        p = presets(int(meta["N"]))
+        self.p, self.n = p, p.n
+        self.carry_dim = int(meta["carry_dim"])
+        self.d_s = int(rb["student_obs_dim"])
+        if student is None:
+            self._tmp = tempfile.TemporaryDirectory()
+            student = Path(self._tmp.name) / "student_folded.onnx"
+            export_folded(actor, student)
+        self.student = load_policy(student, threads=threads)
+        n = p.n
+        mask = np.zeros(2 * n)
+        mask[0::2] = 1.0
+        if rb["channels"] == "all":
+            mask[1::2] = 1.0
+        self._obs_args = (n, *_pack(p), mask,
+                          np.array([p.dt / rb["T_o"], p.dt / rb["T_o_bellows"]] * n),
+                          np.array([p.tau_max, p.area * p.P_max] * n), float(rb["jump_limit"]),
+                          float(p.dt))
+        self._post_args = (n, p.tau_max, p.P_max, p.area, p.V_dead, p.kappa, p.P_atm, p.RgT,
+                           p.mdot_max, float(rb["lambda_P"]))
+        self._pre, self._post = _fast_pre, _fast_post
+        self._x, self._d = np.zeros(6 * n), np.zeros(2 * n)
+        self._work = np.zeros(15 * n)
+        self._a = np.zeros(2 * n)
+        self.step(np.zeros(meta["obs_dim"]), np.zeros(self.carry_dim))  # compile / load
+
+    def initial_carry(self, batch: int):
+        return torch.zeros(int(batch), self.carry_dim, dtype=torch.float64)
+
+    def step(self, obs, carry):
+        """obs [D], carry [C] (numpy float) -> (action [2N] float32, carry_next [C] float64)."""
+        import numpy as np
+
+        obs = np.asarray(obs, dtype=np.float64).reshape(-1)
+        carry = np.asarray(carry, dtype=np.float64).reshape(-1)
+        self._pre(obs[obs.shape[0] - 5 * self.n:], carry, *self._obs_args, self._x, self._d,
+                  self._work)
+        a_s = self.student.run_one(obs[None, :self.d_s].astype(np.float32))[0].astype(np.float64)
+        out = np.empty(self.carry_dim)
+        self._post(a_s, self._d, self._x, *self._post_args, self._a, out)
+        return self._a.astype(np.float32), out
+
+    def __call__(self, obs, carry):
+        import numpy as np
+
+        o = np.asarray(obs.detach().cpu() if isinstance(obs, torch.Tensor) else obs)
+        c = np.asarray(carry.detach().cpu() if isinstance(carry, torch.Tensor) else carry)
+        acts, carries = zip(*(self.step(o[b], c[b]) for b in range(o.shape[0])))
+        return torch.from_numpy(np.stack(acts)), torch.from_numpy(np.stack(carries))
+
+
+__all__ = ["FastRobustPolicy", "RobustPolicy", "T_O_BELLOWS_STUDENT", "T_O_STUDENT", "carry_dim", "carry_layout",
+           "export_robust", "robust_metadata", "student_from_robust_onnx"]

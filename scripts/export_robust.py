@@ -1,0 +1,79 @@
+"""Compose an exported student with the disturbance observer and export it as one stateful
+policy (``hybridrl.robust``): ``<out>.pt2``, ``<out>.onnx``, ``<out>.json`` with the signature
+(observation [B, D], carry [B, C]) -> (action [B, 2N], carry_next [B, C]).
+
+    python scripts/export_robust.py student=models/n2_dagger_student_small.onnx \\
+        out=models/n2_robust_student
+
+Keys (``key=value``; types and ranges: ``hybridrl.config.ExportRobustConfig``):
+  student      the student's .onnx export (its metadata fixes N, the task and the observation)
+  out          output stem
+  T_o, T_o_bellows   the observer's time constants (s), joints / bellows (default 0.04 / 0.10,
+               the student's loop: docs/results.md section 6)
+  channels     all | joints
+  onnx         false: write the .pt2 and .json only (the ONNX conversion takes minutes)
+  overwrite    true: replace existing files at out (default: refuse)
+Bad input is refused before any work, in one line, exit status 2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import yaml
+from omegaconf import OmegaConf
+
+from hybridrl.config import BadInput, ConfigError, ExportRobustConfig, check, refuse_bad_input
+
+DEFAULTS = dataclasses.asdict(ExportRobustConfig())
+PROG = "export_robust.py"
+
+
+def parse(argv) -> dict:
+    over = {}
+    for a in argv:
+        if "=" not in a:
+            raise ConfigError(f"argument {a!r} is not key=value; keys: {', '.join(DEFAULTS)}")
+        try:
+            over.update(OmegaConf.to_container(OmegaConf.from_dotlist([a])))
+        except yaml.YAMLError as err:
+            raise ConfigError(f"cannot parse {a!r}: {str(err).splitlines()[0]}") from None
+    cfg = {**DEFAULTS, **over}
+    check(ExportRobustConfig, cfg)
+    stem = Path(cfg["out"])
+    existing = [str(stem.with_suffix(s)) for s in (".pt2", ".onnx", ".json")
+                if stem.with_suffix(s).exists()]
+    if existing and not cfg["overwrite"]:
+        raise ConfigError(f"out={cfg['out']!r}: {', '.join(existing)} exist; allowed: a new stem "
+                          "or overwrite=true")
+    return cfg
+
+
+def main(argv=None):
+    with refuse_bad_input(PROG):
+        cfg = parse(sys.argv[1:] if argv is None else argv)
+    from hybridrl.robust import export_robust
+
+    t0 = time.perf_counter()
+    print(f"{PROG}: composing {cfg['student']} with the observer (T_o {cfg['T_o']} s, "
+          f"T_o_bellows {cfg['T_o_bellows']} s); the ONNX conversion takes minutes",
+          file=sys.stderr)
+    out = export_robust(cfg["student"], cfg["out"], T_o=cfg["T_o"],
+                        T_o_bellows=cfg["T_o_bellows"], channels=cfg["channels"],
+                        onnx=cfg["onnx"])
+    print(f"{PROG}: wrote {', '.join(out.values())} in {time.perf_counter() - t0:.0f} s",
+          file=sys.stderr)
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except BadInput as err:
+        print(err, file=sys.stderr)
+        raise SystemExit(err.code) from None
