@@ -446,6 +446,10 @@ def _student_onnx(v) -> str | None:
     return None if os.path.isfile(v) else "no such file"
 
 
+def _t_i(v) -> str | None:
+    return None if v == 0 or v >= 0.005 else "must be 0 (off) or >= dt = 0.005 s"
+
+
 @dataclass
 class ExportRobustConfig:
     """scripts/export_robust.py: a student composed with the disturbance observer
@@ -457,6 +461,9 @@ class ExportRobustConfig:
     T_o: float = key(ge=0.005, default=0.04)
     T_o_bellows: float = key(ge=0.005, default=0.10)
     channels: str = key(choices=("all", "joints"), default="all")
+    T_i: float = key(check=_t_i, allowed="0 (off) or >= 0.005 s", default=0.5)
+    gate: float = key(gt=0, default=0.03)
+    w_max: float = key(ge=0, default=0.03)
     onnx: bool = key(default=True)
     overwrite: bool = key(default=False)
 

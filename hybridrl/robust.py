@@ -7,14 +7,24 @@ corrects the student's commands as the teacher's feedforward is corrected,
 
     tau = a_tau tau_max - d_hat_theta,     P_cmd = (a_P + 1) / 2 P_max - d_hat_L / A,
 
-(``../shared/studies/dob_student_probe.md``: no retraining).  It is one function of the
-observation and a carry, so that it exports as one graph any ONNX runtime runs:
+(``../shared/studies/dob_student_probe.md``: no retraining).  The observer removes what the
+nominal model does not explain (a load, a mass error); what the student itself gets wrong (its
+imitation error, a few mm of static offset near the goal) it cannot see.  For that the policy
+also carries integral action on the task error, as a reference shift (the paper's future work,
+"a teacher with integral action"): within ``gate`` of the goal
 
-    (observation [B, D], carry [B, C]) -> (action [B, 2N], carry_next [B, C]),   C = 10N + 1
+    w <- clip(w + dt / T_i (p_goal - p_ee), -w_max, w_max),   the student sees p_goal + w,
+
+and w = 0 outside it, so that a static offset of the closed loop integrates away (T_i = 0:
+off) and a shift wound up while the arm swept through the gate cannot hold it outside (held
+instead of reset, it parked 3 of 500 nominal N = 2 goals 30 mm away).  It is one function
+of the observation and a carry, so that it exports as one graph any ONNX runtime runs:
+
+    (observation [B, D], carry [B, C]) -> (action [B, 2N], carry_next [B, C]),   C = 10N + 4
 
     carry = [d_hat (2N, q order: N m on joints, N on bellows) | x_prev (6N, the state of the
              previous call) | u_prev (2N, the plant input [tau_i, mdot_i] applied since) |
-             valid (1: 0 at reset)]
+             valid (1: 0 at reset) | w (3, the goal shift, m)]
 
 zeros at reset.  The observation is the env's with ``obs_state=True``: the student's own
 observation first (its first ``student_obs_dim`` entries), the measured [theta, theta_dot, L,
@@ -56,17 +66,20 @@ from .teachers.observer import CHANNELS, observer_update
 # the observer's time constants for the student's loop (s), joints / bellows: the probe's sweep
 # (../shared/studies/dob_student_probe.md) found the teacher's 10 / 50 ms too fast for it
 T_O_STUDENT, T_O_BELLOWS_STUDENT = 0.04, 0.10
+# the goal integrator (s, m, m): T_i swept 0.2-1.0 s at N = 2 nominal (docs/results.md
+# section 6); the gate is the paper's estimator's (3 cm), the shift bounded to the same
+T_I_STUDENT, GATE_STUDENT, W_MAX_STUDENT = 0.5, 0.03, 0.03
 
 
 def carry_dim(n: int) -> int:
-    """C = 10N + 1 (module docstring)."""
-    return 10 * n + 1
+    """C = 10N + 4 (module docstring)."""
+    return 10 * n + 4
 
 
 def carry_layout(n: int) -> dict:
     """Slices of the carry [B, C] by name (module docstring)."""
     return {"d_hat": [0, 2 * n], "x_prev": [2 * n, 8 * n], "u_prev": [8 * n, 10 * n],
-            "valid": [10 * n, 10 * n + 1]}
+            "valid": [10 * n, 10 * n + 1], "w_goal": [10 * n + 1, 10 * n + 4]}
 
 
 class RobustPolicy(nn.Module):
@@ -75,7 +88,10 @@ class RobustPolicy(nn.Module):
 
     student_obs_dim: D_s, the student's observation width (its entries come first).
     T_o, T_o_bellows: the observer's time constants (s); lambda_P: the env's pressure-loop gain
-    (1/s); channels: ``"all"`` | ``"joints"`` (as ``DisturbanceObserver``).  The observer runs
+    (1/s); channels: ``"all"`` | ``"joints"`` (as ``DisturbanceObserver``).  T_i (s, 0: off),
+    gate (m), w_max (m): the goal integrator; p_ee, p_goal: [start, stop) of the measured
+    end-effector position and of the goal in the student's observation (default: the env's
+    layout, [x_slow (4N) | p_ee | p_goal]).  The observer runs
     in ``dtype`` (float32 default: ONNX Runtime has no float64 Acos, and float32 keeps the
     estimate to ~1e-4 of the float64 one over an episode), the student in float32.
     """
@@ -83,6 +99,8 @@ class RobustPolicy(nn.Module):
     def __init__(self, student: nn.Module, p: ArmParams, student_obs_dim: int,
                  T_o: float = T_O_STUDENT, T_o_bellows: float = T_O_BELLOWS_STUDENT,
                  lambda_P: float = 50.0, channels: str = "all", jump_limit: float = 20.0,
+                 T_i: float = T_I_STUDENT, gate: float = GATE_STUDENT,
+                 w_max: float = W_MAX_STUDENT, p_ee=None, p_goal=None,
                  dtype: torch.dtype = torch.float32):
         super().__init__()
         if not (T_o >= p.dt and T_o_bellows >= p.dt):
@@ -92,6 +110,15 @@ class RobustPolicy(nn.Module):
             raise ValueError(f"channels={channels!r}; allowed: {CHANNELS}")
         if not (lambda_P > 0 and jump_limit > 0):
             raise ValueError(f"lambda_P={lambda_P!r} and jump_limit={jump_limit!r} must be > 0")
+        if not (T_i == 0 or T_i >= p.dt) or not (gate > 0 and w_max >= 0):
+            raise ValueError(f"T_i={T_i!r} s must be 0 (off) or >= dt = {p.dt} s, gate={gate!r} "
+                             f"m > 0 and w_max={w_max!r} m >= 0")
+        self.p_ee = list(p_ee) if p_ee is not None else [4 * p.n, 4 * p.n + 3]
+        self.p_goal = list(p_goal) if p_goal is not None else [4 * p.n + 3, 4 * p.n + 6]
+        if not all(0 <= a and a + 3 == b <= student_obs_dim for a, b in (self.p_ee, self.p_goal)):
+            raise ValueError(f"p_ee={self.p_ee} and p_goal={self.p_goal} must be 3-wide slices "
+                             f"of the student's observation (width {student_obs_dim})")
+        self.T_i, self.gate, self.w_max = float(T_i), float(gate), float(w_max)
         self.student = student.eval()
         self.p, self.n = p, p.n
         self.student_obs_dim = int(student_obs_dim)
@@ -121,6 +148,8 @@ class RobustPolicy(nn.Module):
     def config(self) -> dict:
         return {"T_o": self.T_o, "T_o_bellows": self.T_o_bellows, "lambda_P": self.lambda_P,
                 "channels": self.channels, "jump_limit": self.jump_limit,
+                "T_i": self.T_i, "gate": self.gate, "w_max": self.w_max,
+                "p_ee": self.p_ee, "p_goal": self.p_goal,
                 "observer_dtype": str(self.dtype).replace("torch.", ""),
                 "student_obs_dim": self.student_obs_dim, "carry_dim": self.carry_dim,
                 "carry_layout": carry_layout(self.n)}
@@ -142,6 +171,7 @@ class RobustPolicy(nn.Module):
         x_prev = c[:, lay["x_prev"][0]:lay["x_prev"][1]]
         u_prev = c[:, lay["u_prev"][0]:lay["u_prev"][1]]
         valid = c[:, lay["valid"][0]:lay["valid"][1]] > 0.5  # [B, 1]
+        w = c[:, lay["w_goal"][0]:lay["w_goal"][1]]
         m = obs[:, obs.shape[1] - 5 * n:].to(dt).unflatten(-1, (n, 5))  # measured x_meas
         th, thd, L, Ld, P = m.unbind(-1)  # [B, N] each
         # z: eq. (3) for the measured twist increment (0 at reset)
@@ -155,14 +185,23 @@ class RobustPolicy(nn.Module):
         d_new = observer_update(p, d, x_prev, u_prev, x, self.mask, self.gain, self.lim,
                                 self.jump_limit, p.dt, self._model_step)
         d = torch.where(valid, d_new, d)
-        a_s = self.student(obs[:, :self.student_obs_dim].to(torch.float32)).to(dt)
+        o_s = obs[:, :self.student_obs_dim].to(torch.float32)
+        if self.T_i > 0:  # the goal integrator: a reference shift within the gate
+            g0, g1 = self.p_goal
+            goal = o_s[:, g0:g1]
+            e = (goal - o_s[:, self.p_ee[0]:self.p_ee[1]]).to(dt)
+            inside = (e * e).sum(-1, keepdim=True) < self.gate ** 2
+            w = torch.where(inside, (w + (p.dt / self.T_i) * e).clamp(-self.w_max, self.w_max),
+                            torch.zeros_like(w))
+            o_s = torch.cat([o_s[:, :g0], goal + w.to(torch.float32), o_s[:, g1:]], -1)
+        a_s = self.student(o_s).to(dt)
         tau, P_cmd = action_to_commands(p, a_s)
         a = commands_to_action(p, tau - d[:, 0::2], P_cmd - d[:, 1::2] / p.area, clip=True)
         # the input the plant gets: the clipped torque and the inner loop's valve flow
         tau_c, P_c = action_to_commands(p, a)
         mdot = feedback_linearizing_flow(p, L, Ld, P, P_c, self.lambda_P)
         u = torch.stack([tau_c, mdot], -1).flatten(-2)
-        carry_next = torch.cat([d, x, u, torch.ones_like(d[:, :1])], -1).to(carry.dtype)
+        carry_next = torch.cat([d, x, u, torch.ones_like(d[:, :1]), w], -1).to(carry.dtype)
         return a.to(torch.float32), carry_next
 
 
@@ -188,11 +227,13 @@ def robust_metadata(student_meta: dict, rp: RobustPolicy, source: str) -> dict:
 
 def export_robust(student_path, path_stem, T_o: float = T_O_STUDENT,
                   T_o_bellows: float = T_O_BELLOWS_STUDENT, channels: str = "all",
-                  lambda_P: float | None = None, onnx: bool = True) -> dict:
+                  lambda_P: float | None = None, T_i: float = T_I_STUDENT,
+                  gate: float = GATE_STUDENT, w_max: float = W_MAX_STUDENT,
+                  onnx: bool = True) -> dict:
     """Compose the exported student ``student_path`` (an ``.onnx`` of ``hybridrl.policy``) with
     the observer and write ``<stem>.pt2``, ``<stem>.onnx`` (signature of the module docstring,
     batch dynamic, opset 18) and ``<stem>.json``.  lambda_P: the env's pressure-loop gain
-    (default: the env's).  onnx=False writes the .pt2 and .json only (the ONNX conversion of
+    (default: the env's).  T_i, gate, w_max: the goal integrator (``RobustPolicy``).  onnx=False writes the .pt2 and .json only (the ONNX conversion of
     the unrolled 20-substep model takes minutes).  Returns {"pt2", "onnx", "json"} paths."""
     from pathlib import Path
 
@@ -208,9 +249,10 @@ def export_robust(student_path, path_stem, T_o: float = T_O_STUDENT,
         lambda_P = inspect.signature(HybridArmEnv.__init__).parameters["lambda_P"].default
     actor, smeta = actor_from_onnx(student_path)
     p = presets(int(smeta["N"]))
+    lay = smeta.get("obs_layout", {})
     rp = RobustPolicy(actor, p, actor.obs_dim, T_o=T_o, T_o_bellows=T_o_bellows,
-                      lambda_P=float(lambda_P),
-                      channels=channels).eval()
+                      lambda_P=float(lambda_P), channels=channels, T_i=T_i, gate=gate,
+                      w_max=w_max, p_ee=lay.get("p_ee"), p_goal=lay.get("p_goal")).eval()
     meta = robust_metadata(smeta, rp, Path(student_path).name)
     meta_s = json.dumps(meta, sort_keys=True, default=str)
     stem = Path(path_stem)
@@ -248,9 +290,28 @@ def export_robust(student_path, path_stem, T_o: float = T_O_STUDENT,
 # float64 through the plant's own compiled step (``plant.scalar``), with only the student's
 # network left to ONNX Runtime (its folded graph, through preallocated bound buffers).
 @_njit
+def _fast_goal(obs, carry, n, d_s, ee, goal, k_i, gate, w_max, o_s, w):
+    """The goal integrator: obs [D], carry [10N + 4] -> o_s [1, D_s] (float32, the student's
+    input with the shifted goal), w [3] (next)."""
+    e2 = 0.0
+    for k in range(3):
+        w[k] = carry[10 * n + 1 + k]
+        e = obs[goal + k] - obs[ee + k]
+        e2 += e * e
+    for j in range(d_s):
+        o_s[0, j] = obs[j]
+    for k in range(3):
+        if k_i > 0.0 and e2 < gate * gate:
+            w[k] = min(max(w[k] + k_i * (obs[goal + k] - obs[ee + k]), -w_max), w_max)
+        elif k_i > 0.0:
+            w[k] = 0.0  # outside the gate: reset
+        o_s[0, goal + k] = obs[goal + k] + w[k]
+
+
+@_njit
 def _fast_pre(m, carry, n, C, d_th, pitch, link, mass, com, inertia, mask, gain, lim, jump, dt,
               x, d, work):
-    """m: measured [5N], carry [10N + 1] -> x [6N] (z estimated), d [2N] (updated)."""
+    """m: measured [5N], carry [10N + 4] -> x [6N] (z estimated), d [2N] (updated)."""
     valid = carry[10 * n] > 0.5
     for i in range(n):
         Lm = m[5 * i + 2]
@@ -305,9 +366,9 @@ def _fast_pre(m, carry, n, C, d_th, pitch, link, mass, com, inertia, mask, gain,
 
 
 @_njit
-def _fast_post(a_s, d, x, n, tau_max, P_max, area, V_dead, kappa, P_atm, RgT, mdot_max, lam,
+def _fast_post(a_s, d, x, w, n, tau_max, P_max, area, V_dead, kappa, P_atm, RgT, mdot_max, lam,
                a, carry):
-    """a_s: the student's action [2N] -> a [2N] (corrected), carry [10N + 1] (next)."""
+    """a_s: the student's action [2N] -> a [2N] (corrected), carry [10N + 4] (next)."""
     for i in range(n):
         t = a_s[2 * i] * tau_max - d[2 * i]
         pc = (a_s[2 * i + 1] + 1.0) * 0.5 * P_max - d[2 * i + 1] / area
@@ -325,6 +386,8 @@ def _fast_post(a_s, d, x, n, tau_max, P_max, area, V_dead, kappa, P_atm, RgT, md
     for k in range(6 * n):
         carry[2 * n + k] = x[k]
     carry[10 * n] = 1.0
+    for k in range(3):
+        carry[10 * n + 1 + k] = w[k]
 
 
 def student_from_robust_onnx(path):
@@ -393,6 +456,10 @@ class FastRobustPolicy:
                           np.array([p.dt / rb["T_o"], p.dt / rb["T_o_bellows"]] * n),
                           np.array([p.tau_max, p.area * p.P_max] * n), float(rb["jump_limit"]),
                           float(p.dt))
+        self._goal_args = (n, self.d_s, int(rb["p_ee"][0]), int(rb["p_goal"][0]),
+                           p.dt / rb["T_i"] if rb["T_i"] > 0 else 0.0, float(rb["gate"]),
+                           float(rb["w_max"]))
+        self._o_s, self._w = np.zeros((1, self.d_s), np.float32), np.zeros(3)
         self._post_args = (n, p.tau_max, p.P_max, p.area, p.V_dead, p.kappa, p.P_atm, p.RgT,
                            p.mdot_max, float(rb["lambda_P"]))
         self._pre, self._post = _fast_pre, _fast_post
@@ -412,9 +479,10 @@ class FastRobustPolicy:
         carry = np.asarray(carry, dtype=np.float64).reshape(-1)
         self._pre(obs[obs.shape[0] - 5 * self.n:], carry, *self._obs_args, self._x, self._d,
                   self._work)
-        a_s = self.student.run_one(obs[None, :self.d_s].astype(np.float32))[0].astype(np.float64)
+        _fast_goal(obs, carry, *self._goal_args, self._o_s, self._w)
+        a_s = self.student.run_one(self._o_s)[0].astype(np.float64)
         out = np.empty(self.carry_dim)
-        self._post(a_s, self._d, self._x, *self._post_args, self._a, out)
+        self._post(a_s, self._d, self._x, self._w, *self._post_args, self._a, out)
         return self._a.astype(np.float32), out
 
     def __call__(self, obs, carry):
@@ -426,5 +494,6 @@ class FastRobustPolicy:
         return torch.from_numpy(np.stack(acts)), torch.from_numpy(np.stack(carries))
 
 
-__all__ = ["FastRobustPolicy", "RobustPolicy", "T_O_BELLOWS_STUDENT", "T_O_STUDENT", "carry_dim", "carry_layout",
+__all__ = ["FastRobustPolicy", "GATE_STUDENT", "RobustPolicy", "T_I_STUDENT",
+           "T_O_BELLOWS_STUDENT", "T_O_STUDENT", "W_MAX_STUDENT", "carry_dim", "carry_layout",
            "export_robust", "robust_metadata", "student_from_robust_onnx"]

@@ -7,6 +7,8 @@
 
     python scripts/bench_policy.py policy=models/n2_dagger_student.onnx repeats=9000 rounds=30 \
         aoti=true out=/tmp/bench.json                             # + AOTInductor, JSON file
+    python scripts/bench_policy.py policy=models/n2_robust_student.onnx  # a robust (stateful)
+                                          # export: one decision, observer included (bench_robust)
 
 Each figure is the median over ``repeats`` calls of one observation [1, D] (after ``warmup``
 calls), in microseconds, on one thread: for a network shape, torch eager, the torch.export
@@ -33,7 +35,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hybridrl.sysinfo import cpu_info
+
 TARGET_US = {2: 10.0, 3: 100.0}  # issue 13's goals (the paper: 180 and 320 us)
+# issue 21: one decision of a robust (stateful) policy, observer included
+TARGET_ROBUST_US = {2: 30.0, 3: 100.0}
 
 
 def _median_us(fn, x, repeats, warmup):
@@ -285,6 +291,79 @@ def bench_files(path: Path, repeats: int, warmup: int, rounds: int = 30, aoti: b
     return out
 
 
+def bench_robust(path: Path, repeats: int, warmup: int, rounds: int = 30,
+                 progress=None) -> dict:
+    """One decision of a robust export (``hybridrl.robust``: observation and carry in, action
+    and carry out) on one thread, observer included, at a state of a real episode (N = 2 / 3
+    arm under 0.25 kg, 40 steps in, the carry valid so that the observer runs): the ONNX graph
+    through ``LoadedPolicy`` (bound buffers are not used for stateful graphs) and a plain
+    ``session.run``, the ``.pt2`` program, and ``FastRobustPolicy.step`` (the observer in numba
+    float64, the student's folded graph in ONNX Runtime), beside the student's folded graph
+    alone; interleaved over ``rounds`` rounds as ``bench_files``."""
+    from hybridrl.envs import HybridArmEnv
+    from hybridrl.plant import presets
+    from hybridrl.policy import load_policy
+    from hybridrl.robust import FastRobustPolicy
+
+    path = Path(path)
+    stem = path.with_suffix("")
+    lp = load_policy(stem.with_suffix(".onnx"), threads=1)
+    meta = lp.metadata
+    n = int(meta["N"])
+    fast = FastRobustPolicy(stem.with_suffix(".onnx"), threads=1)
+    env = HybridArmEnv(presets(n).replace(payload=0.25), batch_size=1, seed=0,
+                       **meta["obs_options"])
+    td = env.reset()
+    c = fast.initial_carry(1).numpy()[0]
+    for _ in range(40):  # a state of a real episode, the observer estimating the load
+        a, c = fast.step(td["observation"][0].numpy(), c)
+        td = td.clone()
+        td["action"] = torch.from_numpy(a)[None]
+        td = env.step(td)["next"]
+    obs = td["observation"].numpy()
+    carry32 = c[None].astype(np.float32)
+    xt, ct = torch.from_numpy(obs), torch.from_numpy(carry32)
+    a_onnx, _ = lp(xt, ct)
+    a_fast, _ = fast.step(obs[0], c)
+    entries = {f"{stem.name}.onnx": lambda: lp(xt, ct),
+               f"{stem.name}.onnx session_run": lambda: lp.session.run(
+                   None, {"observation": obs, "carry": carry32}),
+               "FastRobustPolicy.step": lambda: fast.step(obs[0], c),
+               "reference: the student's folded graph alone":
+                   lambda: fast.student.run_one(obs[:, :fast.d_s])}
+    if stem.with_suffix(".pt2").exists():
+        prog = load_policy(stem.with_suffix(".pt2")).module
+
+        def program():
+            with torch.inference_mode():
+                return prog(xt, ct)
+        entries[f"{stem.name}.pt2"] = program
+    per = max(1, repeats // rounds)
+    samples = {k: [] for k in entries}
+    for i in range(rounds):
+        for k, fn in entries.items():
+            # the graph runs are ~1e4 x slower: a few calls per round are enough
+            m = per if "onnx" not in k.split(" ")[0] and "pt2" not in k else max(3, per // 100)
+            samples[k].append(_samples_ns(fn, m, warmup if i == 0 else min(warmup, 20)))
+            if progress is not None:
+                progress(1)
+    out = {"policy": str(path), "n": n, "threads": 1, "rounds": rounds, "carry_dim":
+           int(meta["carry_dim"]), "student": meta["robust"]["student"],
+           "fast_vs_onnx_max_action_diff": float(np.abs(a_onnx.numpy()[0] - a_fast).max()),
+           "entries": {}}
+    for k, ts in samples.items():
+        ts = np.concatenate(ts)
+        out["entries"][k] = {"median_us": float(np.median(ts) / 1e3),
+                             "p95_us": float(np.percentile(ts, 95) / 1e3), "calls": len(ts)}
+    best = min(("FastRobustPolicy.step", f"{stem.name}.onnx"),
+               key=lambda k: out["entries"][k]["median_us"])
+    out.update(target_us=TARGET_ROBUST_US.get(n), best_entry=best,
+               best_us=out["entries"][best]["median_us"],
+               meets_target=out["entries"][best]["median_us"] <= TARGET_ROBUST_US.get(n, 1e18),
+               load_avg=list(os.getloadavg()))
+    return out
+
+
 def _print_files(r: dict) -> None:
     """The table of ``bench_files``'s result, on stderr."""
     print(f"{'file / entry':<58}{'median us':>10}{'p95 us':>9}{'x float':>8}", file=sys.stderr)
@@ -322,12 +401,24 @@ def main(argv):
 
             rounds = int(args.get("rounds", 30))
             aoti = args.get("aoti", "false").lower() == "true"
+            from hybridrl.policy import load_policy
+
+            stateful = load_policy(p).stateful
             with tqdm(desc="bench_policy rounds x entries", unit="entry", file=sys.stderr,
                       mininterval=2.0) as bar:
-                r = bench_files(p, repeats, warmup, rounds, aoti, progress=bar.update)
-            _print_files(r)
+                if stateful:  # a robust export: one decision, observer included
+                    r = bench_robust(p, repeats, warmup, rounds, progress=bar.update)
+                else:
+                    r = bench_files(p, repeats, warmup, rounds, aoti, progress=bar.update)
+            if stateful:
+                for k, v in r["entries"].items():
+                    print(f"{k:<52}{v['median_us']:>10.2f}{v['p95_us']:>10.2f} us", file=sys.stderr)
+                print(f"best {r['best_entry']} {r['best_us']:.2f} us, target {r['target_us']} us: "
+                      f"{'met' if r['meets_target'] else 'not met'}", file=sys.stderr)
+            else:
+                _print_files(r)
             out = {"bench_policy": [r], "command": "python scripts/bench_policy.py "
-                   + " ".join(argv)}
+                   + " ".join(argv), "cpu": cpu_info()}
             if "out" in args:
                 Path(args["out"]).write_text(json.dumps(out, indent=1) + "\n")
             print(json.dumps(out))
@@ -353,7 +444,7 @@ def main(argv):
             r["float_meets_target"] = r["target_us"] is None or r["best_float_us"] < r["target_us"]
             results.append(r)
             print(json.dumps(r), flush=True)
-    print(json.dumps({"bench_policy": results}))
+    print(json.dumps({"bench_policy": results, "cpu": cpu_info()}))
 
 
 if __name__ == "__main__":

@@ -11,6 +11,8 @@ Keys (``key=value``; types and ranges: ``hybridrl.config.ExportRobustConfig``):
   T_o, T_o_bellows   the observer's time constants (s), joints / bellows (default 0.04 / 0.10,
                the student's loop: docs/results.md section 6)
   channels     all | joints
+  T_i, gate, w_max   the goal integrator: time constant (s, 0: off; default 0.5), gate (m,
+               0.03) and largest goal shift (m, 0.03): hybridrl.robust.RobustPolicy
   onnx         false: write the .pt2 and .json only (the ONNX conversion takes minutes)
   overwrite    true: replace existing files at out (default: refuse)
 Bad input is refused before any work, in one line, exit status 2.
@@ -60,11 +62,11 @@ def main(argv=None):
 
     t0 = time.perf_counter()
     print(f"{PROG}: composing {cfg['student']} with the observer (T_o {cfg['T_o']} s, "
-          f"T_o_bellows {cfg['T_o_bellows']} s); the ONNX conversion takes minutes",
+          f"T_o_bellows {cfg['T_o_bellows']} s, goal integrator T_i {cfg['T_i']} s); the ONNX conversion takes minutes",
           file=sys.stderr)
     out = export_robust(cfg["student"], cfg["out"], T_o=cfg["T_o"],
                         T_o_bellows=cfg["T_o_bellows"], channels=cfg["channels"],
-                        onnx=cfg["onnx"])
+                        T_i=cfg["T_i"], gate=cfg["gate"], w_max=cfg["w_max"], onnx=cfg["onnx"])
     print(f"{PROG}: wrote {', '.join(out.values())} in {time.perf_counter() - t0:.0f} s",
           file=sys.stderr)
     print(json.dumps(out))

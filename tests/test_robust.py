@@ -112,7 +112,8 @@ def test_robust_policy_is_the_student_inside_the_teachers_observer():
 
     p = presets(2)
     actor = _student()
-    rp = RobustPolicy(actor, p, actor.obs_dim, dtype=torch.float64).eval()
+    # the observer alone (T_i = 0): the goal integrator is tested below
+    rp = RobustPolicy(actor, p, actor.obs_dim, T_i=0.0, dtype=torch.float64).eval()
     dob = DisturbanceObserver(p, T_o=rp.T_o, T_o_bellows=rp.T_o_bellows)
     env = HybridArmEnv(p.replace(payload=0.25), batch_size=4, seed=2, obs_state=True)
     td = env.reset()
@@ -144,18 +145,48 @@ def test_robust_policy_is_the_student_inside_the_teachers_observer():
     assert gap < 1e-3, gap
 
 
+def test_goal_integrator_shifts_the_goal_inside_the_gate_only():
+    """The student sees p_goal + w, w integrating p_goal - p_ee at dt / T_i within the gate,
+    bounded by w_max, reset to 0 outside it."""
+    p = presets(2)
+    seen = []
+
+    class Probe(torch.nn.Module):  # records what the student sees, acts zero
+        def forward(self, o):
+            seen.append(o.clone())
+            return torch.zeros(o.shape[0], 4)
+
+    rp = RobustPolicy(Probe(), p, 14, T_i=0.1, gate=0.03, w_max=0.004).eval()
+    obs = torch.zeros(2, 24)
+    obs[:, 11] = torch.tensor([0.02, 0.05])  # goal 20 mm (inside the gate) / 50 mm (outside)
+    carry = torch.zeros(2, rp.carry_dim)
+    w_at = slice(*carry_layout(2)["w_goal"])
+    for k in range(1, 5):
+        _, carry = rp(obs, carry)
+        shift = min(k * 0.005 / 0.1 * 0.02, 0.004)  # 1 mm per step, bounded at 4 mm
+        assert torch.allclose(carry[0, w_at], torch.tensor([shift, 0.0, 0.0]), atol=1e-7)
+        assert torch.equal(carry[1, w_at], torch.zeros(3))
+        assert torch.allclose(seen[-1][0, 11], torch.tensor(0.02 + shift), atol=1e-7)
+        assert torch.equal(seen[-1][1], obs[1, :14])  # outside the gate: the observation as is
+    carry[:, w_at] = 0.003
+    _, carry = rp(obs, carry)
+    assert torch.equal(carry[1, w_at], torch.zeros(3))  # a shift outside the gate is reset
+    assert torch.allclose(carry[0, w_at], torch.tensor([0.004, 0.003, 0.003]), atol=1e-7)
+
+
 def test_exported_program_matches_the_module_and_loads_as_a_stateful_policy(tmp_path):
-    actor = _student()
+    # N = 1: the same code path as N = 2, 3 at a third of the export's time
+    actor = _student(n=1)
     path = tmp_path / "student.onnx"
     from hybridrl.policy import export
 
-    export(actor, tmp_path / "student", {"N": 2, "task": "raw", "obs_options": {}})
+    export(actor, tmp_path / "student", {"N": 1, "task": "raw", "obs_options": {}})
     out = export_robust(path, tmp_path / "robust", onnx=False)
     lp = load_policy(out["pt2"])
-    assert lp.stateful and lp.carry_dim == carry_dim(2)
+    assert lp.stateful and lp.carry_dim == carry_dim(1)
     assert lp.metadata["obs_options"]["obs_state"] is True
-    rp = RobustPolicy(actor, presets(2), 14).eval()
-    env = HybridArmEnv(presets(2).replace(payload=0.2), batch_size=3, seed=4, obs_state=True)
+    rp = RobustPolicy(actor, presets(1), actor.obs_dim).eval()
+    env = HybridArmEnv(presets(1).replace(payload=0.2), batch_size=3, seed=4, obs_state=True)
     td = env.reset()
     c0 = c1 = lp.initial_carry(3)
     for _ in range(20):
@@ -169,7 +200,7 @@ def test_exported_program_matches_the_module_and_loads_as_a_stateful_policy(tmp_
     with pytest.raises(ValueError, match="stateful"):
         lp(td["observation"])
     # the protocol runs it (carry zeroed at reset)
-    r = evaluate(PolicyAdapter(lp), presets(2), episodes=3, seed=1000, max_steps=10,
+    r = evaluate(PolicyAdapter(lp), presets(1), episodes=3, seed=1000, max_steps=10,
                  env_kwargs={"obs_state": True})
     assert r.episodes == 3
 
@@ -188,7 +219,9 @@ def test_committed_onnx_alone_in_closed_loop_matches_the_python_composition(name
     p = presets(n)
     rp = RobustPolicy(actor, p, rb["student_obs_dim"], T_o=rb["T_o"],
                       T_o_bellows=rb["T_o_bellows"], lambda_P=rb["lambda_P"],
-                      channels=rb["channels"], jump_limit=rb["jump_limit"]).eval()
+                      channels=rb["channels"], jump_limit=rb["jump_limit"], T_i=rb["T_i"],
+                      gate=rb["gate"], w_max=rb["w_max"], p_ee=rb["p_ee"],
+                      p_goal=rb["p_goal"]).eval()
     fast = FastRobustPolicy(path)
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     env_kw = {k: v for k, v in meta["obs_options"].items()}

@@ -1,0 +1,275 @@
+"""Robust students (issue 21): every exported policy under every condition a real arm meets,
+scored with ``scripts/evaluate.py``'s own parse / build (the same keys, the same refusals) on
+the goal-reaching protocol, 500 goals per seed at the evaluation seeds.
+
+    python scripts/experiments/robust_students.py \\
+        --policies models/n2_robust_student.onnx models/n2_dagger_student_small.onnx \\
+        --out docs/robust_students_n2.json
+    python scripts/experiments/robust_students.py --table docs/robust_students_n2.json
+
+Conditions (``--conditions``, comma-separated; each is ``+``-joined parts):
+  nominal        the nominal plant
+  payloadX       X kg at the end effector from the start (``payload=X``)
+  payloadX@K     the same load picked up at env step K (``payload=X payload_step=K``)
+  massX          every mass and inertia times X (``mass_scale=X``)
+  noiseS         S times the sensor noise model on what the policy sees (``sensor_noise=S``)
+e.g. ``payload0.25+mass1.4``.  Each (policy, condition, seed) is one ``evaluate.py`` run; its
+command line is stored with its result, so any row can be reproduced alone.  Runs go to
+``--jobs`` worker processes (one thread each: default 2, both cores); the JSON is rewritten
+after every run and a rerun with the same ``--out`` skips what it holds (resumable).
+``--table JSON`` prints the markdown table of a saved run against the issue's goals (``GOALS``);
+``--doc FILE`` writes it between ``<!-- robust_students:<name> -->`` markers there.
+Prints one JSON object last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+from tqdm import tqdm
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "scripts"))
+
+# payload0.25@40: a pick-up in the middle of the motion (beyond the issue's list: most episodes
+# settle before step 100, about 80 steps in the mean, so that at step 100 meets fewer of them)
+DEFAULT_CONDITIONS = ("nominal,payload0.10,payload0.25,payload0.35,mass0.8,mass1.4,mass1.6,"
+                      "payload0.25+mass1.4,payload0.25@100,payload0.25@40,payload0.25+noise1")
+# issue 21's "Done when": (min settled success %, collisions must be 0) per condition
+GOALS = {"nominal": (99.0, False), "payload0.10": (97.0, True), "payload0.25": (97.0, True),
+         "payload0.35": (97.0, True), "mass0.8": (97.0, True), "mass1.4": (97.0, True),
+         "mass1.6": (97.0, True), "payload0.25+mass1.4": (95.0, False),
+         "payload0.25@100": (95.0, False), "payload0.25+noise1": (95.0, False)}
+_PART = re.compile(r"(payload)(\d+(?:\.\d*)?)(?:@(\d+))?|(mass)(\d+(?:\.\d*)?)|(noise)(\d+(?:\.\d*)?)")
+
+
+def condition_keys(name: str) -> list:
+    """``payload0.25+mass1.4`` -> evaluate.py keys ``["payload=0.25", "mass_scale=1.4"]``."""
+    if name == "nominal":
+        return []
+    keys = []
+    for part in name.split("+"):
+        m = _PART.fullmatch(part)
+        if m is None:
+            raise ValueError(f"condition {name!r}: part {part!r}; allowed: nominal, payloadX, "
+                             "payloadX@K, massX, noiseS joined by '+'")
+        if m.group(1):
+            keys.append(f"payload={m.group(2)}")
+            if m.group(3):
+                keys.append(f"payload_step={m.group(3)}")
+        elif m.group(4):
+            keys.append(f"mass_scale={m.group(5)}")
+        else:
+            keys.append(f"sensor_noise={m.group(7)}")
+    return keys
+
+
+def _run(policy: str, condition: str, seed: int, episodes: int) -> dict:
+    """One evaluate.py run in this worker (one thread)."""
+    import torch
+
+    import evaluate as ev
+    from hybridrl.eval.protocol import SETTLED, evaluate
+
+    torch.set_num_threads(1)
+    argv = [f"policy={policy}", f"episodes={episodes}", f"seed={seed}",
+            *condition_keys(condition)]
+    cfg = ev.parse(argv)
+    p, plant, task, pol, sampler, env_kwargs, meta = ev.build(cfg)
+    t0 = time.perf_counter()
+    r = evaluate(pol, plant, episodes=episodes, seed=seed, goal_sampler=sampler,
+                 env_kwargs=env_kwargs)
+    rec = r.records
+    miss = [float(d) for d, o in zip(rec["final_dist"], rec["outcome"]) if o != SETTLED]
+    return {"policy": policy, "condition": condition, "seed": seed,
+            "command": "python scripts/evaluate.py " + " ".join(argv),
+            "wall_s": time.perf_counter() - t0, "meta": meta, **r.summary(),
+            "miss_final_dist_mm": [1000.0 * d for d in miss]}
+
+
+def _key(r):
+    return (r["policy"], r["condition"], int(r["seed"]))
+
+
+def pooled(runs: list, policy: str, condition: str) -> dict | None:
+    """Seeds pooled: successes, collisions, episodes, Wilson intervals."""
+    from hybridrl.eval.metrics import rate
+
+    rs = [r for r in runs if r["policy"] == policy and r["condition"] == condition]
+    if not rs:
+        return None
+    n = sum(r["episodes"] for r in rs)
+    s = sum(r["success"]["k"] for r in rs)
+    c = sum(r["collision"]["k"] for r in rs)
+    miss = sorted(d for r in rs for d in r["miss_final_dist_mm"])
+    med = [r["final_distance_mm"]["median"] for r in rs]
+    return {"episodes": n, "seeds": sorted(r["seed"] for r in rs), "success": rate(s, n),
+            "collision": rate(c, n), "collisions": c,
+            "median_final_mm": sum(med) / len(med),
+            "miss_mm": [miss[0], miss[len(miss) // 2], miss[-1]] if miss else None}
+
+
+def table(data: dict) -> str:
+    runs = data["runs"]
+    pols = list(dict.fromkeys(r["policy"] for r in runs))
+    conds = list(dict.fromkeys(r["condition"] for r in runs))
+    head = "| condition | goal | " + " | ".join(f"`{Path(p).name}`" for p in pols) + " |"
+    lines = [head, "|" + "---|" * (2 + len(pols))]
+    for c in conds:
+        g = GOALS.get(c)
+        gs = "-" if g is None else f">= {g[0]:g} %" + (", 0 coll." if g[1] else "")
+        cells = []
+        for p in pols:
+            q = pooled(runs, p, c)
+            if q is None:
+                cells.append("-")
+                continue
+            s = q["success"]
+            cell = (f"{100 * s['rate']:.1f} % [{100 * s['low']:.1f}, {100 * s['high']:.1f}]"
+                    f", {q['collisions']} coll., median {q['median_final_mm']:.1f} mm")
+            if q["miss_mm"]:
+                cell += f", misses {q['miss_mm'][0]:.0f}-{q['miss_mm'][2]:.0f} mm"
+            if g is not None and "robust" in Path(p).name:
+                ok = 100 * s["rate"] >= g[0] and (q["collisions"] == 0 or not g[1])
+                cell = ("" if ok else "**missed:** ") + cell
+            cells.append(cell)
+        lines.append(f"| {c} | {gs} | " + " | ".join(cells) + " |")
+    seeds = sorted({r["seed"] for r in runs})
+    eps = sorted({r["episodes"] for r in runs})
+    cpu = data.get("cpu", {}).get("model", "?")
+    lines.append("")
+    lines.append(f"Settled success pooled over seeds {', '.join(map(str, seeds))} "
+                 f"({'/'.join(map(str, eps))} goals each), Wilson 95 % interval, collisions, "
+                 f"the misses' final distance (min-max). From `{data.get('path', '')}` "
+                 f"(`robust_students.py --table`), run on {cpu}. Median: the final distance to the goal (mean of the seeds' medians). **missed:** a robust policy below issue 21's goal.")
+    return "\n".join(lines)
+
+
+def latency_table(paths: list) -> str:
+    """The per-decision latency of robust exports from ``bench_policy.py``'s JSON files."""
+    lines = ["| file | entry | median (us) | p95 (us) | target (us) |", "|---|---|---|---|---|"]
+    cpus = set()
+    for pth in paths:
+        d = json.loads(Path(pth).read_text())
+        cpus.add(d.get("cpu", {}).get("model", "?"))
+        for r in d["bench_policy"]:
+            for k, v in r["entries"].items():
+                mark = "**" if k == r["best_entry"] else ""
+                lines.append(f"| `{Path(r['policy']).name}` | {mark}{k}{mark} | "
+                             f"{v['median_us']:.1f} | {v['p95_us']:.1f} | {r['target_us']:g} |")
+    lines.append("")
+    lines.append(f"One thread, batch 1, at a state 40 steps into an episode at 0.25 kg (the observer "
+                 f"running); from {', '.join(f'`{p}`' for p in paths)}, run on "
+                 f"{', '.join(sorted(cpus))}; bold: the fastest way to run the file's decision.")
+    return "\n".join(lines)
+
+
+def write_doc(doc: Path, name: str, text: str):
+    """Replace the block between ``<!-- robust_students:NAME -->`` and
+    ``<!-- /robust_students:NAME -->`` in ``doc`` (appended at the end if absent)."""
+    a, b = f"<!-- robust_students:{name} -->", f"<!-- /robust_students:{name} -->"
+    s = doc.read_text()
+    block = f"{a}\n{text}\n{b}"
+    if a in s and b in s:
+        s = s[:s.index(a)] + block + s[s.index(b) + len(b):]
+    else:
+        s = s.rstrip("\n") + "\n\n" + block + "\n"
+    doc.write_text(s)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--policies", nargs="+", default=[])
+    ap.add_argument("--conditions", default=DEFAULT_CONDITIONS)
+    ap.add_argument("--seeds", nargs="+", type=int, default=[1000, 2000])
+    ap.add_argument("--episodes", type=int, default=500)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--out", type=Path)
+    ap.add_argument("--table", type=Path, help="print the table of a saved run")
+    ap.add_argument("--doc", type=Path, help="with --table: write it into this markdown file")
+    ap.add_argument("--latency", nargs="+", type=Path,
+                    help="bench_policy.py JSON files of robust exports: print (--doc: write) "
+                         "their latency table")
+    a = ap.parse_args(argv)
+    if a.latency is not None:
+        text = latency_table(a.latency)
+        if a.doc is not None:
+            write_doc(a.doc, "latency", text)
+        print(text)
+        return
+    if a.table is not None:
+        data = json.loads(a.table.read_text())
+        data["path"] = str(a.table)
+        text = table(data)
+        if a.doc is not None:
+            write_doc(a.doc, a.table.stem, text)
+        print(text)
+        return
+    if not a.policies or a.out is None:
+        ap.error("--policies and --out are needed (or --table JSON)")
+    conds = [c.strip() for c in a.conditions.split(",") if c.strip()]
+    try:
+        for c in conds:
+            condition_keys(c)
+        if a.episodes < 1 or a.jobs < 1:
+            raise ValueError(f"--episodes {a.episodes} and --jobs {a.jobs} must be >= 1")
+        for pth in a.policies:
+            if not Path(pth).is_file():
+                raise ValueError(f"--policies: {pth!r}: no such file")
+    except ValueError as err:
+        ap.error(str(err))
+    import evaluate as ev
+    from hybridrl.config import ConfigError
+    from hybridrl.sysinfo import cpu_info
+
+    # every run's keys checked before any work (evaluate.py's refusals: one line, exit 2)
+    for pth in a.policies:
+        for c in conds:
+            try:
+                ev.parse([f"policy={pth}", f"episodes={a.episodes}", *condition_keys(c)])
+            except ConfigError as err:
+                print(f"robust_students.py: {pth} under {c}: {err}", file=sys.stderr)
+                raise SystemExit(2) from None
+    data = {"runs": []}
+    if a.out.exists():
+        data = json.loads(a.out.read_text())
+    done = {_key(r) for r in data["runs"]}
+    todo = [(p, c, s) for p in a.policies for c in conds for s in a.seeds
+            if (p, c, s) not in done]
+    data.update(cpu=cpu_info(), episodes=a.episodes, seeds=a.seeds,
+                command="python scripts/experiments/robust_students.py " + " ".join(
+                    sys.argv[1:] if argv is None else argv))
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=a.jobs) as pool, \
+            tqdm(total=len(todo), desc="robust_students", unit="run", file=sys.stderr) as bar:
+        futs = {pool.submit(_run, p, c, s, a.episodes): (p, c, s) for p, c, s in todo}
+        for f in as_completed(futs):
+            r = f.result()
+            data["runs"].append(r)
+            data["runs"].sort(key=lambda r: (a.policies.index(r["policy"])
+                                             if r["policy"] in a.policies else 99,
+                                             conds.index(r["condition"])
+                                             if r["condition"] in conds else 99, r["seed"]))
+            tmp = a.out.with_suffix(".tmp")
+            tmp.write_text(json.dumps(data, indent=1, default=float))
+            tmp.replace(a.out)
+            bar.set_postfix_str(f"{Path(r['policy']).stem} {r['condition']} {r['seed']}: "
+                                f"{100 * r['success']['rate']:.1f} %")
+            bar.update()
+    data["wall_s"] = time.perf_counter() - t0
+    data["path"] = str(a.out)
+    print(table(data), file=sys.stderr)
+    print(json.dumps({"out": str(a.out), "runs": len(data["runs"]), "wall_s": data["wall_s"]}))
+
+
+if __name__ == "__main__":
+    main()
