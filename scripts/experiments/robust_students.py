@@ -94,6 +94,20 @@ def _run(policy: str, condition: str, seed: int, episodes: int) -> dict:
             "miss_final_dist_mm": [1000.0 * d for d in miss]}
 
 
+class _InProcess:
+    """--jobs 1: the runs one after another in this process, lazily (``submit`` returns an
+    object whose ``result()`` runs it)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def submit(self, fn, *args):
+        return type("_Lazy", (), {"result": lambda _self: fn(*args)})()
+
+
 def _key(r):
     return (r["policy"], r["condition"], int(r["seed"]))
 
@@ -113,15 +127,18 @@ def pooled(runs: list, policy: str, condition: str) -> dict | None:
     return {"episodes": n, "seeds": sorted(r["seed"] for r in rs), "success": rate(s, n),
             "collision": rate(c, n), "collisions": c,
             "median_final_mm": sum(med) / len(med),
-            "miss_mm": [miss[0], miss[len(miss) // 2], miss[-1]] if miss else None}
+            "miss_mm": [miss[0], miss[len(miss) // 2], miss[-1]] if miss else None,
+            "misses": len(miss)}
 
 
 def table(data: dict) -> str:
     runs = data["runs"]
     pols = list(dict.fromkeys(r["policy"] for r in runs))
     conds = list(dict.fromkeys(r["condition"] for r in runs))
-    head = "| condition | goal | " + " | ".join(f"`{Path(p).name}`" for p in pols) + " |"
-    lines = [head, "|" + "---|" * (2 + len(pols))]
+    goals = any("robust" in Path(p).name for p in pols)  # issue 21's goals: robust policies
+    head = ("| condition | " + ("goal | " if goals else "")
+            + " | ".join(f"`{Path(p).name}`" for p in pols) + " |")
+    lines = [head, "|" + "---|" * (1 + goals + len(pols))]
     for c in conds:
         g = GOALS.get(c)
         gs = "-" if g is None else f">= {g[0]:g} %" + (", 0 coll." if g[1] else "")
@@ -135,20 +152,25 @@ def table(data: dict) -> str:
             cell = (f"{100 * s['rate']:.1f} % [{100 * s['low']:.1f}, {100 * s['high']:.1f}]"
                     f", {q['collisions']} coll., median {q['median_final_mm']:.1f} mm")
             if q["miss_mm"]:
-                cell += f", misses {q['miss_mm'][0]:.0f}-{q['miss_mm'][2]:.0f} mm"
+                lo, hi, k = q["miss_mm"][0], q["miss_mm"][2], q["misses"]
+                cell += (f", 1 miss {lo:.0f} mm" if k == 1 else
+                         f", {k} misses {lo:.0f}-{hi:.0f} mm")
             if g is not None and "robust" in Path(p).name:
                 ok = 100 * s["rate"] >= g[0] and (q["collisions"] == 0 or not g[1])
                 cell = ("" if ok else "**missed:** ") + cell
             cells.append(cell)
-        lines.append(f"| {c} | {gs} | " + " | ".join(cells) + " |")
+        lines.append(f"| {c} | " + (f"{gs} | " if goals else "") + " | ".join(cells) + " |")
     seeds = sorted({r["seed"] for r in runs})
     eps = sorted({r["episodes"] for r in runs})
     cpu = data.get("cpu", {}).get("model", "?")
     lines.append("")
     lines.append(f"Settled success pooled over seeds {', '.join(map(str, seeds))} "
-                 f"({'/'.join(map(str, eps))} goals each), Wilson 95 % interval, collisions, "
-                 f"the misses' final distance (min-max). From `{data.get('path', '')}` "
-                 f"(`robust_students.py --table`), run on {cpu}. Median: the final distance to the goal (mean of the seeds' medians). **missed:** a robust policy below issue 21's goal.")
+                 f"({'/'.join(map(str, eps))} goals each) with its Wilson 95 % interval, "
+                 "collisions, the median final distance to the goal (the mean of the seeds' "
+                 "medians), the misses' count and final distance (min-max)"
+                 + ("; **missed:** a robust policy below issue 21's goal" if goals else "")
+                 + f". From `{data.get('path', '')}` (`robust_students.py --table`), run on "
+                 f"{cpu}.")
     return "\n".join(lines)
 
 
@@ -249,10 +271,10 @@ def main(argv=None):
     a.out.parent.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=a.jobs) as pool, \
+    with ProcessPoolExecutor(max_workers=a.jobs) if a.jobs > 1 else _InProcess() as pool, \
             tqdm(total=len(todo), desc="robust_students", unit="run", file=sys.stderr) as bar:
         futs = {pool.submit(_run, p, c, s, a.episodes): (p, c, s) for p, c, s in todo}
-        for f in as_completed(futs):
+        for f in (as_completed(futs) if a.jobs > 1 else futs):
             r = f.result()
             data["runs"].append(r)
             data["runs"].sort(key=lambda r: (a.policies.index(r["policy"])

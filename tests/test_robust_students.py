@@ -1,0 +1,50 @@
+"""scripts/experiments/robust_students.py: conditions become evaluate.py's own keys, a small
+run scores a file through evaluate.py's parse / build, and the table marks a robust policy below
+issue 21's goal."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from scriptload import load_script
+
+ROOT = Path(__file__).resolve().parents[1]
+rs = load_script("scripts/experiments/robust_students.py")
+ev = load_script("scripts/evaluate.py", "evaluate")
+
+
+def test_every_default_condition_is_keys_evaluate_accepts():
+    assert rs.condition_keys("nominal") == []
+    assert rs.condition_keys("payload0.25+mass1.4") == ["payload=0.25", "mass_scale=1.4"]
+    assert rs.condition_keys("payload0.25@100") == ["payload=0.25", "payload_step=100"]
+    assert rs.condition_keys("payload0.25+noise1") == ["payload=0.25", "sensor_noise=1"]
+    student = str(ROOT / "models" / "n2_dagger_student_small.onnx")
+    for c in rs.DEFAULT_CONDITIONS.split(","):
+        cfg = ev.parse([f"policy={student}", *rs.condition_keys(c)])
+        assert cfg["payload"] >= 0 and cfg["mass_scale"] > 0
+    with pytest.raises(ValueError, match="payload0.25#3"):
+        rs.condition_keys("payload0.25#3")
+
+
+def test_a_small_run_scores_the_file_and_the_table_marks_a_miss(tmp_path):
+    student = str(ROOT / "models" / "n2_dagger_student_small.onnx")
+    out = tmp_path / "rs.json"
+    rs.main(["--policies", student, "--conditions", "nominal,payload0.25", "--seeds", "1000",
+             "--episodes", "6", "--jobs", "1", "--out", str(out)])
+    data = json.loads(out.read_text())
+    assert [(r["condition"], r["seed"]) for r in data["runs"]] == [("nominal", 1000),
+                                                                   ("payload0.25", 1000)]
+    r = data["runs"][1]
+    assert r["command"].endswith("payload=0.25") and r["episodes"] == 6
+    assert len(r["miss_final_dist_mm"]) == 6 - r["success"]["k"]
+    # the same run again skips what the file holds (resumable)
+    rs.main(["--policies", student, "--conditions", "nominal,payload0.25", "--seeds", "1000",
+             "--episodes", "6", "--jobs", "1", "--out", str(out)])
+    assert len(json.loads(out.read_text())["runs"]) == 2
+    # relabelled as a robust policy, a success under the goal is marked
+    for r in data["runs"]:
+        r["policy"] = "robust_x.onnx"
+        r["success"] = {**r["success"], "k": 3, "rate": 0.5}
+    text = rs.table(data)
+    assert "| nominal | >= 99 % | **missed:** 50.0 %" in text
