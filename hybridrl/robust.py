@@ -55,7 +55,7 @@ from .plant.chamber import feedback_linearizing_flow
 from .plant.dynamics import _chain_constants
 from .plant.integrate import _bouc_wen, _consts, _geometry, _step_core
 from .plant.params import ArmParams
-from .plant.scalar import _AREA, _BETA, _TAUMAX, _njit
+from .plant.scalar import _AREA, _BETA, _TAUMAX, _njit, numba
 from .plant.scalar import _bouc_wen as _sc_bouc_wen
 from .plant.scalar import _clip as _sc_clip
 from .plant.scalar import _geometry as _sc_geometry
@@ -289,6 +289,13 @@ def export_robust(student_path, path_stem, T_o: float = T_O_STUDENT,
 # one arm the observer's arithmetic is a few microseconds of scalar code: the same equations in
 # float64 through the plant's own compiled step (``plant.scalar``), with only the student's
 # network left to ONNX Runtime (its folded graph, through preallocated bound buffers).
+# the student's forward: float32 dot products that numba may vectorize (fastmath reassociates
+# the sums: the actions differ from ONNX Runtime's by float32 rounding, checked in the tests)
+numba_fastmath = (numba.njit(cache=True, fastmath=True) if numba is not None
+                  else (lambda f: f))
+numba_float32 = numba.float32 if numba is not None else float
+
+
 @_njit
 def _fast_goal(obs, carry, n, d_s, ee, goal, k_i, gate, w_max, o_s, w):
     """The goal integrator: obs [D], carry [10N + 4] -> o_s [1, D_s] (float32, the student's
@@ -390,6 +397,64 @@ def _fast_post(a_s, d, x, w, n, tau_max, P_max, area, V_dead, kappa, P_atm, RgT,
         carry[10 * n + 1 + k] = w[k]
 
 
+@numba_fastmath
+def _fast_mlp(o_s, sincos, th_idx, rest_idx, Ws, bs, relu, h0, h1, out):
+    """The student's deterministic action tanh(mu) for one observation o_s [1, D_s] (float32)
+    -> out [2N] (float64): (sin, cos) of the angles first when ``sincos``, then the layers
+    (W_l [out, in] row-major float32, the input normalization folded into W_0 and b_0, the head
+    cut to mu), ReLU or tanh between them.  h0, h1: work buffers at least the widest layer."""
+    x = h0
+    if sincos:
+        k = th_idx.shape[0]
+        for i in range(k):
+            x[i] = math.sin(o_s[0, th_idx[i]])
+            x[k + i] = math.cos(o_s[0, th_idx[i]])
+        for i in range(rest_idx.shape[0]):
+            x[2 * k + i] = o_s[0, rest_idx[i]]
+    else:
+        for i in range(o_s.shape[1]):
+            x[i] = o_s[0, i]
+    y = h1
+    nl = len(Ws)
+    for li in range(nl):
+        W, b = Ws[li], bs[li]
+        n_out, n_in = W.shape
+        for j in range(n_out):
+            acc = numba_float32(0.0)
+            for k in range(n_in):
+                acc += W[j, k] * x[k]
+            v = acc + b[j]
+            if li < nl - 1:
+                v = max(v, numba_float32(0.0)) if relu else math.tanh(v)
+            y[j] = v
+        x, y = y, x
+    for j in range(out.shape[0]):
+        out[j] = math.tanh(x[j])
+
+
+def _mlp_arrays(actor) -> tuple:
+    """(sincos, th_idx, rest_idx, Ws, bs, relu, h0, h1) of ``_fast_mlp`` for a StudentActor
+    (the fold of ``policy._FoldedDeterministic``: W_0 / std, b_0 - (W_0 / std) mean)."""
+    import numpy as np
+
+    if actor.goal_error or actor.activation not in ("relu", "tanh"):
+        raise ValueError(f"FastRobustPolicy's forward runs encode none / sincos students "
+                         f"without goal_error, relu or tanh; got goal_error={actor.goal_error}, "
+                         f"activation={actor.activation!r}")
+    lin = [m for m in actor.trunk if isinstance(m, nn.Linear)] + [actor.head]
+    Ws = [m.weight.detach().double().numpy() for m in lin]
+    bs = [m.bias.detach().double().numpy() for m in lin]
+    mean, std = actor.obs_mean.double().numpy(), actor.obs_std.double().numpy()
+    Ws[0], bs[0] = Ws[0] / std, bs[0] - (Ws[0] / std) @ mean
+    Ws[-1], bs[-1] = Ws[-1][:actor.act_dim], bs[-1][:actor.act_dim]
+    width = max(max(W.shape) for W in Ws)
+    return (actor.encode == "sincos", actor.theta_idx.numpy().astype(np.int64),
+            actor.rest_idx.numpy().astype(np.int64),
+            tuple(np.ascontiguousarray(W, np.float32) for W in Ws),
+            tuple(np.ascontiguousarray(b, np.float32) for b in bs), actor.activation == "relu",
+            np.zeros(width, np.float32), np.zeros(width, np.float32))
+
+
 def student_from_robust_onnx(path):
     """The ``StudentActor`` inside a robust ONNX export (its ``student.*`` initializers, its
     config from the metadata's ``student_network``) -> (actor, metadata)."""
@@ -415,13 +480,14 @@ def student_from_robust_onnx(path):
 
 class FastRobustPolicy:
     """One arm's decisions of a robust export (``export_robust``) at low latency: the observer
-    in compiled float64 scalar code (``plant.scalar``'s step), the student through ONNX Runtime
-    (its folded graph, ``policy.export_folded``, bound buffers).  Same signature as the exported
+    in compiled float64 scalar code (``plant.scalar``'s step), the student's network in compiled
+    float32 code (``_fast_mlp``, the weights read from the export; ``self.student`` keeps its
+    folded ONNX graph, ``policy.export_folded``, as the reference).  Same signature as the exported
     graph; ``step(obs [D], carry [C]) -> (action [2N], carry_next [C])`` in numpy for one arm,
     and ``__call__(obs [B, D], carry [B, C])`` row by row (``stateful``, ``initial_carry``, for
     ``eval.protocol.PolicyAdapter``).  ``student``: an ``.onnx`` to run instead of the folded
     graph (e.g. an int8 variant of the same network; score it in closed loop).  threads: ONNX
-    Runtime intra-op threads."""
+    Runtime intra-op threads (the ``student`` graph)."""
 
     stateful = True
 
@@ -442,8 +508,11 @@ class FastRobustPolicy:
         self.p, self.n = p, p.n
         self.carry_dim = int(meta["carry_dim"])
         self.d_s = int(rb["student_obs_dim"])
-        if student is None:
-            self._tmp = tempfile.TemporaryDirectory()
+        self._mlp = None
+        if student is None:  # the student's own network in compiled code (no runtime call)
+            self._mlp = _mlp_arrays(actor)
+            self._a_s = np.zeros(2 * p.n)
+            self._tmp = tempfile.TemporaryDirectory()  # its folded ONNX graph, for reference
             student = Path(self._tmp.name) / "student_folded.onnx"
             export_folded(actor, student)
         self.student = load_policy(student, threads=threads)
@@ -480,7 +549,11 @@ class FastRobustPolicy:
         self._pre(obs[obs.shape[0] - 5 * self.n:], carry, *self._obs_args, self._x, self._d,
                   self._work)
         _fast_goal(obs, carry, *self._goal_args, self._o_s, self._w)
-        a_s = self.student.run_one(self._o_s)[0].astype(np.float64)
+        if self._mlp is not None:
+            a_s = self._a_s
+            _fast_mlp(self._o_s, *self._mlp, a_s)
+        else:
+            a_s = self.student.run_one(self._o_s)[0].astype(np.float64)
         out = np.empty(self.carry_dim)
         self._post(a_s, self._d, self._x, self._w, *self._post_args, self._a, out)
         return self._a.astype(np.float32), out

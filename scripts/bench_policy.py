@@ -329,8 +329,14 @@ def bench_robust(path: Path, repeats: int, warmup: int, rounds: int = 30,
                f"{stem.name}.onnx session_run": lambda: lp.session.run(
                    None, {"observation": obs, "carry": carry32}),
                "FastRobustPolicy.step": lambda: fast.step(obs[0], c),
-               "reference: the student's folded graph alone":
+               "reference: the student's folded graph alone (ONNX Runtime)":
                    lambda: fast.student.run_one(obs[:, :fast.d_s])}
+    if fast._mlp is not None:
+        from hybridrl.robust import _fast_mlp
+
+        o_s, a_s = obs[:, :fast.d_s].astype(np.float32), np.zeros(2 * n)
+        entries["reference: the student's compiled forward alone (numba)"] = \
+            lambda: _fast_mlp(o_s, *fast._mlp, a_s)
     if stem.with_suffix(".pt2").exists():
         prog = load_policy(stem.with_suffix(".pt2")).module
 

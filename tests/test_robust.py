@@ -174,8 +174,14 @@ def test_goal_integrator_shifts_the_goal_inside_the_gate_only():
     assert torch.allclose(carry[0, w_at], torch.tensor([0.004, 0.003, 0.003]), atol=1e-7)
 
 
-def test_exported_program_matches_the_module_and_loads_as_a_stateful_policy(tmp_path):
-    # N = 1: the same code path as N = 2, 3 at a third of the export's time
+def test_exported_program_matches_the_module_and_loads_as_a_stateful_policy(tmp_path,
+                                                                           monkeypatch):
+    # N = 1 and an observer model of 2 substeps: the same code path as the committed files'
+    # (N = 2, 3, 20 substeps, checked above) at a tenth of torch.export's tracing time
+    import hybridrl.plant
+
+    p1 = presets(1).replace(substeps=2, rigid_every=1)
+    monkeypatch.setattr(hybridrl.plant, "presets", lambda n: p1)
     actor = _student(n=1)
     path = tmp_path / "student.onnx"
     from hybridrl.policy import export
@@ -185,7 +191,7 @@ def test_exported_program_matches_the_module_and_loads_as_a_stateful_policy(tmp_
     lp = load_policy(out["pt2"])
     assert lp.stateful and lp.carry_dim == carry_dim(1)
     assert lp.metadata["obs_options"]["obs_state"] is True
-    rp = RobustPolicy(actor, presets(1), actor.obs_dim).eval()
+    rp = RobustPolicy(actor, p1, actor.obs_dim).eval()
     env = HybridArmEnv(presets(1).replace(payload=0.2), batch_size=3, seed=4, obs_state=True)
     td = env.reset()
     c0 = c1 = lp.initial_carry(3)
@@ -233,7 +239,7 @@ def test_committed_onnx_alone_in_closed_loop_matches_the_python_composition(name
     c_fast = [np.zeros(meta["carry_dim"]) for _ in range(B)]
     gap_py = gap_fast = 0.0
     d_max = 0.0
-    for t in range(120):
+    for t in range(60):  # the estimate is up within ~20 steps
         obs = td["observation"]
         a, c_onnx = sess.run(None, {"observation": obs.numpy(), "carry": c_onnx})
         with torch.no_grad():
