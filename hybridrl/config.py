@@ -61,6 +61,27 @@ def debug() -> bool:
     return os.environ.get(DEBUG_ENV, "") not in ("", "0", "false")
 
 
+def parse_keys(argv, schema) -> dict:
+    """Flat ``key=value`` arguments (OmegaConf dotlist values) over ``schema``'s defaults ->
+    the checked config; ``ConfigError`` naming the argument or key (scripts/evaluate.py,
+    scripts/export_robust.py)."""
+    import yaml
+    from omegaconf import OmegaConf
+
+    defaults = dataclasses.asdict(schema())
+    over = {}
+    for a in argv:
+        if "=" not in a:
+            raise ConfigError(f"argument {a!r} is not key=value; keys: {', '.join(defaults)}")
+        try:
+            over.update(OmegaConf.to_container(OmegaConf.from_dotlist([a])))
+        except yaml.YAMLError as err:
+            raise ConfigError(f"cannot parse {a!r}: {str(err).splitlines()[0]}") from None
+    cfg = {**defaults, **over}
+    check(schema, cfg)
+    return cfg
+
+
 class refuse_bad_input:
     """``with refuse_bad_input("train.py"): ...``: a :class:`ConfigError` inside becomes
     :class:`BadInput` (exit status 2, ``"train.py: error: <message>"``), unless

@@ -28,18 +28,15 @@ Prints a short table and, last, one JSON object.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
-from omegaconf import OmegaConf
 from tqdm import tqdm
 
-from hybridrl.config import BadInput, ConfigError, EvaluateConfig, check, refuse_bad_input
+from hybridrl.config import BadInput, ConfigError, EvaluateConfig, parse_keys, refuse_bad_input
 from hybridrl.envs.goals import GOAL_SAMPLERS
 from hybridrl.eval.diagnostic import diagnose
 from hybridrl.eval.protocol import PolicyAdapter, evaluate
@@ -47,23 +44,13 @@ from hybridrl.plant import presets
 from hybridrl.teachers.goal_teacher import (FreshLabels, canonicalize, default_canon,
                                             make_teacher_policy)
 
-DEFAULTS = dataclasses.asdict(EvaluateConfig())  # the keys, their types and ranges: the schema
 ARMS = {"n1": 1, "n2": 2, "n3": 3}
 PROG = "evaluate.py"
 
 
 def parse(argv) -> dict:
     """``key=value`` arguments -> the checked config (``ConfigError`` naming the key)."""
-    over = {}
-    for a in argv:
-        if "=" not in a:
-            raise ConfigError(f"argument {a!r} is not key=value; keys: {', '.join(DEFAULTS)}")
-        try:
-            over.update(OmegaConf.to_container(OmegaConf.from_dotlist([a])))
-        except yaml.YAMLError as err:
-            raise ConfigError(f"cannot parse {a!r}: {str(err).splitlines()[0]}") from None
-    cfg = {**DEFAULTS, **over}
-    check(EvaluateConfig, cfg)
+    cfg = parse_keys(argv, EvaluateConfig)
     if cfg["action_gap"] and not cfg["diagnose"]:
         raise ConfigError("action_gap=true is part of the diagnostic: add diagnose=true")
     return cfg

@@ -20,32 +20,19 @@ Bad input is refused before any work, in one line, exit status 2.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import sys
 import time
 from pathlib import Path
 
-import yaml
-from omegaconf import OmegaConf
 
-from hybridrl.config import BadInput, ConfigError, ExportRobustConfig, check, refuse_bad_input
+from hybridrl.config import BadInput, ConfigError, ExportRobustConfig, parse_keys, refuse_bad_input
 
-DEFAULTS = dataclasses.asdict(ExportRobustConfig())
 PROG = "export_robust.py"
 
 
 def parse(argv) -> dict:
-    over = {}
-    for a in argv:
-        if "=" not in a:
-            raise ConfigError(f"argument {a!r} is not key=value; keys: {', '.join(DEFAULTS)}")
-        try:
-            over.update(OmegaConf.to_container(OmegaConf.from_dotlist([a])))
-        except yaml.YAMLError as err:
-            raise ConfigError(f"cannot parse {a!r}: {str(err).splitlines()[0]}") from None
-    cfg = {**DEFAULTS, **over}
-    check(ExportRobustConfig, cfg)
+    cfg = parse_keys(argv, ExportRobustConfig)
     stem = Path(cfg["out"])
     existing = [str(stem.with_suffix(s)) for s in (".pt2", ".onnx", ".json")
                 if stem.with_suffix(s).exists()]
