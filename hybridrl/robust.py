@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -59,7 +60,7 @@ from .plant.scalar import _AREA, _BETA, _TAUMAX, _njit, numba
 from .plant.scalar import _bouc_wen as _sc_bouc_wen
 from .plant.scalar import _clip as _sc_clip
 from .plant.scalar import _geometry as _sc_geometry
-from .plant.scalar import rigid as _sc_rigid
+from .plant.scalar import _rigid_into as _sc_rigid_into
 from .plant.scalar import step_kernel as _sc_step_kernel
 from .teachers.observer import CHANNELS, observer_update
 
@@ -294,6 +295,7 @@ def export_robust(student_path, path_stem, T_o: float = T_O_STUDENT,
 numba_fastmath = (numba.njit(cache=True, fastmath=True) if numba is not None
                   else (lambda f: f))
 numba_float32 = numba.float32 if numba is not None else float
+_F64 = np.dtype(np.float64)
 
 
 @_njit
@@ -316,9 +318,59 @@ def _fast_goal(obs, carry, n, d_s, ee, goal, k_i, gate, w_max, o_s, w):
 
 
 @_njit
-def _fast_pre(m, carry, n, C, d_th, pitch, link, mass, com, inertia, mask, gain, lim, jump, dt,
-              x, d, work):
-    """m: measured [5N], carry [10N + 4] -> x [6N] (z estimated), d [2N] (updated)."""
+def _fast_model(carry, n, C, d_th, pitch, link, mass, com, inertia, mask, work, xp):
+    """The observer's prediction of this call's state from the previous call's: the nominal
+    model step from x_prev under u_prev with the estimate applied as DisturbanceObserver's
+    (tau_aug = tau + d_theta, the bellows' d_L as a pressure offset).  carry [10N + 4] ->
+    xp [6N]; work [10N] (x0 6N | u0 2N | tau_aug N | -)."""
+    d = carry[:2 * n]
+    x0 = work[:6 * n]
+    u0 = work[6 * n:8 * n]
+    tau_aug = work[8 * n:9 * n]
+    for k in range(6 * n):
+        x0[k] = carry[2 * n + k]
+    for k in range(2 * n):
+        u0[k] = carry[8 * n + k]
+    tmax = C[_TAUMAX]
+    for i in range(n):
+        x0[6 * i + 4] += d[2 * i + 1] * mask[2 * i + 1] / C[_AREA]
+        tau_aug[i] = u0[2 * i] + d[2 * i] * mask[2 * i]
+        u0[2 * i] = _sc_clip(tau_aug[i], -tmax, tmax)
+    out = _sc_step_kernel(x0, u0, C, d_th, pitch, link, mass, com, inertia)
+    for k in range(6 * n):
+        xp[k] = out[k]
+
+
+def _rig_size(n: int) -> int:
+    """Entries of ``_fast_observe``'s buffer for the rigid-body terms (``_rig_views``)."""
+    return 9 + 47 * n + 28 * n * n
+
+
+@_njit
+def _rig_views(rig, n):
+    """rig [9 + 47N + 28N^2] -> the arrays of ``plant.scalar._rigid_into`` (R, seg, body, Iw,
+    J, M, b), views of it: one buffer, no allocation per call."""
+    nb = 2 * n
+    R = rig[0:9].reshape(3, 3)
+    o = 9
+    seg = rig[o:o + 9 * n].reshape(3, n, 3)
+    o += 9 * n
+    body = rig[o:o + 9 * nb].reshape(3, nb, 3)
+    o += 9 * nb
+    Iw = rig[o:o + 9 * nb].reshape(nb, 3, 3)
+    o += 9 * nb
+    J = rig[o:o + 6 * nb * nb].reshape(2, nb, nb, 3)
+    o += 6 * nb * nb
+    M = rig[o:o + nb * nb].reshape(nb, nb)
+    o += nb * nb
+    return R, seg, body, Iw, J, M, rig[o:o + nb]
+
+
+@_njit
+def _fast_observe(m, carry, xp, n, C, pitch, link, mass, com, inertia, mask, gain, lim, jump,
+                  dt, x, d, work, rig):
+    """m: measured [5N], carry [10N + 4], xp [6N] (``_fast_model`` of carry) -> x [6N] (z
+    estimated), d [2N] (updated).  work [15N], rig [``_rig_size(N)``]."""
     valid = carry[10 * n] > 0.5
     for i in range(n):
         Lm = m[5 * i + 2]
@@ -334,24 +386,19 @@ def _fast_pre(m, carry, n, C, d_th, pitch, link, mass, com, inertia, mask, gain,
         d[k] = carry[k]
     if not valid:
         return
-    x0 = work[:6 * n]
     u0 = work[6 * n:8 * n]
     tau_aug = work[8 * n:9 * n]
+    tmax = C[_TAUMAX]
+    for i in range(n):  # as _fast_model
+        tau_aug[i] = carry[8 * n + 2 * i] + d[2 * i] * mask[2 * i]
+        u0[2 * i] = _sc_clip(tau_aug[i], -tmax, tmax)
     th, L, thd, Ld = (work[9 * n:10 * n], work[10 * n:11 * n], work[11 * n:12 * n],
                       work[12 * n:13 * n])
-    for k in range(6 * n):
-        x0[k] = carry[2 * n + k]
-    for k in range(2 * n):
-        u0[k] = carry[8 * n + k]
-    tmax = C[_TAUMAX]
-    for i in range(n):
-        x0[6 * i + 4] += d[2 * i + 1] * mask[2 * i + 1] / C[_AREA]
-        tau_aug[i] = u0[2 * i] + d[2 * i] * mask[2 * i]
-        u0[2 * i] = _sc_clip(tau_aug[i], -tmax, tmax)
-    xp = _sc_step_kernel(x0, u0, C, d_th, pitch, link, mass, com, inertia)
     for i in range(n):
         th[i], thd[i], L[i], Ld[i] = x[6 * i], x[6 * i + 1], x[6 * i + 2], x[6 * i + 3]
-    M, _ = _sc_rigid(th, L, thd, Ld, C, pitch, link, mass, com, inertia)  # split order
+    R, seg, body, Iw, J, M, b_ = _rig_views(rig, n)
+    _sc_rigid_into(th, L, thd, Ld, C, pitch, link, mass, com, inertia, R, seg, body, Iw, J, M,
+                   b_)  # M [2N, 2N] in the split order
     ok = True
     r = work[13 * n:15 * n]
     for a in range(2 * n):
@@ -370,6 +417,18 @@ def _fast_pre(m, carry, n, C, d_th, pitch, link, mass, com, inertia, mask, gain,
         for a in range(2 * n):
             v = d[a] + gain[a] * (r[a] * mask[a])
             d[a] = min(max(v, -lim[a]), lim[a])
+
+
+@_njit
+def _fast_pre(m, carry, n, C, d_th, pitch, link, mass, com, inertia, mask, gain, lim, jump, dt,
+              x, d, work):
+    """m: measured [5N], carry [10N + 4] -> x [6N] (z estimated), d [2N] (updated): the
+    observer's update (``_fast_model`` then ``_fast_observe``).  work [21N]."""
+    xp = work[15 * n:21 * n]
+    if carry[10 * n] > 0.5:
+        _fast_model(carry, n, C, d_th, pitch, link, mass, com, inertia, mask, work, xp)
+    _fast_observe(m, carry, xp, n, C, pitch, link, mass, com, inertia, mask, gain, lim, jump,
+                  dt, x, d, work, np.empty(9 + 47 * n + 28 * n * n))
 
 
 @_njit
@@ -478,16 +537,242 @@ def student_from_robust_onnx(path):
     return actor.eval(), meta
 
 
+# --- one decision in one compiled call -------------------------------------------------------
+# A numba call costs ~0.1-0.3 us per argument to unbox (a tuple of arrays ~3 us here), and the
+# four calls above took ~10 us of a ~45 us decision in dispatch alone.  So ``FastRobustPolicy``
+# packs every constant into three flat arrays once (``_fast_pack``: float64, int64 and the
+# network's float32 weights) and runs observer, goal integrator, network and correction in
+# one call (``_fast_decide``), with its work buffers preallocated.
+
+# header of the int64 parameter vector (offsets into the float64 / float32 vectors)
+(_I_N, _I_DS, _I_EE, _I_GOAL, _I_D, _I_SINCOS, _I_RELU, _I_NL, _I_WIDTH, _I_TH, _I_NTH,
+ _I_REST, _I_NREST, _I_LAYERS, _I_PITCH, _I_HEAD) = range(16)
+# scalars at the head of the float64 parameter vector
+(_F_JUMP, _F_DT, _F_KI, _F_GATE, _F_WMAX, _F_TAUMAX, _F_PMAX, _F_AREA, _F_VDEAD, _F_KAPPA,
+ _F_PATM, _F_RGT, _F_MDOTMAX, _F_LAM, _F_HEAD) = range(15)
+
+
+def _fast_pack(p: ArmParams, rb: dict, mlp: tuple, obs_dim: int) -> tuple:
+    """(fpar float64, ipar int64, wf float32) of ``_fast_decide`` for arm ``p``, the robust
+    record ``rb`` of a robust export's metadata, ``_mlp_arrays`` of its student and the
+    observation's width.  wf holds
+    each layer (W^T [in, out] row-major when in <= ``AXPY_MAX_IN``, else W [out, in]) then its
+    bias [out]."""
+    import numpy as np
+
+    from .plant.scalar import _pack
+
+    n = p.n
+    C, d_th, pitch, link, mass, com, inertia = _pack(p)
+    mask = np.zeros(2 * n)
+    mask[0::2] = 1.0
+    if rb["channels"] == "all":
+        mask[1::2] = 1.0
+    gain = np.array([p.dt / rb["T_o"], p.dt / rb["T_o_bellows"]] * n)
+    lim = np.array([p.tau_max, p.area * p.P_max] * n)
+    head = np.zeros(_F_HEAD)
+    head[[_F_JUMP, _F_DT, _F_KI, _F_GATE, _F_WMAX]] = (
+        float(rb["jump_limit"]), p.dt, p.dt / rb["T_i"] if rb["T_i"] > 0 else 0.0,
+        float(rb["gate"]), float(rb["w_max"]))
+    head[[_F_TAUMAX, _F_PMAX, _F_AREA, _F_VDEAD, _F_KAPPA, _F_PATM, _F_RGT, _F_MDOTMAX,
+          _F_LAM]] = (p.tau_max, p.P_max, p.area, p.V_dead, p.kappa, p.P_atm, p.RgT,
+                      p.mdot_max, float(rb["lambda_P"]))
+    fpar = np.concatenate([head, C, d_th, link, mass, com.ravel(), inertia.ravel(), mask, gain,
+                           lim])
+    sincos, th_idx, rest_idx, Ws, bs, relu, _, _ = mlp
+    wf, layers = [], []
+    off = 0
+    for W, b in zip(Ws, bs):
+        layers += [W.shape[0], W.shape[1], off, off + W.size]
+        wf += [np.ascontiguousarray(W.T if W.shape[1] <= AXPY_MAX_IN else W).ravel(), b]
+        off += W.size + b.size
+    width = max(max(W.shape) for W in Ws)
+    ip = np.zeros(_I_HEAD, np.int64)
+    ip[[_I_N, _I_DS, _I_EE, _I_GOAL, _I_D]] = (n, int(rb["student_obs_dim"]), int(rb["p_ee"][0]),
+                                               int(rb["p_goal"][0]), int(obs_dim))
+    ip[[_I_SINCOS, _I_RELU, _I_NL, _I_WIDTH]] = int(sincos), int(relu), len(Ws), width
+    tail = [th_idx, rest_idx, np.array(layers, np.int64), pitch]
+    o = _I_HEAD
+    for k, arr in zip((_I_TH, _I_REST, _I_LAYERS, _I_PITCH), tail):
+        ip[k] = o
+        o += arr.size
+    ip[_I_NTH], ip[_I_NREST] = th_idx.size, rest_idx.size
+    ipar = np.concatenate([ip] + [np.asarray(a, np.int64) for a in tail])
+    return fpar, ipar, np.concatenate(wf).astype(np.float32)
+
+
+# a layer whose input is at most this wide runs as accumulations of W^T's rows (the input
+# layer: each of its few rows is a long unit-stride axpy); wider ones as dot products four rows
+# at a time (one read of x per four rows; measured on the 2 GHz AMD EPYC: 512 x 14 1.4 us as
+# rows of W^T against 2.6 us as dot products, 128 x 512 5.0 us against 11.0 us)
+AXPY_MAX_IN = 64
+
+
+@numba_fastmath
+def _fast_mlp_flat(o_s, ipar, wf, h0, h1, out):
+    """``_fast_mlp`` on ``_fast_pack``'s flat weights: o_s [D_s] float32 -> out [2N] float64
+    (tanh of the head).  Inner loops index views by the range's own index (an offset index
+    would carry numba's negative-index wraparound test into the loop, which then does not
+    vectorize)."""
+    x = h0
+    if ipar[_I_SINCOS] == 1:
+        k, t0, r0 = ipar[_I_NTH], ipar[_I_TH], ipar[_I_REST]
+        for i in range(k):
+            x[i] = math.sin(o_s[ipar[t0 + i]])
+            x[k + i] = math.cos(o_s[ipar[t0 + i]])
+        for i in range(ipar[_I_NREST]):
+            x[2 * k + i] = o_s[ipar[r0 + i]]
+    else:
+        for i in range(o_s.shape[0]):
+            x[i] = o_s[i]
+    y = h1
+    nl = ipar[_I_NL]
+    relu = ipar[_I_RELU] == 1
+    zero = numba_float32(0.0)
+    for li in range(nl):
+        lo = ipar[_I_LAYERS] + 4 * li
+        n_out, n_in, w0, b0 = ipar[lo], ipar[lo + 1], ipar[lo + 2], ipar[lo + 3]
+        bias = wf[b0:b0 + n_out]
+        if n_in <= AXPY_MAX_IN:  # y = b + sum_k W^T[k] x_k (stored as W^T [in, out])
+            for j in range(n_out):
+                y[j] = bias[j]
+            for k in range(n_in):
+                xk = x[k]
+                if xk != zero:
+                    row = wf[w0 + k * n_out:w0 + (k + 1) * n_out]
+                    for j in range(n_out):
+                        y[j] += row[j] * xk
+        else:  # y_j = b_j + W[j] . x, rows j .. j + 3 together (stored as W [out, in])
+            xv = x[0:n_in]
+            j = 0
+            while j < n_out:
+                r0 = wf[w0 + j * n_in:w0 + (j + 1) * n_in]
+                if j + 4 <= n_out:
+                    r1 = wf[w0 + (j + 1) * n_in:w0 + (j + 2) * n_in]
+                    r2 = wf[w0 + (j + 2) * n_in:w0 + (j + 3) * n_in]
+                    r3 = wf[w0 + (j + 3) * n_in:w0 + (j + 4) * n_in]
+                    a0, a1, a2, a3 = zero, zero, zero, zero
+                    for k in range(n_in):
+                        xk = xv[k]
+                        a0 += r0[k] * xk
+                        a1 += r1[k] * xk
+                        a2 += r2[k] * xk
+                        a3 += r3[k] * xk
+                    y[j], y[j + 1] = a0 + bias[j], a1 + bias[j + 1]
+                    y[j + 2], y[j + 3] = a2 + bias[j + 2], a3 + bias[j + 3]
+                    j += 4
+                else:
+                    a0 = zero
+                    for k in range(n_in):
+                        a0 += r0[k] * xv[k]
+                    y[j] = a0 + bias[j]
+                    j += 1
+        if li < nl - 1:
+            for j in range(n_out):
+                y[j] = max(y[j], zero) if relu else math.tanh(y[j])
+        x, y = y, x
+    for j in range(out.shape[0]):
+        out[j] = math.tanh(x[j])
+
+
+def _w64_size(n: int) -> int:
+    """Entries of ``_fast_decide``'s float64 work vector (layout in ``_fast_views``)."""
+    return 50 * n + 4 + _rig_size(n)
+
+
+@_njit
+def _fast_views(fpar, ipar, w64):
+    """Views of ``_fast_pack``'s vectors and of the work vector w64 [50N + 4 + rig] = [x 6N |
+    d 2N | a_s 2N | w 3 | work 21N | a 2N | prediction: tag 1 | key 10N | xp 6N | rig
+    (``_rig_size``)]."""
+    n = ipar[_I_N]
+    nb = 2 * n
+    o = _F_HEAD
+    C = fpar[o:o + 25]
+    o += 25
+    d_th, link, mass = fpar[o:o + n], fpar[o + n:o + 2 * n], fpar[o + 2 * n:o + 2 * n + nb]
+    o += 2 * n + nb
+    com = fpar[o:o + 3 * nb].reshape(nb, 3)
+    o += 3 * nb
+    inertia = fpar[o:o + 9 * nb].reshape(nb, 3, 3)
+    o += 9 * nb
+    mask, gain, lim = fpar[o:o + nb], fpar[o + nb:o + 2 * nb], fpar[o + 2 * nb:o + 3 * nb]
+    pitch = ipar[ipar[_I_PITCH]:ipar[_I_PITCH] + n]
+    o = 10 * n + 3
+    work, a = w64[o:o + 21 * n], w64[o + 21 * n:o + 23 * n]
+    o += 23 * n
+    key, xp = w64[o + 1:o + 1 + 10 * n], w64[o + 1 + 10 * n:o + 1 + 16 * n]
+    rig = w64[o + 1 + 16 * n:]
+    return C, d_th, pitch, link, mass, com, inertia, mask, gain, lim, work, a, o, key, xp, rig
+
+
+@_njit
+def _fast_decide(obs, carry, fpar, ipar, wf, w64, w32, a_out, c_out):
+    """One decision of the robust policy: obs [D] float64, carry [10N + 4] float64 ->
+    a_out [2N] float32 (the corrected action), c_out [10N + 4] float64 (the next carry).
+    fpar, ipar, wf: ``_fast_pack``; w64 [50N + 4] float64, w32 [D_s + 2 width] float32: work.
+    The observer's model step for this carry is taken from w64's prediction when
+    ``_fast_prepare`` made it for the same carry (its key: the carry's first 10N entries, equal
+    bit for bit), else computed here: the result is the same either way.  Returns 0, or 1
+    (nothing done) when obs or carry is not as wide as they should be."""
+    n, d_s = ipar[_I_N], ipar[_I_DS]
+    if obs.shape[0] != ipar[_I_D] or carry.shape[0] != 10 * n + 4:
+        return 1
+    (C, d_th, pitch, link, mass, com, inertia, mask, gain, lim, work, a, tag, key, xp,
+     rig) = _fast_views(fpar, ipar, w64)
+    x, d, a_s, w = w64[0:6 * n], w64[6 * n:8 * n], w64[8 * n:10 * n], w64[10 * n:10 * n + 3]
+    width = ipar[_I_WIDTH]
+    o_s2 = w32[0:d_s].reshape(1, d_s)
+    h0, h1 = w32[d_s:d_s + width], w32[d_s + width:d_s + 2 * width]
+    m = obs[obs.shape[0] - 5 * n:]
+    if carry[10 * n] > 0.5:
+        hit = w64[tag] == 1.0
+        for k in range(10 * n):
+            if key[k] != carry[k]:
+                hit = False
+        if not hit:
+            _fast_model(carry, n, C, d_th, pitch, link, mass, com, inertia, mask, work, xp)
+    w64[tag] = 0.0
+    _fast_observe(m, carry, xp, n, C, pitch, link, mass, com, inertia, mask, gain, lim,
+                  fpar[_F_JUMP], fpar[_F_DT], x, d, work, rig)
+    _fast_goal(obs, carry, n, d_s, ipar[_I_EE], ipar[_I_GOAL], fpar[_F_KI], fpar[_F_GATE],
+               fpar[_F_WMAX], o_s2, w)
+    _fast_mlp_flat(w32[0:d_s], ipar, wf, h0, h1, a_s)
+    _fast_post(a_s, d, x, w, n, fpar[_F_TAUMAX], fpar[_F_PMAX], fpar[_F_AREA], fpar[_F_VDEAD],
+               fpar[_F_KAPPA], fpar[_F_PATM], fpar[_F_RGT], fpar[_F_MDOTMAX], fpar[_F_LAM],
+               a, c_out)
+    for k in range(2 * n):
+        a_out[k] = a[k]
+    return 0
+
+
+@_njit
+def _fast_prepare(carry, fpar, ipar, w64):
+    """The observer's model step for the next decision, whose carry will be ``carry`` [10N + 4]
+    (the last decision's carry_next), into w64's prediction (``_fast_decide``)."""
+    n = ipar[_I_N]
+    (C, d_th, pitch, link, mass, com, inertia, mask, gain, lim, work, a, tag, key, xp,
+     rig) = _fast_views(fpar, ipar, w64)
+    w64[tag] = 0.0
+    if carry[10 * n] > 0.5:
+        _fast_model(carry, n, C, d_th, pitch, link, mass, com, inertia, mask, work, xp)
+        for k in range(10 * n):
+            key[k] = carry[k]
+        w64[tag] = 1.0
+
+
 class FastRobustPolicy:
-    """One arm's decisions of a robust export (``export_robust``) at low latency: the observer
-    in compiled float64 scalar code (``plant.scalar``'s step), the student's network in compiled
-    float32 code (``_fast_mlp``, the weights read from the export; ``self.student`` keeps its
-    folded ONNX graph, ``policy.export_folded``, as the reference).  Same signature as the exported
-    graph; ``step(obs [D], carry [C]) -> (action [2N], carry_next [C])`` in numpy for one arm,
-    and ``__call__(obs [B, D], carry [B, C])`` row by row (``stateful``, ``initial_carry``, for
-    ``eval.protocol.PolicyAdapter``).  ``student``: an ``.onnx`` to run instead of the folded
-    graph (e.g. an int8 variant of the same network; score it in closed loop).  threads: ONNX
-    Runtime intra-op threads (the ``student`` graph)."""
+    """One arm's decisions of a robust export (``export_robust``) at low latency: observer,
+    goal integrator, the student's network and the correction in one compiled call
+    (``_fast_decide``: the observer in float64 scalar code through ``plant.scalar``'s step, the
+    network in float32, its weights read from the export), so a decision costs one native call.
+    ``self.student`` keeps the student's folded ONNX graph (``policy.export_folded``) as the
+    reference.  Same signature as the exported graph; ``step(obs [D], carry [C]) -> (action [2N],
+    carry_next [C])`` in numpy for one arm, and ``__call__(obs [B, D], carry [B, C])`` row by row
+    (``stateful``, ``initial_carry``, for ``eval.protocol.PolicyAdapter``).  ``student``: an
+    ``.onnx`` to run instead of the compiled network (e.g. an int8 variant of the same network,
+    through ONNX Runtime; score it in closed loop).  threads: ONNX Runtime intra-op threads (the
+    ``student`` graph)."""
 
     stateful = True
 
@@ -506,17 +791,21 @@ class FastRobustPolicy:
         rb = meta["robust"]
         p = presets(int(meta["N"]))
         self.p, self.n = p, p.n
+        n = p.n
         self.carry_dim = int(meta["carry_dim"])
+        self.obs_dim = int(meta["obs_dim"])
         self.d_s = int(rb["student_obs_dim"])
         self._mlp = None
         if student is None:  # the student's own network in compiled code (no runtime call)
             self._mlp = _mlp_arrays(actor)
-            self._a_s = np.zeros(2 * p.n)
+            self._fpar, self._ipar, self._wf = _fast_pack(p, rb, self._mlp, self.obs_dim)
+            self._w64 = np.zeros(_w64_size(n))
+            self._w32 = np.zeros(self.d_s + 2 * int(self._ipar[_I_WIDTH]), np.float32)
             self._tmp = tempfile.TemporaryDirectory()  # its folded ONNX graph, for reference
             student = Path(self._tmp.name) / "student_folded.onnx"
             export_folded(actor, student)
         self.student = load_policy(student, threads=threads)
-        n = p.n
+        # the separate calls, for a ``student`` graph run by ONNX Runtime between them
         mask = np.zeros(2 * n)
         mask[0::2] = 1.0
         if rb["channels"] == "all":
@@ -531,38 +820,65 @@ class FastRobustPolicy:
         self._o_s, self._w = np.zeros((1, self.d_s), np.float32), np.zeros(3)
         self._post_args = (n, p.tau_max, p.P_max, p.area, p.V_dead, p.kappa, p.P_atm, p.RgT,
                            p.mdot_max, float(rb["lambda_P"]))
-        self._pre, self._post = _fast_pre, _fast_post
         self._x, self._d = np.zeros(6 * n), np.zeros(2 * n)
-        self._work = np.zeros(15 * n)
+        self._work = np.zeros(21 * n)
         self._a = np.zeros(2 * n)
-        self.step(np.zeros(meta["obs_dim"]), np.zeros(self.carry_dim))  # compile / load
+        self.step(np.zeros(self.obs_dim), np.zeros(self.carry_dim))  # compile / load
 
     def initial_carry(self, batch: int):
         return torch.zeros(int(batch), self.carry_dim, dtype=torch.float64)
 
     def step(self, obs, carry):
         """obs [D], carry [C] (numpy float) -> (action [2N] float32, carry_next [C] float64)."""
-        import numpy as np
-
-        obs = np.asarray(obs, dtype=np.float64).reshape(-1)
-        carry = np.asarray(carry, dtype=np.float64).reshape(-1)
-        self._pre(obs[obs.shape[0] - 5 * self.n:], carry, *self._obs_args, self._x, self._d,
+        a, out = np.empty(2 * self.n, np.float32), np.empty(self.carry_dim)
+        # the common case (1-D float64 arrays, the compiled network) goes straight to the one
+        # compiled call, which checks the widths itself: each conversion or check in Python
+        # costs ~0.1-1 us here, against a ~25 us decision
+        if (self._mlp is not None and type(obs) is np.ndarray and type(carry) is np.ndarray
+                and obs.dtype is _F64 and carry.dtype is _F64 and obs.ndim == 1
+                and carry.ndim == 1):
+            if _fast_decide(obs, carry, self._fpar, self._ipar, self._wf, self._w64, self._w32,
+                            a, out) == 0:
+                return a, out
+        obs = np.ascontiguousarray(obs, dtype=np.float64).reshape(-1)
+        carry = np.ascontiguousarray(carry, dtype=np.float64).reshape(-1)
+        if obs.shape[0] != self.obs_dim or carry.shape[0] != self.carry_dim:
+            raise ValueError(f"FastRobustPolicy.step: obs {obs.shape[0]} and carry "
+                             f"{carry.shape[0]} entries; allowed: {self.obs_dim} and "
+                             f"{self.carry_dim}")
+        if self._mlp is not None:
+            _fast_decide(obs, carry, self._fpar, self._ipar, self._wf, self._w64, self._w32, a,
+                         out)
+            return a, out
+        _fast_pre(obs[obs.shape[0] - 5 * self.n:], carry, *self._obs_args, self._x, self._d,
                   self._work)
         _fast_goal(obs, carry, *self._goal_args, self._o_s, self._w)
-        if self._mlp is not None:
-            a_s = self._a_s
-            _fast_mlp(self._o_s, *self._mlp, a_s)
-        else:
-            a_s = self.student.run_one(self._o_s)[0].astype(np.float64)
-        out = np.empty(self.carry_dim)
-        self._post(a_s, self._d, self._x, self._w, *self._post_args, self._a, out)
-        return self._a.astype(np.float32), out
+        a_s = self.student.run_one(self._o_s)[0].astype(np.float64)
+        _fast_post(a_s, self._d, self._x, self._w, *self._post_args, self._a, out)
+        a[:] = self._a
+        return a, out
+
+    def prepare(self, carry_next) -> None:
+        """The observer's model step for the next decision, computed ahead: call it with the
+        carry_next ``step`` returned, once the action is out.  The next ``step`` with that carry
+        then only updates the estimate from the new measurement (its latency, observation to
+        action, drops by the model step); its result is the same with or without this call."""
+        import numpy as np
+
+        if self._mlp is None:
+            return
+        c = np.ascontiguousarray(carry_next, dtype=np.float64).reshape(-1)
+        if c.shape[0] != self.carry_dim:
+            raise ValueError(f"FastRobustPolicy.prepare: carry of {c.shape[0]} entries; "
+                             f"allowed: {self.carry_dim}")
+        _fast_prepare(c, self._fpar, self._ipar, self._w64)
 
     def __call__(self, obs, carry):
         import numpy as np
 
-        o = np.asarray(obs.detach().cpu() if isinstance(obs, torch.Tensor) else obs)
-        c = np.asarray(carry.detach().cpu() if isinstance(carry, torch.Tensor) else carry)
+        o = np.asarray(obs.detach().cpu() if isinstance(obs, torch.Tensor) else obs, np.float64)
+        c = np.asarray(carry.detach().cpu() if isinstance(carry, torch.Tensor) else carry,
+                       np.float64)
         acts, carries = zip(*(self.step(o[b], c[b]) for b in range(o.shape[0])))
         return torch.from_numpy(np.stack(acts)), torch.from_numpy(np.stack(carries))
 

@@ -40,6 +40,11 @@ from hybridrl.sysinfo import cpu_info
 TARGET_US = {2: 10.0, 3: 100.0}  # issue 13's goals (the paper: 180 and 320 us)
 # issue 21: one decision of a robust (stateful) policy, observer included
 TARGET_ROBUST_US = {2: 30.0, 3: 100.0}
+# the robust policy's two per-decision figures: the whole decision (the observer's model step
+# included), and its latency, observation in to action out, with the model step computed ahead
+# by ``prepare`` after the previous action went out (same result; hybridrl.robust)
+STEP = "FastRobustPolicy.step (whole decision)"
+STEP_AHEAD = "FastRobustPolicy.step after prepare (latency: observation to action)"
 
 
 def _median_us(fn, x, repeats, warmup):
@@ -94,12 +99,16 @@ def _stats_us(fn, x, repeats, warmup) -> dict:
     return {"median_us": float(np.median(ts) / 1e3), "p95_us": float(np.percentile(ts, 95) / 1e3)}
 
 
-def _samples_ns(fn, repeats, warmup) -> np.ndarray:
-    """ns of ``repeats`` calls fn() after ``warmup`` calls."""
+def _samples_ns(fn, repeats, warmup, pre=None) -> np.ndarray:
+    """ns of ``repeats`` calls fn() after ``warmup`` calls; ``pre()`` (untimed) before each."""
     for _ in range(warmup):
+        if pre is not None:
+            pre()
         fn()
     ts = np.empty(repeats)
     for i in range(repeats):
+        if pre is not None:
+            pre()
         t0 = time.perf_counter_ns()
         fn()
         ts[i] = time.perf_counter_ns() - t0
@@ -297,9 +306,12 @@ def bench_robust(path: Path, repeats: int, warmup: int, rounds: int = 30,
     and carry out) on one thread, observer included, at a state of a real episode (N = 2 / 3
     arm under 0.25 kg, 40 steps in, the carry valid so that the observer runs): the ONNX graph
     through ``LoadedPolicy`` (bound buffers are not used for stateful graphs) and a plain
-    ``session.run``, the ``.pt2`` program, and ``FastRobustPolicy.step`` (the observer in numba
-    float64, the student's folded graph in ONNX Runtime), beside the student's folded graph
-    alone; interleaved over ``rounds`` rounds as ``bench_files``."""
+    ``session.run``, the ``.pt2`` program, and ``FastRobustPolicy.step`` (one compiled call:
+    the observer in float64, the student's network in float32) twice: the whole decision, and
+    its latency with the observer's model step computed ahead by ``prepare`` (untimed, as a
+    controller runs it once the previous action is out), with ``prepare`` alone beside them;
+    the student's folded graph alone (ONNX Runtime) and its compiled forward alone as
+    references; interleaved over ``rounds`` rounds as ``bench_files``."""
     from hybridrl.envs import HybridArmEnv
     from hybridrl.plant import presets
     from hybridrl.policy import load_policy
@@ -325,18 +337,24 @@ def bench_robust(path: Path, repeats: int, warmup: int, rounds: int = 30,
     xt, ct = torch.from_numpy(obs), torch.from_numpy(carry32)
     a_onnx, _ = lp(xt, ct)
     a_fast, _ = fast.step(obs[0], c)
+    o64 = np.ascontiguousarray(obs[0], dtype=np.float64)
     entries = {f"{stem.name}.onnx": lambda: lp(xt, ct),
                f"{stem.name}.onnx session_run": lambda: lp.session.run(
                    None, {"observation": obs, "carry": carry32}),
-               "FastRobustPolicy.step": lambda: fast.step(obs[0], c),
+               STEP: lambda: fast.step(o64, c),
+               STEP_AHEAD: lambda: fast.step(o64, c),
+               "FastRobustPolicy.prepare (the model step, after the action is out)":
+                   lambda: fast.prepare(c),
                "reference: the student's folded graph alone (ONNX Runtime)":
                    lambda: fast.student.run_one(obs[:, :fast.d_s])}
+    pres = {STEP_AHEAD: lambda: fast.prepare(c)}
     if fast._mlp is not None:
-        from hybridrl.robust import _fast_mlp
+        from hybridrl.robust import _I_WIDTH, _fast_mlp_flat
 
-        o_s, a_s = obs[:, :fast.d_s].astype(np.float32), np.zeros(2 * n)
+        o_s, a_s = obs[0, :fast.d_s].astype(np.float32), np.zeros(2 * n)
+        h = np.zeros((2, int(fast._ipar[_I_WIDTH])), np.float32)
         entries["reference: the student's compiled forward alone (numba)"] = \
-            lambda: _fast_mlp(o_s, *fast._mlp, a_s)
+            lambda: _fast_mlp_flat(o_s, fast._ipar, fast._wf, h[0], h[1], a_s)
     if stem.with_suffix(".pt2").exists():
         prog = load_policy(stem.with_suffix(".pt2")).module
 
@@ -350,7 +368,8 @@ def bench_robust(path: Path, repeats: int, warmup: int, rounds: int = 30,
         for k, fn in entries.items():
             # the graph runs are ~1e4 x slower: a few calls per round are enough
             m = per if "onnx" not in k.split(" ")[0] and "pt2" not in k else max(3, per // 100)
-            samples[k].append(_samples_ns(fn, m, warmup if i == 0 else min(warmup, 20)))
+            samples[k].append(_samples_ns(fn, m, warmup if i == 0 else min(warmup, 20),
+                                          pres.get(k)))
             if progress is not None:
                 progress(1)
     out = {"policy": str(path), "n": n, "threads": 1, "rounds": rounds, "carry_dim":
@@ -361,11 +380,13 @@ def bench_robust(path: Path, repeats: int, warmup: int, rounds: int = 30,
         ts = np.concatenate(ts)
         out["entries"][k] = {"median_us": float(np.median(ts) / 1e3),
                              "p95_us": float(np.percentile(ts, 95) / 1e3), "calls": len(ts)}
-    best = min(("FastRobustPolicy.step", f"{stem.name}.onnx"),
-               key=lambda k: out["entries"][k]["median_us"])
+    best = min((STEP, f"{stem.name}.onnx"), key=lambda k: out["entries"][k]["median_us"])
+    target = TARGET_ROBUST_US.get(n, 1e18)
     out.update(target_us=TARGET_ROBUST_US.get(n), best_entry=best,
                best_us=out["entries"][best]["median_us"],
-               meets_target=out["entries"][best]["median_us"] <= TARGET_ROBUST_US.get(n, 1e18),
+               meets_target=out["entries"][best]["median_us"] <= target,
+               latency_us=out["entries"][STEP_AHEAD]["median_us"],
+               latency_meets_target=out["entries"][STEP_AHEAD]["median_us"] <= target,
                load_avg=list(os.getloadavg()))
     return out
 

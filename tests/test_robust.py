@@ -257,3 +257,37 @@ def test_committed_onnx_alone_in_closed_loop_matches_the_python_composition(name
     assert d_max > 0.05  # the load is being estimated
     assert gap_py < 1e-4, gap_py  # float32 rounding of one step
     assert gap_fast < 1e-3, gap_fast  # the fast runtime's float64 observer
+
+
+def test_fast_prepare_computes_ahead_without_changing_a_decision():
+    """``prepare(carry_next)`` runs the observer's model step ahead; the next ``step`` with that
+    carry gives the same action and carry bit for bit, and a prediction made for another carry
+    is not used (the step recomputes it)."""
+    path = MODELS / "n2_robust_student.onnx"
+    fast = FastRobustPolicy(path)
+    meta = fast.metadata
+    env = HybridArmEnv(presets(2).replace(payload=0.25), batch_size=1, seed=11,
+                       **meta["obs_options"])
+    td = env.reset()
+    c = np.zeros(fast.carry_dim)
+    for t in range(30):
+        o = td["observation"][0].numpy().astype(np.float64)
+        a1, c1 = fast.step(o, c)  # the model step inside the call
+        fast.prepare(c)
+        a2, c2 = fast.step(o, c)  # the model step made ahead
+        wrong = c.copy()
+        wrong[2] += 1e-3  # another state: its prediction must not be used for c
+        fast.prepare(wrong)
+        a3, c3 = fast.step(o, c)
+        assert np.array_equal(a1, a2) and np.array_equal(c1, c2), t
+        assert np.array_equal(a1, a3) and np.array_equal(c1, c3), t
+        if t > 2:
+            assert not np.array_equal(fast.step(o, wrong)[0], a1)  # the carry matters
+        c = c1
+        td = td.clone()
+        td["action"] = torch.from_numpy(a1)[None]
+        td = env.step(td)["next"]
+    with pytest.raises(ValueError, match="allowed: 24"):
+        fast.prepare(np.zeros(5))
+    with pytest.raises(ValueError, match="allowed"):
+        fast.step(np.zeros(3), c)

@@ -31,6 +31,11 @@ one intra-op thread, sequential).  Per N in ``--n`` (default 2 and 3):
   are timed interleaved, ``--rounds`` rounds of ``--repeats / --rounds`` calls each, so that
   a burst of another process's load does not fall on one backend only.
 
+* **The robust student** per N (``ROBUST``: the student inside the disturbance observer with
+  the goal integrator, ``hybridrl.robust``): ``bench_policy.bench_robust`` run on it,
+  ``FastRobustPolicy.step`` as the whole decision and as its latency with the observer's model
+  step computed ahead (``prepare``, untimed) - wall time only.
+
 Every row gives the median and the 95th percentile, wall clock and thread CPU time (the latter
 robust to preemption on a shared machine); the machine's load average is recorded before and
 after.  Reference lines: the 5 ms control step and the MPC's 20 ms outer cadence.
@@ -76,6 +81,8 @@ MPC_CADENCE_MS = 20.0
 N2_EXPORT = ROOT / "models" / "n2_dagger_student.pt2"
 RECOMMENDED = {2: ROOT / "models" / "n2_dagger_student_small_fp32_folded.onnx",
                3: ROOT / "models" / "n3_widened_student_small_int8.onnx"}
+ROBUST = {2: ROOT / "models" / "n2_robust_student.onnx",
+          3: ROOT / "models" / "n3_widened_robust_student.onnx"}
 PAPER = {
     "machine": "one pinned thread of an Intel i7-12700K",
     "student_ms": {"2": 0.18, "3": 0.32},
@@ -357,6 +364,22 @@ def main(argv=None):
                        ("onnx_int8", "student, ONNX Runtime, int8")):
             row(f"student_{k}", lab, st[k], f"{actor.widths} forward pass, one observation [1, "
                 f"{actor.obs_dim}]")
+        rob = ROBUST.get(n)
+        if rob is not None and rob.exists():  # the robust student (issue 21): its own bench
+            rb = bench_policy.bench_robust(rob, min(a.repeats, 3000), a.warmup,
+                                           rounds=min(a.rounds, 10))
+            det["robust"] = rb
+            for key, ent, lab in (
+                    ("robust_whole", bench_policy.STEP, "robust student, whole decision"),
+                    ("robust_latency", bench_policy.STEP_AHEAD,
+                     "robust student, latency (model step ahead)")):
+                e = rb["entries"][ent]
+                row(key, lab, {"median_ms": e["median_us"] / 1e3, "p95_ms": e["p95_us"] / 1e3,
+                               "n": e["calls"]},
+                    f"{rob.name}: observer + goal integrator + student, FastRobustPolicy.step, "
+                    "one observation and carry" + (", prepare() run ahead, untimed"
+                                                   if key == "robust_latency" else ""),
+                    cpu=False)
         if "recommended" in st:
             f = st["recommended_file"]
             row("student_recommended", "student, recommended, ONNX Runtime",
