@@ -16,14 +16,35 @@ import functools
 import os
 import platform
 
-__all__ = ["ISA_FLAGS", "cpu_info", "parse_cpuinfo"]
+__all__ = ["ISA_FLAGS", "core_generation", "cpu_info", "cpu_label", "parse_cpuinfo"]
 
 ISA_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_bf16", "avx512_bf16")
 CPUINFO = "/proc/cpuinfo"
 
 
+# AMD's x86 family / model numbers -> core generation (AMD's processor programming references;
+# a virtual machine's model name is often only "AMD EPYC", and Zen 1 at 2 GHz runs 256-bit
+# vector code at half the rate of Zen 3, so the generation moves every timing).  Intel's model
+# numbers are too many to map; its model name says the generation.
+_AMD_CORES = ((23, 0x00, 0x2f, "Zen / Zen+"), (23, 0x30, 0xff, "Zen 2"),
+              (25, 0x00, 0x0f, "Zen 3"), (25, 0x20, 0x5f, "Zen 3"), (25, 0x10, 0x1f, "Zen 4"),
+              (25, 0x60, 0xaf, "Zen 4"), (26, 0x00, 0xff, "Zen 5"))
+
+
+def core_generation(vendor, family, model):
+    """AMD core generation for (vendor_id, cpu family, model), e.g. "Zen / Zen+"; None when not
+    known (Intel, another vendor, a number outside the table)."""
+    if vendor != "AuthenticAMD" or family is None or model is None:
+        return None
+    for fam, lo, hi, name in _AMD_CORES:
+        if family == fam and lo <= model <= hi:
+            return name
+    return None
+
+
 def parse_cpuinfo(text: str) -> dict:
-    """``/proc/cpuinfo`` text -> {"model", "vendor", "physical_cores", "flags" (a set)}.
+    """``/proc/cpuinfo`` text -> {"model", "vendor", "physical_cores", "flags" (a set),
+    "family", "model_number", "mhz"} (the last three None where absent).
 
     The model and flags are the first processor's (``model name`` / ``flags`` on x86,
     ``Hardware`` / ``Processor`` / ``cpu model`` / ``Features`` elsewhere); physical cores count
@@ -32,11 +53,17 @@ def parse_cpuinfo(text: str) -> dict:
     flags = None
     cores = set()
     phys = None
+    nums = {"cpu family": None, "model": None, "cpu mhz": None}
     for line in text.splitlines():
         key, sep, val = line.partition(":")
         if not sep:
             continue
         key, val = key.strip().lower(), val.strip()
+        if key in nums and nums[key] is None:
+            try:
+                nums[key] = float(val) if key == "cpu mhz" else int(val)
+            except ValueError:
+                pass
         if key == "processor" and not val.isdigit() and model is None:
             model = val or None  # ARM: "Processor : ARMv7 Processor rev 4"
         elif key in ("model name", "cpu model", "hardware") and model is None:
@@ -50,7 +77,8 @@ def parse_cpuinfo(text: str) -> dict:
         elif key == "core id":
             cores.add((phys, val))
     return {"model": model, "vendor": vendor, "physical_cores": len(cores) or None,
-            "flags": flags}
+            "flags": flags, "family": nums["cpu family"], "model_number": nums["model"],
+            "mhz": nums["cpu mhz"]}
 
 
 def _onednn_bf16() -> bool:
@@ -73,7 +101,8 @@ def _static(path: str) -> tuple:
             parsed = parse_cpuinfo(f.read())
         source = path
     except OSError:
-        parsed = {"model": None, "vendor": None, "physical_cores": None, "flags": None}
+        parsed = {"model": None, "vendor": None, "physical_cores": None, "flags": None,
+                  "family": None, "model_number": None, "mhz": None}
         source = "platform"
     flags = parsed["flags"]
     if flags is None:  # no flags line: not known
@@ -88,7 +117,10 @@ def _static(path: str) -> tuple:
         fallback_model = None
     info = {"model": parsed["model"] or fallback_model, "vendor": parsed["vendor"],
             "machine": platform.machine() or None, "physical_cores": parsed["physical_cores"],
-            "isa": isa, "bf16_fast": bool(bf16), "source": source}
+            "isa": isa, "bf16_fast": bool(bf16), "source": source,
+            "family": parsed["family"], "model_number": parsed["model_number"],
+            "mhz": parsed["mhz"],
+            "core": core_generation(parsed["vendor"], parsed["family"], parsed["model_number"])}
     return tuple(info.items())
 
 
@@ -101,7 +133,9 @@ def cpu_info(path: str = CPUINFO) -> dict:
     ``logical_cpus``), ``physical_cores`` (None if not known), ``isa``: {flag: bool, or None
     where the flags could not be read} for ``ISA_FLAGS``, ``bf16_fast`` (native bf16: AMX or
     AVX512-BF16 by the flags, oneDNN's check without them), ``source`` (the file read, or
-    ``"platform"``).  ``path``: another cpuinfo file (tests)."""
+    ``"platform"``), ``family`` / ``model_number`` (x86 ``cpu family`` / ``model``), ``mhz``
+    (the first processor's clock as the file gives it), ``core`` (AMD's core generation,
+    ``core_generation``; None if not known).  ``path``: another cpuinfo file (tests)."""
     info = dict(_static(str(path)))
     info["isa"] = dict(info["isa"])
     logical = os.cpu_count()
@@ -111,5 +145,27 @@ def cpu_info(path: str = CPUINFO) -> dict:
         usable = logical
     ordered = {k: info[k] for k in ("model", "vendor", "machine")}
     ordered.update(logical_cpus=logical, usable_cpus=usable, physical_cores=info["physical_cores"],
-                   isa=info["isa"], bf16_fast=info["bf16_fast"], source=info["source"])
+                   isa=info["isa"], bf16_fast=info["bf16_fast"], source=info["source"],
+                   family=info["family"], model_number=info["model_number"], mhz=info["mhz"],
+                   core=info["core"])
     return ordered
+
+
+def cpu_label(info: dict | None) -> str:
+    """A table's name for the CPU of a ``cpu_info`` record, e.g. "AMD EPYC (Zen / Zen+, 2.0 GHz,
+    AVX2 only)" or "Intel Xeon ... (AMX)"; "?" for none (a JSON written before the stamp)."""
+    if not info or not info.get("model"):
+        return "?"
+    extra = []
+    if info.get("core"):
+        extra.append(info["core"])
+    if info.get("mhz"):
+        extra.append(f"{info['mhz'] / 1e3:.1f} GHz")
+    isa = info.get("isa") or {}
+    if isa.get("amx_bf16"):
+        extra.append("AMX")
+    elif isa.get("avx512f"):
+        extra.append("AVX-512")
+    elif isa.get("avx2"):
+        extra.append("AVX2 only")
+    return info["model"] + (f" ({', '.join(extra)})" if extra else "")

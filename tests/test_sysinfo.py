@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from hybridrl.sysinfo import ISA_FLAGS, cpu_info, parse_cpuinfo
+from hybridrl.sysinfo import ISA_FLAGS, core_generation, cpu_info, parse_cpuinfo
 from scriptload import load_script
 
 WANTED = {"avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_bf16", "avx512_bf16"}
@@ -106,3 +106,19 @@ def test_run_summary_line_names_the_cpu():
     text = train.human_summary({"algo": "bc", "arm": 2, "wall_seconds": 61.0, "run_dir": "r",
                                 "cpu": cpu_info()})
     assert f"1 min 1 s on {cpu_info()['model']}, {cpu_info()['usable_cpus']} CPUs" in text
+
+
+def test_amd_core_generation_from_family_and_model(tmp_path):
+    """A VM's model name is often only "AMD EPYC": the family / model numbers name the core."""
+    text = ("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 23\nmodel\t\t: 1\n"
+            "model name\t: AMD EPYC\ncpu MHz\t\t: 1996.249\nflags\t\t: fpu avx2\n\n")
+    path = tmp_path / "cpuinfo"
+    path.write_text(text)
+    info = cpu_info(str(path))
+    assert (info["family"], info["model_number"], info["mhz"]) == (23, 1, 1996.249)
+    assert info["core"] == "Zen / Zen+"
+    assert core_generation("AuthenticAMD", 25, 0x01) == "Zen 3"
+    assert core_generation("AuthenticAMD", 23, 0x31) == "Zen 2"
+    assert core_generation("AuthenticAMD", 25, 0x11) == "Zen 4"
+    assert core_generation("GenuineIntel", 6, 143) is None
+    assert core_generation("AuthenticAMD", 99, 0) is None

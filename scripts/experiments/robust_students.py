@@ -38,6 +38,8 @@ from tqdm import tqdm
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "scripts"))
 
+from hybridrl.sysinfo import cpu_label  # noqa: E402
+
 # payload0.25@40: a pick-up in the middle of the motion (beyond the list: most episodes
 # settle before step 100, about 80 steps in the mean, so that at step 100 meets fewer of them)
 DEFAULT_CONDITIONS = ("nominal,payload0.10,payload0.25,payload0.35,mass0.8,mass1.4,mass1.6,"
@@ -162,7 +164,7 @@ def table(data: dict) -> str:
         lines.append(f"| {c} | " + (f"{gs} | " if goals else "") + " | ".join(cells) + " |")
     seeds = sorted({r["seed"] for r in runs})
     eps = sorted({r["episodes"] for r in runs})
-    cpu = data.get("cpu", {}).get("model", "?")
+    cpu = cpu_label(data.get("cpu"))
     lines.append("")
     lines.append(f"Settled success pooled over seeds {', '.join(map(str, seeds))} "
                  f"({'/'.join(map(str, eps))} goals each) with its Wilson 95 % interval, "
@@ -180,7 +182,7 @@ def latency_table(paths: list) -> str:
     cpus = set()
     for pth in paths:
         d = json.loads(Path(pth).read_text())
-        cpus.add(d.get("cpu", {}).get("model", "?"))
+        cpus.add(cpu_label(d.get("cpu")))
         for r in d["bench_policy"]:
             for k, v in r["entries"].items():
                 mark = "**" if k == r["best_entry"] else ""
