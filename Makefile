@@ -22,8 +22,10 @@ setup: $(STAMP)
 run: $(STAMP)
 	$(BIN)/python scripts/train.py algo=dagger
 
+# one pytest worker per core (pytest-xdist), whole files per worker (their module fixtures
+# built once): the suite is ~20 min on one core of the 2-core machines
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n auto --dist loadfile
 
 bench: $(STAMP)
 	$(BIN)/python scripts/bench_env.py --n 3 --batch 4096
