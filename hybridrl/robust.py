@@ -555,9 +555,9 @@ def student_from_robust_onnx(path):
 def _fast_pack(p: ArmParams, rb: dict, mlp: tuple, obs_dim: int) -> tuple:
     """(fpar float64, ipar int64, wf float32) of ``_fast_decide`` for arm ``p``, the robust
     record ``rb`` of a robust export's metadata, ``_mlp_arrays`` of its student and the
-    observation's width.  wf holds
-    each layer (W^T [in, out] row-major when in <= ``AXPY_MAX_IN``, else W [out, in]) then its
-    bias [out]."""
+    observation's width.  wf holds each layer: W^T [in, out] row-major and its bias [out] when
+    in <= ``AXPY_MAX_IN``, else W [out, in], the bias, then W^T again; ipar's layer table gives
+    (out, in, offset of the first matrix, of the bias, of W^T or -1) per layer."""
     import numpy as np
 
     from .plant.scalar import _pack
@@ -583,9 +583,14 @@ def _fast_pack(p: ArmParams, rb: dict, mlp: tuple, obs_dim: int) -> tuple:
     wf, layers = [], []
     off = 0
     for W, b in zip(Ws, bs):
-        layers += [W.shape[0], W.shape[1], off, off + W.size]
-        wf += [np.ascontiguousarray(W.T if W.shape[1] <= AXPY_MAX_IN else W).ravel(), b]
+        wide = W.shape[1] > AXPY_MAX_IN  # wide: W for dot products and W^T for sparse inputs
+        layers += [W.shape[0], W.shape[1], off, off + W.size, off + W.size + b.size if wide
+                   else -1]
+        wf += [np.ascontiguousarray(W if wide else W.T).ravel(), b]
         off += W.size + b.size
+        if wide:
+            wf.append(np.ascontiguousarray(W.T).ravel())
+            off += W.size
     width = max(max(W.shape) for W in Ws)
     ip = np.zeros(_I_HEAD, np.int64)
     ip[[_I_N, _I_DS, _I_EE, _I_GOAL, _I_D]] = (n, int(rb["student_obs_dim"]), int(rb["p_ee"][0]),
@@ -604,8 +609,11 @@ def _fast_pack(p: ArmParams, rb: dict, mlp: tuple, obs_dim: int) -> tuple:
 # a layer whose input is at most this wide runs as accumulations of W^T's rows (the input
 # layer: each of its few rows is a long unit-stride axpy); wider ones as dot products four rows
 # at a time (one read of x per four rows; measured on the 2 GHz AMD EPYC: 512 x 14 1.4 us as
-# rows of W^T against 2.6 us as dot products, 128 x 512 5.0 us against 11.0 us)
+# rows of W^T against 2.6 us as dot products, 128 x 512 5.0 us against 11.0 us), unless fewer
+# than SPARSE_MAX of their inputs are nonzero: then as rows of W^T again, the zero rows skipped
+# (the N = 3 student's third layer sees 72 % ReLU zeros: 512 x 512 in ~16 us against ~23 us)
 AXPY_MAX_IN = 64
+SPARSE_MAX = 0.4
 
 
 @numba_fastmath
@@ -630,10 +638,19 @@ def _fast_mlp_flat(o_s, ipar, wf, h0, h1, out):
     relu = ipar[_I_RELU] == 1
     zero = numba_float32(0.0)
     for li in range(nl):
-        lo = ipar[_I_LAYERS] + 4 * li
-        n_out, n_in, w0, b0 = ipar[lo], ipar[lo + 1], ipar[lo + 2], ipar[lo + 3]
+        lo = ipar[_I_LAYERS] + 5 * li
+        n_out, n_in, w0, b0, t0 = (ipar[lo], ipar[lo + 1], ipar[lo + 2], ipar[lo + 3],
+                                   ipar[lo + 4])
         bias = wf[b0:b0 + n_out]
-        if n_in <= AXPY_MAX_IN:  # y = b + sum_k W^T[k] x_k (stored as W^T [in, out])
+        rows_of_wt = t0 < 0  # a narrow layer is stored as W^T only
+        if t0 >= 0:  # a wide one as W, and as W^T (at t0) for inputs mostly ReLU zeros
+            nz = 0
+            for k in range(n_in):
+                if x[k] != zero:
+                    nz += 1
+            if nz < SPARSE_MAX * n_in:
+                rows_of_wt, w0 = True, t0
+        if rows_of_wt:  # y = b + sum_k W^T[k] x_k, W^T [in, out], the zero inputs skipped
             for j in range(n_out):
                 y[j] = bias[j]
             for k in range(n_in):
@@ -714,9 +731,10 @@ def _fast_decide(obs, carry, fpar, ipar, wf, w64, w32, a_out, c_out):
     The observer's model step for this carry is taken from w64's prediction when
     ``_fast_prepare`` made it for the same carry (its key: the carry's first 10N entries, equal
     bit for bit), else computed here: the result is the same either way.  Returns 0, or 1
-    (nothing done) when obs or carry is not as wide as they should be."""
+    (nothing done) when an array is not as wide as it should be."""
     n, d_s = ipar[_I_N], ipar[_I_DS]
-    if obs.shape[0] != ipar[_I_D] or carry.shape[0] != 10 * n + 4:
+    if (obs.shape[0] != ipar[_I_D] or carry.shape[0] != 10 * n + 4 or a_out.shape[0] != 2 * n
+            or c_out.shape[0] != 10 * n + 4):
         return 1
     (C, d_th, pitch, link, mass, com, inertia, mask, gain, lim, work, a, tag, key, xp,
      rig) = _fast_views(fpar, ipar, w64)
