@@ -39,6 +39,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from .sysinfo import provenance
+
 ENCODINGS = ("none", "sincos")
 LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
 GOAL_ERROR_SCALE = 0.02  # m, saturation scale of the goal-error feature (2x the 10 mm tolerance)
@@ -262,6 +264,7 @@ def export(actor: StudentActor, path_stem, metadata: dict | None = None,
     stem.parent.mkdir(parents=True, exist_ok=True)
     meta = {**(metadata or {}), "network": actor.config(), "input": "observation",
             "output": "action", "action_mode": "normalized"}
+    meta["provenance"] = provenance()  # this file's, not its source's
     meta_s = json.dumps(meta, sort_keys=True, default=str)
     was_training = actor.training
     actor.eval()
@@ -350,7 +353,8 @@ def export_folded(actor: StudentActor, path, metadata: dict | None = None,
     record = {"variant": "fp32_folded", "weights": "fp32", "graph": FOLDED_GRAPH,
               "runtime": "onnxruntime", **({"source": source} if source else {})}
     meta = {**(metadata or {}), "network": actor.config(), "input": "observation",
-            "output": "action", "action_mode": "normalized", "variant": record}
+            "output": "action", "action_mode": "normalized", "variant": record,
+            "provenance": provenance()}
     meta.pop("quantization", None)
     folded = _FoldedDeterministic(actor.eval()).eval()
     batch = torch.export.Dim("B", min=1, max=_MAX_BATCH)

@@ -56,6 +56,7 @@ from .plant.chamber import feedback_linearizing_flow
 from .plant.dynamics import _chain_constants
 from .plant.integrate import _bouc_wen, _consts, _geometry, _step_core
 from .plant.params import ArmParams
+from .sysinfo import provenance
 from .plant.scalar import _AREA, _BETA, _TAUMAX, _njit, numba
 from .plant.scalar import _bouc_wen as _sc_bouc_wen
 from .plant.scalar import _clip as _sc_clip
@@ -212,14 +213,16 @@ def robust_metadata(student_meta: dict, rp: RobustPolicy, source: str) -> dict:
     signature and the carry, and the observer's configuration under ``"robust"``."""
     n, d_s = rp.n, rp.student_obs_dim
     meta = {k: v for k, v in student_meta.items()
-            if k not in ("network", "input", "output", "quantization", "variant")}
+            if k not in ("network", "input", "output", "quantization", "variant", "provenance")}
     meta["obs_options"] = {**student_meta.get("obs_options", {}), "obs_state": True}
     meta["obs_layout"] = {**student_meta.get("obs_layout", {}), "x_meas": [d_s, d_s + 5 * n]}
     meta["obs_dim"] = d_s + 5 * n
     meta.update({"input": ["observation", "carry"], "output": ["action", "carry_next"],
                  "action_mode": "normalized", "carry_dim": rp.carry_dim,
                  "student_network": student_meta.get("network"),
+                 "provenance": provenance(),
                  "robust": {**rp.config(), "student": source,
+                            "student_provenance": student_meta.get("provenance"),
                             "observer": "hybridrl.teachers.observer.observer_update on the "
                                         "nominal model (plant.integrate, branch-free)",
                             "correction": "tau - d_hat_theta, P_cmd - d_hat_L / A"}})

@@ -16,7 +16,7 @@ import functools
 import os
 import platform
 
-__all__ = ["ISA_FLAGS", "core_generation", "cpu_info", "cpu_label", "parse_cpuinfo"]
+__all__ = ["ISA_FLAGS", "core_generation", "cpu_info", "cpu_label", "parse_cpuinfo", "provenance"]
 
 ISA_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_bf16", "avx512_bf16")
 CPUINFO = "/proc/cpuinfo"
@@ -169,3 +169,47 @@ def cpu_label(info: dict | None) -> str:
     elif isa.get("avx2"):
         extra.append("AVX2 only")
     return info["model"] + (f" ({', '.join(extra)})" if extra else "")
+
+
+def _git_state(root) -> tuple:
+    """(commit, dirty) of the git checkout at ``root``; (None, None) outside one or without git
+    (never raises: a file's stamp must not fail the export)."""
+    import subprocess
+
+    try:
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                                text=True, timeout=10)
+        if commit.returncode != 0:
+            return None, None
+        status = subprocess.run(["git", "-C", str(root), "status", "--porcelain",
+                                 "--untracked-files=no"], capture_output=True, text=True,
+                                timeout=10)
+        dirty = bool(status.stdout.strip()) if status.returncode == 0 else None
+        return commit.stdout.strip() or None, dirty
+    except (OSError, subprocess.SubprocessError):
+        return None, None
+
+
+def provenance() -> dict:
+    """What made a file, for an exported model's sidecar (issue 24): the project's git commit
+    (and whether tracked files differed from it), the versions of Python, torch, numpy, onnx,
+    ONNX Runtime and numba (None where not installed), the UTC time and the CPU
+    (``cpu_label``)."""
+    import datetime
+    import importlib.metadata as md
+    from pathlib import Path
+
+    def version(dist):
+        try:
+            return md.version(dist)
+        except md.PackageNotFoundError:
+            return None
+
+    commit, dirty = _git_state(Path(__file__).resolve().parents[1])
+    return {"git_commit": commit, "git_dirty": dirty,
+            "python": platform.python_version(),
+            "versions": {d: version(d) for d in ("hybridrl", "torch", "numpy", "onnx",
+                                                 "onnxruntime", "numba")},
+            "created_utc": datetime.datetime.now(datetime.timezone.utc).strftime(
+                "%Y-%m-%dT%H:%M:%SZ"),
+            "cpu": cpu_label(cpu_info())}

@@ -290,3 +290,31 @@ def test_an_aotinductor_package_is_refused_as_compiled_code(tmp_path):
         zout.writestr("s/data/aotinductor/model/abc.wrapper.cpp", b"// generated")
     with pytest.raises(UnsafePolicyFile, match="compiled code"):
         load_policy(bad)
+
+
+def test_the_sidecar_says_what_made_the_file(tmp_path):
+    """Every export records its provenance: the git commit it was made at (this checkout's),
+    the library versions and the CPU; a folded variant records its own, not its source's."""
+    import re
+    import subprocess
+    from pathlib import Path
+
+    from hybridrl.policy import export_folded
+
+    paths = export(_actor(), tmp_path / "s", {"N": 2, "provenance": {"stale": True}})
+    meta = json.loads(Path(paths["json"]).read_text())
+    prov = meta["provenance"]
+    assert "stale" not in prov  # the file's own, made now
+    head = subprocess.run(["git", "-C", str(Path(__file__).resolve().parents[1]), "rev-parse",
+                           "HEAD"], capture_output=True, text=True)
+    if head.returncode == 0:
+        assert prov["git_commit"] == head.stdout.strip()
+        assert isinstance(prov["git_dirty"], bool)
+    else:  # not a git checkout (an sdist): unknown, not made up
+        assert prov["git_commit"] is None
+    assert prov["versions"]["torch"] == torch.__version__
+    assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", prov["created_utc"])
+    assert load_policy(paths["onnx"]).metadata["provenance"] == prov  # embedded as well
+    export_folded(_actor(), tmp_path / "f.onnx", meta)
+    assert load_policy(tmp_path / "f.onnx").metadata["provenance"]["created_utc"] >= \
+        prov["created_utc"]
