@@ -289,6 +289,7 @@ class TeacherConfig:
     supported_n: list[int] = key(length=(1, None), ge=1, le=5)
     canon: Optional[str] = key(choices=("first", "pressure_aware"), null="by task")
     ik_starts: Optional[str] = key(choices=_ik_starts, null="the paper's starts")
+    ik_accept_tol: float = key(ge=0, lt=0.01)
     estimator: bool = key()
     gate_radius: float = key(gt=0)
     hysteresis_comp: bool = key()
@@ -299,6 +300,7 @@ class MPCTeacherConfig(TeacherConfig):
     """conf/teacher/mpc.yaml."""
     name: str = key(choices=("mpc",))
     horizon: int = key(ge=1, le=1000)
+    inertia_scaling: bool = key()
 
 
 @dataclass
@@ -455,6 +457,8 @@ class EvaluateConfig:
     estimator: bool = key(default=False)
     gate_radius: float = key(gt=0, default=0.03)
     ik_starts: Optional[str] = key(choices=_ik_starts, null="the paper's starts", default="yaw")
+    ik_accept_tol: float = key(ge=0, lt=0.01, default=0.005)
+    inertia_scaling: bool = key(default=True)
     diagnose: bool = key(default=False)
     action_gap: bool = key(default=False)
     out: Optional[str] = key(check=_out_dir, null="no file", default=None)

@@ -16,6 +16,10 @@ Keys (Hydra-style ``key=value`` overrides):
              hybridrl.envs.goal_env.SENSOR_NOISE, docs/model.md)
   estimator, gate_radius   teacher integral action and its gate (m)
   ik_starts  teacher IK starts: yaw (default, as conf/teacher/mpc.yaml) | home | null (paper)
+  ik_accept_tol  teacher IK: admit the lowest-residual posture below this many m when no start
+             converges (default 0.005, as conf/teacher/mpc.yaml; 0: the paper's rule, reject)
+  inertia_scaling  MPC teacher: joint torque deviations scaled by M_jj(q) / M_jj(q_ref)
+             (default true, as conf/teacher/mpc.yaml; false: the paper's MPC)
   diagnose   true: also print the failure diagnostic (needs the goals' canonical postures)
   action_gap true: with diagnose, the teacher's fresh solve at every visited state, so the
              diagnostic reports the action gap |a - a*| on failures and successes (slow: one
@@ -42,7 +46,7 @@ from hybridrl.eval.diagnostic import diagnose
 from hybridrl.eval.protocol import PolicyAdapter, evaluate
 from hybridrl.plant import presets
 from hybridrl.teachers.goal_teacher import (FreshLabels, canonicalize, default_canon,
-                                            make_teacher_policy)
+                                            ik_config, make_teacher_policy)
 
 ARMS = {"n1": 1, "n2": 2, "n3": 3}
 PROG = "evaluate.py"
@@ -85,15 +89,20 @@ def load(cfg: dict):
                           f"({first})") from None
 
 
+def _teacher_cfg(cfg: dict) -> dict:
+    """The teacher's keys of ``cfg`` (``hybridrl.teachers.goal_teacher``'s config)."""
+    return {"name": cfg["teacher_name"], "estimator": cfg["estimator"],
+            "gate_radius": cfg["gate_radius"], "ik_starts": cfg["ik_starts"],
+            "ik_accept_tol": cfg["ik_accept_tol"], "inertia_scaling": cfg["inertia_scaling"]}
+
+
 def build(cfg: dict):
     env_kwargs = {}
     if cfg["policy"] == "teacher":
         n = ARMS[cfg["arm"] or "n2"]
         task = cfg["task"] or "raw"
         p = presets(n)
-        pol = make_teacher_policy(p, {"name": cfg["teacher_name"], "estimator": cfg["estimator"],
-                                      "gate_radius": cfg["gate_radius"],
-                                      "ik_starts": cfg["ik_starts"]}, task)
+        pol = make_teacher_policy(p, _teacher_cfg(cfg), task)
         meta = {"policy": "teacher", "teacher": cfg["teacher_name"]}
     else:
         path = Path(cfg["policy"])
@@ -134,8 +143,9 @@ def main(argv=None):
     eps = int(cfg["episodes"])
     label_fn = None
     if cfg["action_gap"]:
-        label_fn = FreshLabels(p, {"name": cfg["teacher_name"], "ik_starts": cfg["ik_starts"]},
-                               task)
+        t = _teacher_cfg(cfg)
+        label_fn = FreshLabels(p, {k: t[k] for k in ("name", "ik_starts", "ik_accept_tol",
+                                                     "inertia_scaling")}, task)
     with tqdm(total=eps * 500, desc=f"evaluate seed {cfg['seed']}", unit="step", mininterval=2.0,
               file=sys.stderr) as bar:
         r = evaluate(pol, plant, episodes=eps, seed=int(cfg["seed"]), goal_sampler=sampler,
@@ -144,7 +154,7 @@ def main(argv=None):
     out = {"config": cfg, "meta": meta, "arm": f"n{p.n}", "task": task, **r.summary()}
     if cfg["diagnose"]:
         q, _ = canonicalize(p, torch.as_tensor(r.records["p_goal"]), default_canon(task),
-                            starts=cfg["ik_starts"])
+                            ik_config(_teacher_cfg(cfg)), starts=cfg["ik_starts"])
         out["diagnostic"] = diagnose(p, r.records, q.numpy())
     s, c = r.success, r.collision
     print(f"{'metric':<24}{'rate':>8}{'95% CI':>20}", file=sys.stderr)

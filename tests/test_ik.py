@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from hybridrl.plant import forward_kinematics, presets
@@ -92,3 +93,34 @@ def test_yaw_starts_at_n2_extend_the_home_rule_without_changing_it():
     assert oky.sum() > okh.sum()
     err = (forward_kinematics(p, qy[oky]) - goals[oky]).norm(dim=-1)
     assert (err < IKConfig().tol).all()
+
+
+def test_best_residual_admission_admits_goals_just_outside_the_box():
+    """Raw N = 2 goals drawn with both bellows near L_max lie a few mm outside the IK's box (its
+    lengths end at the 80 % holdable ceiling, 76.6-76.9 mm): no start converges to 1 mm, so the
+    paper's rule rejects them (the teacher then regulates home and fails).  With accept_tol the
+    lowest-residual candidate is admitted; converged goals keep their posture and goals far out of
+    reach stay rejected."""
+    from dataclasses import replace
+
+    from hybridrl.teachers.ik import yaw_start_configs
+
+    p = presets(2)
+    q_raw = torch.tensor([[0.534, 0.078, 0.06, 0.078], [0.912, 0.078, 0.245, 0.078],
+                          [0.3, 0.065, -0.9, 0.07]], dtype=torch.float64)
+    goals = torch.cat([forward_kinematics(p, q_raw),
+                       torch.tensor([[1.0, 0.0, 0.2]], dtype=torch.float64)])
+    cfg = IKConfig()
+    st = yaw_start_configs(p, cfg)
+    paper = canonicalize_first(p, goals, cfg, starts=st)
+    best = canonicalize_first(p, goals, replace(cfg, accept_tol=0.005), starts=st)
+    assert paper.ok.tolist() == [False, False, True, False]
+    assert best.ok.tolist() == [True, True, True, False]
+    assert ((best.err[:2] > cfg.tol) & (best.err[:2] < 0.005)).all()
+    err = (forward_kinematics(p, best.q[:2]) - goals[:2]).norm(dim=-1)
+    torch.testing.assert_close(err, best.err[:2])
+    lo, hi = feasibility_box(p, cfg)
+    assert ((best.q[:3] >= lo) & (best.q[:3] <= hi)).all()
+    assert torch.equal(best.q[2], paper.q[2]) and best.candidate[2] == paper.candidate[2]
+    with pytest.raises(ValueError, match="accept_tol"):
+        IKConfig(accept_tol=-1e-3)

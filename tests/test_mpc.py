@@ -611,3 +611,60 @@ def test_box_check_rewrites_bounds_only_when_a_box_changed():
     sol = qp.solve(*base)
     assert not qp._bounds_changed
     np.testing.assert_allclose(sol.du, ref.du, rtol=0, atol=1e-9 * np.abs(ref.du).max())
+
+
+def test_inertia_scaling_removes_the_base_yaw_limit_cycle():
+    """N = 2, home toward a strongly bent goal behind a base-yaw swing (a raw goal of seed 1000,
+    issue 21): the QP's model at the goal has a base-yaw inertia M_11 ten times the upright
+    arm's, so the paper's MPC (inertia_scaling=False) drives the light upright yaw ten times
+    harder than it predicts and enters a bang-bang limit cycle at +-tau_max (|yaw rate| ~ 70
+    rad/s, the pitch never bends); with the torque deviations scaled by M_jj(q) / M_jj(q_lin)
+    the arm reaches the goal."""
+    from hybridrl.plant.dynamics import mass_matrix
+
+    p = presets(2)
+    home = torch.tensor([[0, p.L_rest, 0, p.L_rest]], dtype=torch.float64)
+    tgt = torch.tensor([[-1.138, 0.070, -1.634, 0.077]], dtype=torch.float64)
+    assert mass_matrix(p, tgt[0])[0, 0] > 8 * mass_matrix(p, home[0])[0, 0]
+    peak, err = {}, {}
+    for scaled in (False, True):
+        x, _ = equilibrium_state(p, home)
+        m = TwoTimescaleMPC(p, inertia_scaling=scaled)
+        m.reset(1)
+        rate = []
+        for _ in range(200):
+            x = step(p, x, m.act(x, tgt))
+            rate.append(abs(float(x[0, 1])))
+        q = x.unflatten(-1, (p.n, 6))[..., [0, 2]].flatten(-2)
+        peak[scaled], err[scaled] = max(rate[100:]), float((q - tgt).abs().max())
+        assert m.n_failures == 0
+    assert peak[False] > 30 and err[False] > 0.5, (peak, err)  # the limit cycle
+    assert peak[True] < 0.5 and err[True] < 0.01, (peak, err)
+
+
+def test_inertia_scaling_scales_the_joint_torque_deviation_only():
+    """u_0 = u_ff + S du_0 with S = diag(M_jj(q) / M_jj(q_lin)) on the joint rows: at the
+    linearization posture the command is the paper's, elsewhere the joint torques' deviation from
+    the feedforward is scaled by the inertia ratio and the pressures are unchanged."""
+    from hybridrl.plant.dynamics import mass_matrix
+
+    p = presets(2)
+    tgt = torch.tensor([[0.6, 0.070, -1.2, 0.074]], dtype=torch.float64)
+    for q0, same in ((tgt, True), (torch.tensor([[0.1, 0.064, -0.3, 0.066]],
+                                                dtype=torch.float64), False)):
+        x, _ = equilibrium_state(p, q0)
+        plain, scaled = TwoTimescaleMPC(p), TwoTimescaleMPC(p, inertia_scaling=True)
+        for m in (plain, scaled):
+            m.reset(1)
+            m.act(x, tgt)
+        sol = plain.last_solutions[0]
+        u_ff, du = sol.extra["u_ff"], sol.du[0]
+        s = (mass_matrix(p, q0[0]).diagonal()[0::2] / mass_matrix(p, tgt[0]).diagonal()[0::2]
+             ).numpy()
+        np.testing.assert_allclose(scaled.last_solutions[0].extra["inertia_scale"], s, rtol=1e-12)
+        tau = np.clip(u_ff[0::2] + s * du[0::2], -p.tau_max, p.tau_max)
+        np.testing.assert_allclose(scaled.last_tau[0].numpy(), tau, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(scaled.last_P_cmd.numpy(), plain.last_P_cmd.numpy(), rtol=1e-9)
+        assert np.allclose(s, 1.0) == same
+        if not same:
+            assert not np.allclose(scaled.last_tau.numpy(), plain.last_tau.numpy())

@@ -37,7 +37,10 @@ def _states(n, task, B, seed, steps=(2, 10, 25, 40), r=0.5):
     p = presets(n)
     kw = {"goal_sampler": GOAL_SAMPLERS[task](p)} if task != "raw" else {}
     env = HybridArmEnv(p, batch_size=B, seed=seed, **kw)
-    pol = make_teacher_policy(p, {"name": "mpc"}, task)
+    # the paper's MPC (no inertia scaling) drives the rollouts: its approach swings saturate the
+    # torques more often, so that states with active input boxes are among those compared; the
+    # labeller's Jacobian (the goal teacher's default, inertia scaling on) is checked there
+    pol = make_teacher_policy(p, {"name": "mpc", "inertia_scaling": False}, task)
     td = env.reset()
     pol.reset(td)
     xs, qs = [], []

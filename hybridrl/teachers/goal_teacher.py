@@ -24,7 +24,11 @@ at N <= 2 and the base-yaw starts at N >= 3), ``estimator`` (bool), ``gate_radiu
 ``horizon`` (MPC stages), ``observer`` (bool, default true: the MPC's model-based disturbance
 observer, ``teachers.observer``; false gives the paper's MPC), ``observer_T`` (s, its filter
 time constant on the joints, default 0.01), ``observer_T_bellows`` (s, on the bellows, default
-0.05) and ``observer_channels`` ("all" default | "joints").
+0.05) and ``observer_channels`` ("all" default | "joints"), ``inertia_scaling`` (bool, default
+true: the MPC's joint torque deviations scaled by M_jj(q) / M_jj(q_lin), ``teachers.mpc``; false
+gives the paper's MPC) and ``ik_accept_tol`` (m, default ``IK_ACCEPT_TOL`` = 0.005: a goal no IK
+start converges on takes its lowest-residual posture if that is nearer than this,
+``IKConfig.accept_tol``; 0 gives the paper's rule, reject).
 """
 
 from __future__ import annotations
@@ -44,6 +48,10 @@ from .sensitivity import affine_term_jacobian, command_jacobian, feedforward_jac
 
 TEACHERS = ("mpc", "lqr")
 IK_STARTS = ("home", "yaw")
+# m, the goal teacher's default best-residual IK admission (``IKConfig.accept_tol``; 0 is the
+# paper's rule): half the protocol's 10 mm settle tolerance; the raw N = 2 goals no IK start
+# converges on lie 1.0-2.7 mm outside the IK's box (docs/model.md, "Goal canonicalization")
+IK_ACCEPT_TOL = 0.005
 
 
 def default_canon(task: str) -> str:
@@ -61,7 +69,20 @@ def _check_cfg(cfg: dict) -> dict:
     starts = cfg.get("ik_starts")
     if starts is not None and starts not in IK_STARTS:
         raise ValueError(f"teacher.ik_starts={starts!r}; allowed: {IK_STARTS} or null")
+    tol = cfg.get("ik_accept_tol", IK_ACCEPT_TOL)
+    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not (0 <= tol < 0.01):
+        raise ValueError(f"teacher.ik_accept_tol={tol!r}; allowed: a number of metres in "
+                         f"[0, 0.01) (0: the paper's rule, reject unconverged goals)")
+    if not isinstance(cfg.get("inertia_scaling", True), bool):
+        raise ValueError(f"teacher.inertia_scaling={cfg['inertia_scaling']!r}; allowed: true or "
+                         f"false")
     return cfg
+
+
+def ik_config(cfg: dict) -> IKConfig:
+    """The teacher's IK settings: ``IKConfig`` with its ``ik_accept_tol`` (default
+    ``IK_ACCEPT_TOL``)."""
+    return IKConfig(accept_tol=float(cfg.get("ik_accept_tol", IK_ACCEPT_TOL)))
 
 
 def make_controller(p: ArmParams, cfg: dict, estimator=None):
@@ -78,6 +99,7 @@ def make_controller(p: ArmParams, cfg: dict, estimator=None):
                 p, T_o=float(cfg.get("observer_T", 0.01)),
                 T_o_bellows=float(cfg.get("observer_T_bellows", 0.05)),
                 channels=cfg.get("observer_channels", "all"))
+        kw["inertia_scaling"] = bool(cfg.get("inertia_scaling", True))
         return TwoTimescaleMPC(p, estimator=estimator,
                                hysteresis_comp=bool(cfg.get("hysteresis_comp", False)), **kw)
     from .lqr import LQR
@@ -90,7 +112,8 @@ def canonicalize(p: ArmParams, p_goal: torch.Tensor, rule: str, cfg: IKConfig = 
     """Canon(p_goal): (q_goal [G, 2N] float64, ok [G] bool) under ``rule``.
 
     starts: the first rule's IK starts, "home", "yaw" (the ordered base-yaw starts) or None
-    (home at N <= 2, yaw at N >= 3: the paper).  The pressure-aware rule always uses the yaw
+    (home at N <= 2, yaw at N >= 3: the paper).  cfg: the IK settings (the teacher's:
+    ``ik_config``, with its best-residual admission ``accept_tol``; the first rule only).  The pressure-aware rule always uses the yaw
     starts.  At N = 2 the yaw starts admit 98 % of raw goals against 89 % from home alone.
     """
     if rule == "pressure_aware":
@@ -202,9 +225,10 @@ class TeacherPolicy:
 
     def reset(self, td) -> None:
         goal = td.get("desired_goal")
-        q, ok = canonicalize(self.p, goal, self.rule, starts=self.cfg.get("ik_starts"))
-        # rejected goals (no IK candidate converged) are regulated to home: they count as
-        # teacher failures in the protocol, never silently dropped
+        q, ok = canonicalize(self.p, goal, self.rule, ik_config(self.cfg),
+                             starts=self.cfg.get("ik_starts"))
+        # rejected goals (no IK candidate converged, none within ik_accept_tol) are regulated
+        # to home: they count as teacher failures in the protocol, never silently dropped
         q = torch.where(ok.unsqueeze(-1), q, home(self.p).expand_as(q))
         self.q_goal, self.goal_ok = q, ok
         self.controller.reset(goal.shape[0])
@@ -242,7 +266,8 @@ class FreshLabels:
     def __call__(self, td) -> torch.Tensor:
         goal, x = td.get("desired_goal"), td.get("state")
         if self._goal is None or self._goal.shape != goal.shape or not torch.equal(self._goal, goal):
-            q, ok = canonicalize(self.p, goal, self.rule, starts=self.cfg.get("ik_starts"))
+            q, ok = canonicalize(self.p, goal, self.rule, ik_config(self.cfg),
+                                 starts=self.cfg.get("ik_starts"))
             self.q_goal = torch.where(ok.unsqueeze(-1), q, home(self.p).expand_as(q))
             self._goal = goal.clone()
         self.controller.reset(goal.shape[0])  # held commands cleared: a fresh outer solve
@@ -263,7 +288,7 @@ class GoalLabeller:
 
     def canonicalize(self, p_goal, rule: str | None = None):
         q, ok = canonicalize(self.p, torch.as_tensor(p_goal), rule or self.cfg.get("canon")
-                             or "first", starts=self.cfg.get("ik_starts"))
+                             or "first", ik_config(self.cfg), starts=self.cfg.get("ik_starts"))
         return q.numpy(), ok.numpy()
 
     @torch.no_grad()

@@ -44,6 +44,16 @@ class IKConfig:
                          -4 * math.pi / 5)  # rad, base-yaw starts in their fixed order
     caps: tuple = (0.073, 0.075, 0.077, 0.0785)  # m, ascending extension caps (pressure-aware)
     p_low: float = 30e3  # Pa, pressure-aware rule's preferred holding-pressure bound
+    # m, the first rule's best-residual admission: with no candidate converged (residual < tol),
+    # the lowest-residual candidate is admitted if its residual is below accept_tol; 0 = off
+    # (the paper's rule: reject).  Raw goals near the extension box's top lie up to about 3 mm
+    # outside the box the IK is confined to (docs/model.md, "best-residual admission")
+    accept_tol: float = 0.0
+
+    def __post_init__(self):
+        if not (math.isfinite(self.accept_tol) and self.accept_tol >= 0):
+            raise ValueError(f"accept_tol={self.accept_tol!r} must be finite and >= 0 (m; 0 is "
+                             f"off)")
 
 
 def home(p: ArmParams, dtype=torch.float64) -> torch.Tensor:
@@ -183,14 +193,26 @@ def canonicalize_first(p: ArmParams, p_goal: torch.Tensor, cfg: IKConfig = IKCon
 
     p_goal: [G, 3].  At N = 2 the default starts are home only; at N >= 3 the base-yaw starts.
     Lengths are bounded by the box of ``feasibility_box`` (rest to L_max) and the chosen posture
-    is reported with its holding inputs (the narrow task admits it only if holdable).
+    is reported with its holding inputs (the narrow task admits it only if holdable).  With
+    ``cfg.accept_tol`` > 0 a goal no candidate converged on takes its lowest-residual candidate
+    (the first of equal ones) if that residual is below ``accept_tol`` (best-residual admission:
+    the posture in the box nearest the goal; ``Canonical.err`` reports its residual).
     """
     if starts is None:
         starts = home(p).unsqueeze(0) if p.n <= 2 else yaw_start_configs(p, cfg)
     lo, hi = feasibility_box(p, cfg)
     G = p_goal.shape[0]
     q, err, conv = solve_ik(p, p_goal.unsqueeze(1), starts.unsqueeze(0).expand(G, -1, -1), lo, hi, cfg)
-    return _pick(p, q, err, conv, lambda c, P0, t0: _first_true(c))
+
+    def choose(c, P0, tau0):
+        first = _first_true(c)
+        if not cfg.accept_tol > 0:
+            return first
+        best = err.argmin(1)  # the first of equal residuals
+        near = err.gather(1, best.unsqueeze(1)).squeeze(1) < cfg.accept_tol
+        return torch.where(first >= 0, first, torch.where(near, best, torch.full_like(best, -1)))
+
+    return _pick(p, q, err, conv, choose)
 
 
 def pressure_aware_candidates(p: ArmParams, p_goal: torch.Tensor, cfg: IKConfig = IKConfig()):

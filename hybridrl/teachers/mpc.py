@@ -88,6 +88,21 @@ proportional stiffness (0.98-2.26 N m/rad, median 1.75, with the paper's weights
 scripts/experiments/payload_stiffness.py) leaves
 (docs/model.md, "Payload rejection").  Not in the paper.
 
+Inertia scaling (``inertia_scaling``, default off here: the paper's MPC; the goal teacher of
+``teachers.goal_teacher`` turns it on).  The QP predicts with the joint inertias of the
+linearization posture q_lin, which far from it can be far from the arm's: at N = 2 the base yaw
+of the upright arm (home, M_11 = 4.1e-4 kg m^2) is ten times lighter than at a bent goal, so the
+QP's torque, held for Ts, spins it ten times faster than predicted and the yaw loop enters a
+bang-bang limit cycle at +-tau_max (docs/model.md, "Controller: base-yaw inertia scaling").  With
+the option the joint torques' deviation from the feedforward is scaled by the measured inertia
+over the predicted one (eq. 5's M diagonal, joint rows j = 2 i),
+
+    tau_i = clip(tau_ff,i + s_i du_tau,i),   s_i = M_jj(q) / M_jj(q_lin),
+
+so that the joint accelerates as the QP predicted (exact for a decoupled row such as the N = 2
+base yaw); s = 1 at q_lin, where the controller is the paper's.  The pressures are unchanged.
+``sol.extra["inertia_scale"]`` keeps s [N] per solve.  Not in the paper.
+
 Moving references (``reference_preview``, default off).  The reference velocity q_d' is the
 finite difference of successive targets (zero on the first call and across jumps faster than
 ``max_ref_rate`` = (8 rad/s, 0.2 m/s), i.e. new goals).  When it is nonzero the QP tracks the
@@ -120,7 +135,8 @@ takes ``_act_one``: the same steps in numpy and Python floats (reference velocit
 projection, outer step, the pressure loop's ``flow_floats``), with no torch op per call.  Its
 inputs equal the torch path's to round-off (bitwise in the closed loops of
 ``tests/test_mpc.py`` and ``scripts/bench_mpc.py``); the state is shared, so the paths may
-alternate.  Every other call takes the torch path, which is unchanged.
+alternate.  Every other call takes the torch path, which is unchanged.  With ``inertia_scaling``
+each outer step (either path) adds one batched ``mass_matrix`` call (torch).
 Timings: ``solve_times``/``solve_cpu_times`` (each QP solve, wall / thread CPU, s) and
 ``outer_times`` (each env's whole outer step); ``record`` (a list) collects every solve's data.
 """
@@ -135,6 +151,7 @@ import torch
 
 from ..actions import commands_to_action
 from ..plant.kinematics import touching_angle
+from ..plant.dynamics import mass_matrix
 from ..plant.kresling import crease_force
 from ..plant.linearize import discretize, linearize_slow
 from ..plant.params import ArmParams
@@ -170,7 +187,7 @@ class TwoTimescaleMPC:
                  solver_settings: dict | None = None, reference_preview: bool = False,
                  max_ref_rate=(8.0, 0.2), soft_state="fallback",
                  soft_linear=SOFT_LINEAR, soft_quadratic=None, slack_tol=SLACK_TOL,
-                 affine_correction: bool = True, observer=None):
+                 affine_correction: bool = True, observer=None, inertia_scaling: bool = False):
         if backend not in BACKENDS:
             raise ValueError(f"backend={backend!r}; allowed: {BACKENDS}")
         if not (isinstance(horizon, int) and horizon >= 1):
@@ -205,6 +222,7 @@ class TwoTimescaleMPC:
         self.soft_mode = soft_state
         self.soft_state = soft_state != "off"
         self.affine_correction = bool(affine_correction)
+        self.inertia_scaling = bool(inertia_scaling)
         if len(soft_linear) != 2 or len(slack_tol) != 2:
             raise ValueError("soft_linear and slack_tol need 2 entries [theta (rad), L (m)]")
         self.soft_linear = (float(soft_linear[0]), float(soft_linear[1]))
@@ -343,6 +361,10 @@ class TwoTimescaleMPC:
             (k_star,) = torch.autograd.grad(crease_force(self.p, Lg, z0).sum(), Lg)
         qp.k_star = k_star.numpy()
         qp.Bd_P = Bd[:, 1::2]  # SI columns of the pressure inputs
+        # joint inertias M_jj(q_ref) of the model the QP predicts with (eq. 5), for the
+        # inertia scaling of the joint torques (``inertia_scaling``)
+        qp.M_joint = mass_matrix(self.p, torch.as_tensor(q_ref, dtype=torch.float64)
+                                 ).diagonal()[0::2].numpy().copy()
         if self.soft_mode == "fallback":  # the soft twin, set up on its first use
             qp.soft_twin = qp.like(**self._soft_kwargs())
         self._qps[i], self._q_lin[i] = qp, q_ref.copy()
@@ -438,6 +460,11 @@ class TwoTimescaleMPC:
             t0 = time.perf_counter()
             d_aff_all = self._affine_terms(qps, x_slow, dx0_all)
             t_shared += (time.perf_counter() - t0) / B
+        s_tau = None
+        if self.inertia_scaling:
+            t0 = time.perf_counter()
+            s_tau = self._inertia_scale(qps, xs)
+            t_shared += (time.perf_counter() - t0) / B
         for i in range(B):
             t0 = time.perf_counter()
             q_ref = tg[i]
@@ -484,7 +511,9 @@ class TwoTimescaleMPC:
             self.solve_cpu_times.append(sol.t_cpu)
             u_ff = np.stack([tau_ff[i], P_ff[i]], -1).reshape(-1)
             sol.extra.update(x_star=x_star[i], u_ff=u_ff, step=self._k,
-                             relinearized=relin, setup=first)
+                             relinearized=relin, setup=first,
+                             inertia_scale=None if s_tau is None else s_tau[i].copy(),
+                             M_joint=getattr(qp, "M_joint", None))
             self.last_solutions[i] = sol
             if sol.ok:
                 if self.soft_state and sol.slack.size:
@@ -497,7 +526,11 @@ class TwoTimescaleMPC:
                         self.max_violation_L[i] = max(self.max_violation_L[i], vL)
                         self.slack_log.append((self._k, i, vt, vL))
                         sol.extra["relaxed"] = True
-                u0 = u_ff + sol.du[0]
+                du0 = sol.du[0]
+                if s_tau is not None:
+                    du0 = du0.copy()
+                    du0[0::2] *= s_tau[i]
+                u0 = u_ff + du0
                 self._tau[i] = np.clip(u0[0::2], -p.tau_max, p.tau_max)
                 self._P[i] = np.clip(u0[1::2], 0.0, p.P_max)
             else:
@@ -509,6 +542,14 @@ class TwoTimescaleMPC:
                 self.record.append(dict(env=i, qp=qp_used, dx0=dx0, u_lo=u_lo, u_hi=u_hi,
                                         x_lo=x_lo, x_hi=x_hi, sol=sol,
                                         outer=t_outer, x_ref=x_ref, d_aff=d_aff))
+
+    def _inertia_scale(self, qps, xs: np.ndarray) -> np.ndarray:
+        """s [B, N] = M_jj(q) / M_jj(q_ref): the joints' inertia at the measured posture over
+        the linearization point's (eq. 5's M diagonal, joint rows).  xs [B, N, 6]."""
+        q = np.stack([xs[..., 0], xs[..., 2]], -1).reshape(xs.shape[0], -1)
+        with torch.no_grad():
+            Mq = mass_matrix(self.p, torch.from_numpy(q)).diagonal(dim1=-2, dim2=-1)[:, 0::2]
+        return Mq.numpy() / np.stack([qp.M_joint for qp in qps])
 
     def _affine_term(self, qp: StageQP, x_slow: np.ndarray, dx0: np.ndarray) -> np.ndarray:
         """Discrete affine term d [4N] of the crease-force linearization error at the measured

@@ -9,12 +9,15 @@ commands u_0 = [tau, P_cmd] (2N, q order):
     dx_0 = x_slow - x*   (x* = [q_ref, 0])
     d_aff(x_slow)        the crease-force linearization error (``_affine_term``, eq. 2)
     du_0 = QP(dx_0, d_aff, u_lo = u_min - u_ff, u_hi = u_max - u_ff)     (``teachers.qp``)
-    u_0 = clip(u_ff + du_0, [-tau_max, 0], [tau_max, P_max])
+    u_0 = clip(u_ff + S(q) du_0, [-tau_max, 0], [tau_max, P_max])
 
-so that, with the QP's active set fixed (``StageQP.sensitivity`` gives the QP's part),
+where S(q) = 1 except with ``inertia_scaling``, whose joint rows are s_j(q) = M_jj(q) / M_jj(q_lin)
+(eq. 5's M at the measured posture over the linearization point's), so that, with the QP's
+active set fixed (``StageQP.sensitivity`` gives the QP's part),
 
     d du_0/dx = dQP/d(dx_0) + dQP/d(d_aff) d d_aff/dx - dQP/d(u_lo, u_hi) d u_ff/dx
-    d u_0/dx  = d u_ff/dx + d du_0/dx,   zero on the rows where the clip binds.
+    d u_0/dx  = d u_ff/dx + S d du_0/dx + diag(du_0) dS/dx,   zero on the rows where the clip
+                binds.
 
 ``command_jacobian`` evaluates this for one recorded solve; ``GoalLabeller.label_with_jacobian``
 adds the action map's constant scaling.  The non-QP parts (d_aff, u_ff) involve no solve and are
@@ -26,6 +29,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ..plant.dynamics import mass_matrix
 from ..plant.kresling import crease_force
 from .feedforward import feedforward
 from .qp import QPSensitivity
@@ -87,6 +91,23 @@ def feedforward_jacobian(mpc, target: torch.Tensor, x: torch.Tensor) -> np.ndarr
     return J
 
 
+def inertia_scale_jacobian(mpc, x_slow: np.ndarray, M_joint: np.ndarray) -> np.ndarray:
+    """d s / d x_slow [N, 4N] of the inertia scaling s_j = M_jj(q) / M_jj(q_lin) (eq. 5's M
+    diagonal on the joint rows j = 2 i) at one slow state x_slow [4N]; M_joint [N] = M_jj(q_lin)
+    (kg m^2).  Only the angle and length columns are nonzero (M depends on q alone)."""
+    p, n = mpc.p, mpc.p.n
+    xs = np.asarray(x_slow, dtype=np.float64).reshape(n, 4)
+    with torch.enable_grad():
+        q = torch.tensor(np.stack([xs[:, 0], xs[:, 2]], -1).reshape(-1), dtype=torch.float64,
+                         requires_grad=True)
+        Mjj = mass_matrix(p, q).diagonal()[0::2]
+        rows = [torch.autograd.grad(Mjj[i], q, retain_graph=i + 1 < n)[0] for i in range(n)]
+    dq = torch.stack(rows).numpy() / np.asarray(M_joint)[:, None]  # [N, 2N] in q order
+    J = np.zeros((n, 4 * n))
+    J[:, 0::4], J[:, 2::4] = dq[:, 0::2], dq[:, 1::2]
+    return J
+
+
 def command_jacobian(mpc, rec: dict, J_ff: np.ndarray, J_aff: np.ndarray | None,
                      cache: dict | None = None) -> tuple[np.ndarray, QPSensitivity]:
     """d u_0 / d x_slow [2N, 4N] of one outer solve, u_0 = [tau_i, P_cmd,i] in q order (N m and
@@ -104,8 +125,17 @@ def command_jacobian(mpc, rec: dict, J_ff: np.ndarray, J_aff: np.ndarray | None,
         raise ValueError(f"the solve failed ({sol.status!r}): no sensitivity")
     sens = qp.sensitivity(sol, d_dx0=np.eye(4 * n), d_daff=J_aff, d_ulo=-J_ff, d_uhi=-J_ff,
                           cache=cache)
-    J = J_ff + sens.du0
-    u0 = sol.extra["u_ff"] + sol.du[0]
+    du0, J_du = sol.du[0], sens.du0
+    scale = sol.extra.get("inertia_scale")
+    if scale is not None:  # u_0 = u_ff + S(q) du_0 on the joint rows (``inertia_scaling``)
+        x_slow = sol.extra["x_star"] + rec["dx0"]
+        J_du = J_du.copy()
+        J_du[0::2] = scale[:, None] * J_du[0::2] + du0[0::2, None] * inertia_scale_jacobian(
+            mpc, x_slow, sol.extra["M_joint"])
+        du0 = du0.copy()
+        du0[0::2] *= scale
+    J = J_ff + J_du
+    u0 = sol.extra["u_ff"] + du0
     lo = np.tile([-p.tau_max, 0.0], n)
     hi = np.tile([p.tau_max, p.P_max], n)
     J[(u0 < lo) | (u0 > hi)] = 0.0  # u_0 = clip(u_ff + du_0): the clipped rows are constant
