@@ -549,16 +549,18 @@ def student_from_robust_onnx(path):
 
 # header of the int64 parameter vector (offsets into the float64 / float32 vectors)
 (_I_N, _I_DS, _I_EE, _I_GOAL, _I_D, _I_SINCOS, _I_RELU, _I_NL, _I_WIDTH, _I_TH, _I_NTH,
- _I_REST, _I_NREST, _I_LAYERS, _I_PITCH, _I_HEAD) = range(16)
+ _I_REST, _I_NREST, _I_LAYERS, _I_PITCH, _I_W64, _I_W32, _I_HEAD) = range(18)
 # scalars at the head of the float64 parameter vector
 (_F_JUMP, _F_DT, _F_KI, _F_GATE, _F_WMAX, _F_TAUMAX, _F_PMAX, _F_AREA, _F_VDEAD, _F_KAPPA,
  _F_PATM, _F_RGT, _F_MDOTMAX, _F_LAM, _F_HEAD) = range(15)
 
 
 def _fast_pack(p: ArmParams, rb: dict, mlp: tuple, obs_dim: int) -> tuple:
-    """(fpar float64, ipar int64, wf float32) of ``_fast_decide`` for arm ``p``, the robust
+    """(f64 float64, ipar int64, f32 float32) of ``_fast_decide`` for arm ``p``, the robust
     record ``rb`` of a robust export's metadata, ``_mlp_arrays`` of its student and the
-    observation's width.  wf holds each layer: W^T [in, out] row-major and its bias [out] when
+    observation's width.  f64: the constants (``_fast_views``), then the work vector w64
+    (from ipar[_I_W64]); f32: the network's weights, then the float32 work vector w32 (from
+    ipar[_I_W32]).  The weights hold each layer: W^T [in, out] row-major and its bias [out] when
     in <= ``AXPY_MAX_IN``, else W [out, in], the bias, then W^T again; ipar's layer table gives
     (out, in, offset of the first matrix, of the bias, of W^T or -1) per layer."""
     import numpy as np
@@ -605,8 +607,14 @@ def _fast_pack(p: ArmParams, rb: dict, mlp: tuple, obs_dim: int) -> tuple:
         ip[k] = o
         o += arr.size
     ip[_I_NTH], ip[_I_NREST] = th_idx.size, rest_idx.size
+    wf = np.concatenate(wf).astype(np.float32)
+    # the work vectors ride at the ends of the constant ones (fewer arguments to unbox per
+    # call): f64 = [fpar | w64], f32 = [weights | w32]
+    ip[_I_W64], ip[_I_W32] = fpar.size, wf.size
     ipar = np.concatenate([ip] + [np.asarray(a, np.int64) for a in tail])
-    return fpar, ipar, np.concatenate(wf).astype(np.float32)
+    f64 = np.concatenate([fpar, np.zeros(_w64_size(n))])
+    f32 = np.concatenate([wf, np.zeros(int(rb["student_obs_dim"]) + 2 * width, np.float32)])
+    return f64, ipar, f32
 
 
 # a layer whose input is at most this wide runs as accumulations of W^T's rows (the input
@@ -727,15 +735,17 @@ def _fast_views(fpar, ipar, w64):
 
 
 @_njit
-def _fast_decide(obs, carry, fpar, ipar, wf, w64, w32, a_out, c_out):
+def _fast_decide(obs, carry, fpar, ipar, wf, a_out, c_out):
     """One decision of the robust policy: obs [D] float64, carry [10N + 4] float64 ->
     a_out [2N] float32 (the corrected action), c_out [10N + 4] float64 (the next carry).
-    fpar, ipar, wf: ``_fast_pack``; w64 [50N + 4] float64, w32 [D_s + 2 width] float32: work.
+    fpar, ipar, wf: ``_fast_pack``'s f64, ipar, f32 (constants with the work vectors w64
+    [``_w64_size``] and w32 [D_s + 2 width] at their ends).
     The observer's model step for this carry is taken from w64's prediction when
     ``_fast_prepare`` made it for the same carry (its key: the carry's first 10N entries, equal
     bit for bit), else computed here: the result is the same either way.  Returns 0, or 1
     (nothing done) when an array is not as wide as it should be."""
     n, d_s = ipar[_I_N], ipar[_I_DS]
+    w64, w32 = fpar[ipar[_I_W64]:], wf[ipar[_I_W32]:]
     if (obs.shape[0] != ipar[_I_D] or carry.shape[0] != 10 * n + 4 or a_out.shape[0] != 2 * n
             or c_out.shape[0] != 10 * n + 4):
         return 1
@@ -768,10 +778,11 @@ def _fast_decide(obs, carry, fpar, ipar, wf, w64, w32, a_out, c_out):
 
 
 @_njit
-def _fast_prepare(carry, fpar, ipar, w64):
+def _fast_prepare(carry, fpar, ipar):
     """The observer's model step for the next decision, whose carry will be ``carry`` [10N + 4]
     (the last decision's carry_next), into w64's prediction (``_fast_decide``)."""
     n = ipar[_I_N]
+    w64 = fpar[ipar[_I_W64]:]
     (C, d_th, pitch, link, mass, com, inertia, mask, gain, lim, work, a, tag, key, xp,
      rig) = _fast_views(fpar, ipar, w64)
     w64[tag] = 0.0
@@ -820,8 +831,6 @@ class FastRobustPolicy:
         if student is None:  # the student's own network in compiled code (no runtime call)
             self._mlp = _mlp_arrays(actor)
             self._fpar, self._ipar, self._wf = _fast_pack(p, rb, self._mlp, self.obs_dim)
-            self._w64 = np.zeros(_w64_size(n))
-            self._w32 = np.zeros(self.d_s + 2 * int(self._ipar[_I_WIDTH]), np.float32)
             self._tmp = tempfile.TemporaryDirectory()  # its folded ONNX graph, for reference
             student = Path(self._tmp.name) / "student_folded.onnx"
             export_folded(actor, student)
@@ -858,8 +867,7 @@ class FastRobustPolicy:
         if (self._mlp is not None and type(obs) is np.ndarray and type(carry) is np.ndarray
                 and obs.dtype is _F64 and carry.dtype is _F64 and obs.ndim == 1
                 and carry.ndim == 1):
-            if _fast_decide(obs, carry, self._fpar, self._ipar, self._wf, self._w64, self._w32,
-                            a, out) == 0:
+            if _fast_decide(obs, carry, self._fpar, self._ipar, self._wf, a, out) == 0:
                 return a, out
         obs = np.ascontiguousarray(obs, dtype=np.float64).reshape(-1)
         carry = np.ascontiguousarray(carry, dtype=np.float64).reshape(-1)
@@ -868,8 +876,7 @@ class FastRobustPolicy:
                              f"{carry.shape[0]} entries; allowed: {self.obs_dim} and "
                              f"{self.carry_dim}")
         if self._mlp is not None:
-            _fast_decide(obs, carry, self._fpar, self._ipar, self._wf, self._w64, self._w32, a,
-                         out)
+            _fast_decide(obs, carry, self._fpar, self._ipar, self._wf, a, out)
             return a, out
         _fast_pre(obs[obs.shape[0] - 5 * self.n:], carry, *self._obs_args, self._x, self._d,
                   self._work)
@@ -892,7 +899,7 @@ class FastRobustPolicy:
         if c.shape[0] != self.carry_dim:
             raise ValueError(f"FastRobustPolicy.prepare: carry of {c.shape[0]} entries; "
                              f"allowed: {self.carry_dim}")
-        _fast_prepare(c, self._fpar, self._ipar, self._w64)
+        _fast_prepare(c, self._fpar, self._ipar)
 
     def __call__(self, obs, carry):
         import numpy as np

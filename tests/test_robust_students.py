@@ -27,6 +27,19 @@ def test_every_default_condition_is_keys_evaluate_accepts():
         rs.condition_keys("payload0.25#3")
 
 
+def test_the_teacher_is_a_policy_spec_and_skips_the_sensor_noise_conditions():
+    keys = rs.policy_keys("teacher:n2:raw")
+    assert keys == ["policy=teacher", "arm=n2", "task=raw"]
+    cfg = ev.parse([*keys, *rs.condition_keys("payload0.25+mass1.4")])
+    assert cfg["policy"] == "teacher" and cfg["payload"] == 0.25
+    for bad in ("teacher:n2", "teacher-n2-raw", "models/no_such_file.onnx"):
+        with pytest.raises(ValueError, match="--policies"):
+            rs.policy_keys(bad)
+    assert not rs.applies("teacher:n2:raw", "payload0.25+noise1")  # the teacher reads the plant
+    assert rs.applies("teacher:n2:raw", "payload0.25@100")
+    assert rs.applies("models/n2_robust_student.onnx", "payload0.25+noise1")
+
+
 def test_a_small_run_scores_the_file_and_the_table_marks_a_miss(tmp_path):
     student = str(ROOT / "models" / "n2_dagger_student_small.onnx")
     out = tmp_path / "rs.json"

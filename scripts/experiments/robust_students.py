@@ -73,6 +73,27 @@ def condition_keys(name: str) -> list:
     return keys
 
 
+def policy_keys(policy: str) -> list:
+    """evaluate.py keys of a policy: a file, or the teacher as ``teacher:ARM:TASK`` (e.g.
+    ``teacher:n2:raw``, ``teacher:n3:widened``: the MPC teacher with the goal teacher's
+    defaults, conf/teacher/mpc.yaml)."""
+    if policy.startswith("teacher"):
+        parts = policy.split(":")
+        if len(parts) != 3 or parts[0] != "teacher":
+            raise ValueError(f"--policies: {policy!r}; allowed: a file or teacher:ARM:TASK "
+                             "(e.g. teacher:n2:raw)")
+        return ["policy=teacher", f"arm={parts[1]}", f"task={parts[2]}"]
+    if not Path(policy).is_file():
+        raise ValueError(f"--policies: {policy!r}: no such file")
+    return [f"policy={policy}"]
+
+
+def applies(policy: str, condition: str) -> bool:
+    """Whether ``condition`` is run for ``policy``: the teacher reads the plant state, so the
+    sensor-noise conditions (noise on what a policy observes) are not its."""
+    return not (policy.startswith("teacher") and "noise" in condition)
+
+
 def _run(policy: str, condition: str, seed: int, episodes: int) -> dict:
     """One evaluate.py run in this worker (one thread)."""
     import torch
@@ -81,7 +102,7 @@ def _run(policy: str, condition: str, seed: int, episodes: int) -> dict:
     from hybridrl.eval.protocol import SETTLED, evaluate
 
     torch.set_num_threads(1)
-    argv = [f"policy={policy}", f"episodes={episodes}", f"seed={seed}",
+    argv = [*policy_keys(policy), f"episodes={episodes}", f"seed={seed}",
             *condition_keys(condition)]
     cfg = ev.parse(argv)
     p, plant, task, pol, sampler, env_kwargs, meta = ev.build(cfg)
@@ -191,7 +212,24 @@ def latency_table(paths: list) -> str:
     lines.append("")
     lines.append(f"One thread, batch 1, at a state 40 steps into an episode at 0.25 kg (the observer "
                  f"running); from {', '.join(f'`{p}`' for p in paths)}, run on "
-                 f"{', '.join(sorted(cpus))}; bold: the fastest way to run the file's decision.")
+                 f"{', '.join(sorted(cpus))}; bold: the fastest way to run the file's whole "
+                 "decision.")
+    for pth in paths:
+        for r in json.loads(Path(pth).read_text())["bench_policy"]:
+            e = r["entries"]
+            ref = next((v for k, v in e.items() if k.startswith("reference: the student's "
+                                                                 "folded graph")), None)
+            whole = r["best_us"]
+            lat = r.get("latency_us")
+            line = (f"- `{Path(r['policy']).name}` (target {r['target_us']:g} us): whole decision "
+                    f"{whole:.1f} us, **{'met' if r['meets_target'] else 'not met'}**")
+            if ref is not None:
+                line += (f", {whole / ref['median_us']:.2f}x the plain student's folded ONNX "
+                         f"graph in the same run ({ref['median_us']:.1f} us)")
+            if lat is not None:
+                line += (f"; latency, observation to action with the model step computed ahead, "
+                         f"{lat:.1f} us, **{'met' if r['latency_meets_target'] else 'not met'}**")
+            lines.append(line + ".")
     return "\n".join(lines)
 
 
@@ -245,8 +283,7 @@ def main(argv=None):
         if a.episodes < 1 or a.jobs < 1:
             raise ValueError(f"--episodes {a.episodes} and --jobs {a.jobs} must be >= 1")
         for pth in a.policies:
-            if not Path(pth).is_file():
-                raise ValueError(f"--policies: {pth!r}: no such file")
+            policy_keys(pth)
     except ValueError as err:
         ap.error(str(err))
     import evaluate as ev
@@ -256,8 +293,10 @@ def main(argv=None):
     # every run's keys checked before any work (evaluate.py's refusals: one line, exit 2)
     for pth in a.policies:
         for c in conds:
+            if not applies(pth, c):
+                continue
             try:
-                ev.parse([f"policy={pth}", f"episodes={a.episodes}", *condition_keys(c)])
+                ev.parse([*policy_keys(pth), f"episodes={a.episodes}", *condition_keys(c)])
             except ConfigError as err:
                 print(f"robust_students.py: {pth} under {c}: {err}", file=sys.stderr)
                 raise SystemExit(2) from None
@@ -266,7 +305,7 @@ def main(argv=None):
         data = json.loads(a.out.read_text())
     done = {_key(r) for r in data["runs"]}
     todo = [(p, c, s) for p in a.policies for c in conds for s in a.seeds
-            if (p, c, s) not in done]
+            if (p, c, s) not in done and applies(p, c)]
     data.update(cpu=cpu_info(), episodes=a.episodes, seeds=a.seeds,
                 command="python scripts/experiments/robust_students.py " + " ".join(
                     sys.argv[1:] if argv is None else argv))
