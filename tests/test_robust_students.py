@@ -61,3 +61,11 @@ def test_a_small_run_scores_the_file_and_the_table_marks_a_miss(tmp_path):
         r["success"] = {**r["success"], "k": 3, "rate": 0.5}
     text = rs.table(data)
     assert "| nominal | >= 99 % | **missed:** 50.0 %" in text
+    # the figure of the saved run: one panel, written beside the JSON by default
+    data["runs"].append({**data["runs"][0], "policy": "teacher:n2:raw"})
+    fig_json = tmp_path / "fig_runs.json"
+    fig_json.write_text(json.dumps(data))
+    rs.main(["--plot", str(fig_json)])
+    for suffix in (".png", ".pdf"):
+        assert (tmp_path / f"fig_runs{suffix}").stat().st_size > 1000
+    assert rs.policies(data["runs"]) == ["robust_x.onnx", "teacher:n2:raw"]  # teacher last

@@ -18,7 +18,9 @@ command line is stored with its result, so any row can be reproduced alone.  Run
 ``--jobs`` worker processes (one thread each: default 2, both cores); the JSON is rewritten
 after every run and a rerun with the same ``--out`` skips what it holds (resumable).
 ``--table JSON`` prints the markdown table of a saved run against the issue's goals (``GOALS``);
-``--doc FILE`` writes it between ``<!-- robust_students:<name> -->`` markers there.
+``--doc FILE`` writes it between ``<!-- robust_students:<name> -->`` markers there;
+``--plot JSON... [--figure PATH]`` draws them (default: beside the first JSON, so a user's own run
+does not overwrite the committed figure).
 Prints one JSON object last.
 """
 
@@ -154,9 +156,19 @@ def pooled(runs: list, policy: str, condition: str) -> dict | None:
             "misses": len(miss)}
 
 
+def _kind(policy: str) -> int:
+    """Column order of tables and figures: 0 a robust policy, 1 another file, 2 the teacher."""
+    return 2 if policy.startswith("teacher") else (0 if "robust" in Path(policy).name else 1)
+
+
+def policies(runs: list) -> list:
+    """The runs' policies, robust ones first and the teacher last (then in the runs' order)."""
+    return sorted(dict.fromkeys(r["policy"] for r in runs), key=_kind)
+
+
 def table(data: dict) -> str:
     runs = data["runs"]
-    pols = list(dict.fromkeys(r["policy"] for r in runs))
+    pols = policies(runs)
     conds = list(dict.fromkeys(r["condition"] for r in runs))
     goals = any("robust" in Path(p).name for p in pols)  # issue 21's goals: robust policies
     head = ("| condition | " + ("goal | " if goals else "")
@@ -233,6 +245,58 @@ def latency_table(paths: list) -> str:
     return "\n".join(lines)
 
 
+def plot(paths: list, out: Path) -> list:
+    """Settled success per condition, one panel per JSON (arm), one bar per policy with its
+    Wilson interval and the collisions written above it; issue 21's goals as ticks.  Writes
+    ``out`` .png and .pdf; returns their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    datas = [json.loads(Path(pth).read_text()) for pth in paths]
+    fig, axes = plt.subplots(len(datas), 1, figsize=(11, 3.6 * len(datas)), squeeze=False)
+    for ax, d, pth in zip(axes[:, 0], datas, paths):
+        runs = d["runs"]
+        pols = policies(runs)
+        conds = list(dict.fromkeys(r["condition"] for r in runs))
+        w = 0.8 / len(pols)
+        x = np.arange(len(conds))
+        for k, pol in enumerate(pols):
+            qs = [pooled(runs, pol, c) for c in conds]
+            rate_ = np.array([np.nan if q is None else 100 * q["success"]["rate"] for q in qs])
+            lo = np.array([0 if q is None else 100 * (q["success"]["rate"] - q["success"]["low"])
+                           for q in qs])
+            hi = np.array([0 if q is None else 100 * (q["success"]["high"] - q["success"]["rate"])
+                           for q in qs])
+            xs = x - 0.4 + w * (k + 0.5)
+            ax.bar(xs, rate_, w, yerr=[lo, hi], capsize=2, label=Path(pol).stem,
+                   color=f"C{_kind(pol)}")
+            for xi, q in zip(xs, qs):
+                if q is not None and q["collisions"]:
+                    ax.text(xi, 101, f"{q['collisions']}c", ha="center", va="bottom",
+                            fontsize=6, rotation=90)
+        for i, c in enumerate(conds):
+            if c in GOALS:
+                ax.hlines(GOALS[c][0], i - 0.45, i + 0.45, colors="k", linestyles=":", lw=1)
+        ax.set_xticks(x, conds, rotation=20, ha="right", fontsize=8)
+        ax.set_ylim(0, 112)
+        ax.set_ylabel("settled (%)")
+        ax.set_title(f"{Path(pth).stem}: seeds {', '.join(map(str, d.get('seeds', [])))} pooled, "
+                     f"{d.get('episodes', '?')} goals per seed; dotted: issue 21's goal; "
+                     "Nc: N collisions", fontsize=9)
+        ax.legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    files = [out.with_suffix(".png"), out.with_suffix(".pdf")]
+    for f in files:
+        fig.savefig(f, dpi=130)
+    plt.close(fig)
+    return [str(f) for f in files]
+
+
 def write_doc(doc: Path, name: str, text: str):
     """Replace the block between ``<!-- robust_students:NAME -->`` and
     ``<!-- /robust_students:NAME -->`` in ``doc`` (appended at the end if absent)."""
@@ -259,7 +323,19 @@ def main(argv=None):
     ap.add_argument("--latency", nargs="+", type=Path,
                     help="bench_policy.py JSON files of robust exports: print (--doc: write) "
                          "their latency table")
+    ap.add_argument("--plot", nargs="+", type=Path,
+                    help="saved runs (one panel each): draw settled success per condition")
+    ap.add_argument("--figure", type=Path, default=None,
+                    help="with --plot: the figure's path without suffix (default: beside the "
+                         "first JSON)")
     a = ap.parse_args(argv)
+    if a.plot is not None:
+        for pth in a.plot:
+            if not pth.is_file():
+                ap.error(f"--plot: {str(pth)!r}: no such file")
+        files = plot(a.plot, a.figure or a.plot[0].with_suffix(""))
+        print(json.dumps({"figure": files}))
+        return
     if a.latency is not None:
         text = latency_table(a.latency)
         if a.doc is not None:
