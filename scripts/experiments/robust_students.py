@@ -245,6 +245,33 @@ def latency_table(paths: list) -> str:
     return "\n".join(lines)
 
 
+def teacher_bar_table(data: dict) -> str:
+    """The table of ``docs/teacher_n2_conditions.json`` (issue 21 item 4: the N = 2 teacher now,
+    and with the paper's options on the same goals, per condition and seed, against the bar)."""
+    bar = {"nominal": ">= 97 %"}
+    lines = ["| Condition | Seed | Teacher now | 95 % CI | Coll. | Steps | Before (paper's options) "
+             "| Coll. | Bar |", "|---|---|---|---|---|---|---|---|---|"]
+    causes = data.get("misses_by_cause", {}).get("paper_options", {})
+    for cond, rec in data["conditions"].items():
+        before = {r["seed"]: r for r in rec["paper_options"]["per_seed"]}
+        for r in rec["teacher"]["per_seed"]:
+            b = before.get(r["seed"], {})
+            why = causes.get(cond, {}).get(str(r["seed"]), {})
+            parts = [f"{v} {k.replace('_', ' ').replace('ik rejected', 'IK')}"
+                     for k, v in why.items() if v and k in ("ik_rejected", "yaw_limit_cycle")]
+            lo, hi = r["wilson95_pct"]
+            lines.append(
+                f"| {cond} ({r['episodes']}) | {r['seed']} | {r['settled_pct']:.1f} % | "
+                f"[{lo:.1f}, {hi:.1f}] | {r['collisions']} | {r['mean_steps_to_settle']:.1f} | "
+                f"{b.get('settled_pct', float('nan')):.1f} %"
+                + (f" ({', '.join(parts)})" if parts else "")
+                + f" | {b.get('collisions', '-')} | {bar.get(cond, '>= 95 %')} |")
+    lines.append("")
+    lines.append(f"From `{data.get('path', '')}` (`robust_students.py --teacher-bar`), run on "
+                 f"{cpu_label(data.get('cpu'))}; bar met: **{data.get('bar_met')}**.")
+    return "\n".join(lines)
+
+
 def plot(paths: list, out: Path) -> list:
     """Settled success per condition, one panel per JSON (arm), one bar per policy with its
     Wilson interval and the collisions written above it; issue 21's goals as ticks.  Writes
@@ -328,7 +355,17 @@ def main(argv=None):
     ap.add_argument("--figure", type=Path, default=None,
                     help="with --plot: the figure's path without suffix (default: beside the "
                          "first JSON)")
+    ap.add_argument("--teacher-bar", type=Path,
+                    help="docs/teacher_n2_conditions.json: print (--doc: write) its table")
     a = ap.parse_args(argv)
+    if a.teacher_bar is not None:
+        data = json.loads(a.teacher_bar.read_text())
+        data["path"] = str(a.teacher_bar)
+        text = teacher_bar_table(data)
+        if a.doc is not None:
+            write_doc(a.doc, a.teacher_bar.stem, text)
+        print(text)
+        return
     if a.plot is not None:
         for pth in a.plot:
             if not pth.is_file():
