@@ -291,8 +291,8 @@ def export_robust(student_path, path_stem, T_o: float = T_O_STUDENT,
 # substeps into ~7,400 nodes, about 11 ms per call at batch 1 (docs/results.md section 6), which
 # is fine for a batch of arms (12 ms for 500) but not for one arm's 5 ms control period.  For
 # one arm the observer's arithmetic is a few microseconds of scalar code: the same equations in
-# float64 through the plant's own compiled step (``plant.scalar``), with only the student's
-# network left to ONNX Runtime (its folded graph, through preallocated bound buffers).
+# float64 through the plant's own compiled step (``plant.scalar``), and the student's network
+# in compiled float32 code with its weights read from the export (``FastRobustPolicy``).
 # the student's forward: float32 dot products that numba may vectorize (fastmath reassociates
 # the sums: the actions differ from ONNX Runtime's by float32 rounding, checked in the tests)
 numba_fastmath = (numba.njit(cache=True, fastmath=True) if numba is not None
@@ -459,44 +459,11 @@ def _fast_post(a_s, d, x, w, n, tau_max, P_max, area, V_dead, kappa, P_atm, RgT,
         carry[10 * n + 1 + k] = w[k]
 
 
-@numba_fastmath
-def _fast_mlp(o_s, sincos, th_idx, rest_idx, Ws, bs, relu, h0, h1, out):
-    """The student's deterministic action tanh(mu) for one observation o_s [1, D_s] (float32)
-    -> out [2N] (float64): (sin, cos) of the angles first when ``sincos``, then the layers
-    (W_l [out, in] row-major float32, the input normalization folded into W_0 and b_0, the head
-    cut to mu), ReLU or tanh between them.  h0, h1: work buffers at least the widest layer."""
-    x = h0
-    if sincos:
-        k = th_idx.shape[0]
-        for i in range(k):
-            x[i] = math.sin(o_s[0, th_idx[i]])
-            x[k + i] = math.cos(o_s[0, th_idx[i]])
-        for i in range(rest_idx.shape[0]):
-            x[2 * k + i] = o_s[0, rest_idx[i]]
-    else:
-        for i in range(o_s.shape[1]):
-            x[i] = o_s[0, i]
-    y = h1
-    nl = len(Ws)
-    for li in range(nl):
-        W, b = Ws[li], bs[li]
-        n_out, n_in = W.shape
-        for j in range(n_out):
-            acc = numba_float32(0.0)
-            for k in range(n_in):
-                acc += W[j, k] * x[k]
-            v = acc + b[j]
-            if li < nl - 1:
-                v = max(v, numba_float32(0.0)) if relu else math.tanh(v)
-            y[j] = v
-        x, y = y, x
-    for j in range(out.shape[0]):
-        out[j] = math.tanh(x[j])
-
-
 def _mlp_arrays(actor) -> tuple:
-    """(sincos, th_idx, rest_idx, Ws, bs, relu, h0, h1) of ``_fast_mlp`` for a StudentActor
-    (the fold of ``policy._FoldedDeterministic``: W_0 / std, b_0 - (W_0 / std) mean)."""
+    """(sincos, th_idx, rest_idx, Ws, bs, relu) of a StudentActor for ``_fast_pack``: the
+    layers W_l [out, in] float32, the input normalization folded into the first as
+    ``policy._FoldedDeterministic`` folds it (W_0 / std, b_0 - (W_0 / std) mean, in float64),
+    the head cut to the action mean."""
     import numpy as np
 
     if actor.goal_error or actor.activation not in ("relu", "tanh"):
@@ -509,12 +476,10 @@ def _mlp_arrays(actor) -> tuple:
     mean, std = actor.obs_mean.double().numpy(), actor.obs_std.double().numpy()
     Ws[0], bs[0] = Ws[0] / std, bs[0] - (Ws[0] / std) @ mean
     Ws[-1], bs[-1] = Ws[-1][:actor.act_dim], bs[-1][:actor.act_dim]
-    width = max(max(W.shape) for W in Ws)
     return (actor.encode == "sincos", actor.theta_idx.numpy().astype(np.int64),
             actor.rest_idx.numpy().astype(np.int64),
             tuple(np.ascontiguousarray(W, np.float32) for W in Ws),
-            tuple(np.ascontiguousarray(b, np.float32) for b in bs), actor.activation == "relu",
-            np.zeros(width, np.float32), np.zeros(width, np.float32))
+            tuple(np.ascontiguousarray(b, np.float32) for b in bs), actor.activation == "relu")
 
 
 def student_from_robust_onnx(path):
@@ -584,7 +549,7 @@ def _fast_pack(p: ArmParams, rb: dict, mlp: tuple, obs_dim: int) -> tuple:
                       p.mdot_max, float(rb["lambda_P"]))
     fpar = np.concatenate([head, C, d_th, link, mass, com.ravel(), inertia.ravel(), mask, gain,
                            lim])
-    sincos, th_idx, rest_idx, Ws, bs, relu, _, _ = mlp
+    sincos, th_idx, rest_idx, Ws, bs, relu = mlp
     wf, layers = [], []
     off = 0
     for W, b in zip(Ws, bs):
@@ -629,8 +594,9 @@ SPARSE_MAX = 0.4
 
 @numba_fastmath
 def _fast_mlp_flat(o_s, ipar, wf, h0, h1, out):
-    """``_fast_mlp`` on ``_fast_pack``'s flat weights: o_s [D_s] float32 -> out [2N] float64
-    (tanh of the head).  Inner loops index views by the range's own index (an offset index
+    """The student's deterministic action tanh(mu) on ``_fast_pack``'s flat weights: o_s [D_s]
+    float32 -> out [2N] float64 ((sin, cos) of the angles first for a sincos student, ReLU or
+    tanh between the layers; h0, h1: work vectors as wide as the widest layer).  Inner loops index views by the range's own index (an offset index
     would carry numba's negative-index wraparound test into the loop, which then does not
     vectorize)."""
     x = h0

@@ -358,14 +358,15 @@ def main(argv=None):
     ap.add_argument("--teacher-bar", type=Path,
                     help="docs/teacher_n2_conditions.json: print (--doc: write) its table")
     a = ap.parse_args(argv)
-    if a.teacher_bar is not None:
-        data = json.loads(a.teacher_bar.read_text())
-        data["path"] = str(a.teacher_bar)
-        text = teacher_bar_table(data)
-        if a.doc is not None:
-            write_doc(a.doc, a.teacher_bar.stem, text)
-        print(text)
-        return
+    for src, make in ((a.teacher_bar, teacher_bar_table), (a.table, table)):
+        if src is not None:  # a saved JSON's table, printed (--doc: written there too)
+            data = json.loads(src.read_text())
+            data["path"] = str(src)
+            text = make(data)
+            if a.doc is not None:
+                write_doc(a.doc, src.stem, text)
+            print(text)
+            return
     if a.plot is not None:
         for pth in a.plot:
             if not pth.is_file():
@@ -377,14 +378,6 @@ def main(argv=None):
         text = latency_table(a.latency)
         if a.doc is not None:
             write_doc(a.doc, "latency", text)
-        print(text)
-        return
-    if a.table is not None:
-        data = json.loads(a.table.read_text())
-        data["path"] = str(a.table)
-        text = table(data)
-        if a.doc is not None:
-            write_doc(a.doc, a.table.stem, text)
         print(text)
         return
     if not a.policies or a.out is None:
