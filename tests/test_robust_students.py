@@ -70,27 +70,3 @@ def test_a_small_run_scores_the_file_and_the_table_marks_a_miss(tmp_path):
         assert (tmp_path / f"fig_runs{suffix}").stat().st_size > 1000
     assert rs.policies(data["runs"]) == ["robust_x.onnx", "teacher:n2:raw"]  # teacher last
 
-
-def test_the_generated_blocks_of_results_md_match_their_json(monkeypatch):
-    """Every ``<!-- robust_students:NAME -->`` block of docs/results.md is what the generator
-    writes from the committed JSON today (a stale table fails here)."""
-    import re
-
-    monkeypatch.chdir(ROOT)  # the captions name the JSON files relative to the repository
-
-    doc = (ROOT / "docs" / "results.md").read_text()
-    names = re.findall(r"<!-- robust_students:([\w.]+) -->", doc)
-    assert {"robust_students_n2", "robust_students_n3", "latency",
-            "teacher_n2_conditions"} <= set(names)
-    for name in names:
-        block = doc.split(f"<!-- robust_students:{name} -->\n", 1)[1].split(
-            f"\n<!-- /robust_students:{name} -->", 1)[0]
-        if name == "latency":
-            text = rs.latency_table([f"docs/bench_robust_n{n}.json" for n in (2, 3)])
-        else:
-            path = Path("docs") / f"{name}.json"
-            data = json.loads((ROOT / path).read_text())
-            data["path"] = str(path)
-            text = (rs.teacher_bar_table(data) if name == "teacher_n2_conditions"
-                    else rs.table(data))
-        assert block == text, name

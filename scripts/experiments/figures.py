@@ -1,12 +1,12 @@
 """The report's figures (matplotlib, Agg backend), each written as PNG and PDF.
 
-    python scripts/experiments/figures.py latency                # docs/latency.json -> docs/figures/latency
+    python scripts/experiments/figures.py latency                # docs/latency.json -> outputs/figures/latency
     python scripts/experiments/figures.py hold --json H.json      # hold_test.py's JSON (last stdout line)
     python scripts/experiments/figures.py hold --run              # run hold_test.py at its default scale first
     python scripts/experiments/figures.py distill --summary models/n2_dagger_student.run.json
     python scripts/experiments/figures.py distill --stages stages.json --teacher-k 434 --teacher-n 500
     python scripts/experiments/figures.py rq6 --run "N = 1, full plant=RUN/summary.json"
-    python scripts/experiments/figures.py rollout3d --policy models/n2_dagger_student.pt2 --seed 1000
+    python scripts/experiments/figures.py rollout3d --policy models/n3_widened_student.onnx --seed 1000
 
 * ``latency``: per-decision cost per method and N (log scale): bars at the median, whiskers up
   to the 95th percentile, the 5 ms control step and the MPC's 20 ms outer cadence as lines
@@ -22,8 +22,9 @@
   ``evaluation`` keys, e.g. ``models/n2_dagger_student.run.json``).
 * ``rq6``: SAC + HER learning curves (settled success vs frames from ``training.curve`` of
   ``algo.collect=stream`` run summaries, Wilson bands) with the paper's plateaus dashed.
-* ``rollout3d``: one episode of an exported student (``hybridrl.policy.load_policy``) in
-  ``HybridArmEnv`` at a goal seed, the arm drawn in 3-D (rigid links and bellows from
+* ``rollout3d``: one episode of an exported student (``hybridrl.policy.load_policy``; default
+  the committed N = 3 student ``models/n3_widened_student.onnx``) in ``HybridArmEnv`` at a goal
+  seed, the arm drawn in 3-D (rigid links and bellows from
   ``hybridrl.plant.kinematics.segment_frames``) at a few instants, with the end-effector path
   and the straight line from the start to the goal.
 
@@ -46,7 +47,9 @@ import numpy as np  # noqa: E402
 from hybridrl.eval.metrics import wilson_interval  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
-FIG_DIR = ROOT / "docs" / "figures"
+# a user's figures go under outputs/ by default; the committed ones in docs/figures/ are drawn
+# by scripts/report.py, which names every --out (hybridrl.report.FIGURES)
+FIG_DIR = ROOT / "outputs" / "figures"
 N_COLORS = {2: "#1f77b4", 3: "#d62728", 1: "#2ca02c", 4: "#9467bd", 5: "#8c564b"}
 
 # paper, Table "Hold test": peak excursion and ring after a 1 mm kick (mm), per bin (kPa)
@@ -486,12 +489,15 @@ def _cmd_distill(a):
         summary = json.loads(Path(a.summary).read_text())
         n_round = a.round_episodes
         cfg_path = Path(str(a.summary).removesuffix(".run.json") + ".config.yaml")
+        if Path(a.summary).name == "summary.json":  # a run directory: train.py's config.yaml
+            cfg_path = Path(a.summary).with_name("config.yaml")
         if n_round is None and cfg_path.exists():
             import yaml
 
             n_round = int(yaml.safe_load(cfg_path.read_text())["budget"]["round_eval_episodes"])
         if n_round is None:
-            raise SystemExit("--round-episodes is needed: no <stem>.config.yaml beside the summary")
+            raise SystemExit("--round-episodes is needed: no <stem>.config.yaml (or a run directory's "
+                             "config.yaml) beside the summary")
         stages, teacher = stages_from_summary(summary, n_round)
         n = summary.get("arm")
         title = a.title or (f"Distillation at N = {n} ({summary.get('task')} task)\nrounds: "
@@ -734,13 +740,15 @@ def main(argv=None):
     s.add_argument("--out", default=str(FIG_DIR / "rq6_curves"))
     s.set_defaults(fn=_cmd_rq6)
     s = sub.add_parser("rollout3d", help="one episode of an exported student in 3-D")
-    s.add_argument("--policy", required=True)
+    s.add_argument("--policy", default=str(ROOT / "models" / "n3_widened_student.onnx"),
+                   help="an exported .onnx / .pt2 / .json policy (default: the committed N = 3 "
+                        "student, models/n3_widened_student.onnx)")
     s.add_argument("--n", type=int, default=None, help="N (checked against the export)")
     s.add_argument("--seed", type=int, default=1000, help="goal seed of the env")
     s.add_argument("--tries", type=int, default=1, help="next seeds tried until one settles")
     s.add_argument("--task", default=None, help="raw | narrow | widened (default: the export's)")
     s.add_argument("--snapshots", type=int, default=4)
-    s.add_argument("--out", default=None, help="output stem (default docs/figures/rollout3d_n{N})")
+    s.add_argument("--out", default=None, help="output stem (default outputs/figures/rollout3d_n{N})")
     s.set_defaults(fn=_cmd_rollout3d)
     a = ap.parse_args(argv)
     if a.cmd == "distill" and (a.teacher_k is None) != (a.teacher_n is None):

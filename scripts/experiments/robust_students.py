@@ -18,7 +18,7 @@ command line is stored with its result, so any row can be reproduced alone.  Run
 ``--jobs`` worker processes (one thread each: default 2, both cores); the JSON is rewritten
 after every run and a rerun with the same ``--out`` skips what it holds (resumable).
 ``--table JSON`` prints the markdown table of a saved run against the issue's goals (``GOALS``);
-``--doc FILE`` writes it between ``<!-- robust_students:<name> -->`` markers there;
+(the docs' copies are written by ``scripts/report.py`` from the same functions);
 ``--plot JSON... [--figure PATH]`` draws them (default: beside the first JSON, so a user's own run
 does not overwrite the committed figure).
 Prints one JSON object last.
@@ -40,17 +40,14 @@ from tqdm import tqdm
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "scripts"))
 
-from hybridrl.sysinfo import cpu_label  # noqa: E402
+from hybridrl import report  # noqa: E402
 
 # payload0.25@40: a pick-up in the middle of the motion (beyond the issue's list: most episodes
 # settle before step 100, about 80 steps in the mean, so that at step 100 meets fewer of them)
 DEFAULT_CONDITIONS = ("nominal,payload0.10,payload0.25,payload0.35,mass0.8,mass1.4,mass1.6,"
                       "payload0.25+mass1.4,payload0.25@100,payload0.25@40,payload0.25+noise1")
 # issue 21's "Done when": (min settled success %, collisions must be 0) per condition
-GOALS = {"nominal": (99.0, False), "payload0.10": (97.0, True), "payload0.25": (97.0, True),
-         "payload0.35": (97.0, True), "mass0.8": (97.0, True), "mass1.4": (97.0, True),
-         "mass1.6": (97.0, True), "payload0.25+mass1.4": (95.0, False),
-         "payload0.25@100": (95.0, False), "payload0.25+noise1": (95.0, False)}
+GOALS = report.GOALS
 _PART = re.compile(r"(payload)(\d+(?:\.\d*)?)(?:@(\d+))?|(mass)(\d+(?:\.\d*)?)|(noise)(\d+(?:\.\d*)?)")
 
 
@@ -137,139 +134,13 @@ def _key(r):
     return (r["policy"], r["condition"], int(r["seed"]))
 
 
-def pooled(runs: list, policy: str, condition: str) -> dict | None:
-    """Seeds pooled: successes, collisions, episodes, Wilson intervals."""
-    from hybridrl.eval.metrics import rate
-
-    rs = [r for r in runs if r["policy"] == policy and r["condition"] == condition]
-    if not rs:
-        return None
-    n = sum(r["episodes"] for r in rs)
-    s = sum(r["success"]["k"] for r in rs)
-    c = sum(r["collision"]["k"] for r in rs)
-    miss = sorted(d for r in rs for d in r["miss_final_dist_mm"])
-    med = [r["final_distance_mm"]["median"] for r in rs]
-    return {"episodes": n, "seeds": sorted(r["seed"] for r in rs), "success": rate(s, n),
-            "collision": rate(c, n), "collisions": c,
-            "median_final_mm": sum(med) / len(med),
-            "miss_mm": [miss[0], miss[len(miss) // 2], miss[-1]] if miss else None,
-            "misses": len(miss)}
-
-
-def _kind(policy: str) -> int:
-    """Column order of tables and figures: 0 a robust policy, 1 another file, 2 the teacher."""
-    return 2 if policy.startswith("teacher") else (0 if "robust" in Path(policy).name else 1)
-
-
-def policies(runs: list) -> list:
-    """The runs' policies, robust ones first and the teacher last (then in the runs' order)."""
-    return sorted(dict.fromkeys(r["policy"] for r in runs), key=_kind)
-
-
-def table(data: dict) -> str:
-    runs = data["runs"]
-    pols = policies(runs)
-    conds = list(dict.fromkeys(r["condition"] for r in runs))
-    goals = any("robust" in Path(p).name for p in pols)  # issue 21's goals: robust policies
-    head = ("| condition | " + ("goal | " if goals else "")
-            + " | ".join(f"`{Path(p).name}`" for p in pols) + " |")
-    lines = [head, "|" + "---|" * (1 + goals + len(pols))]
-    for c in conds:
-        g = GOALS.get(c)
-        gs = "-" if g is None else f">= {g[0]:g} %" + (", 0 coll." if g[1] else "")
-        cells = []
-        for p in pols:
-            q = pooled(runs, p, c)
-            if q is None:
-                cells.append("-")
-                continue
-            s = q["success"]
-            cell = (f"{100 * s['rate']:.1f} % [{100 * s['low']:.1f}, {100 * s['high']:.1f}]"
-                    f", {q['collisions']} coll., median {q['median_final_mm']:.1f} mm")
-            if q["miss_mm"]:
-                lo, hi, k = q["miss_mm"][0], q["miss_mm"][2], q["misses"]
-                cell += (f", 1 miss {lo:.0f} mm" if k == 1 else
-                         f", {k} misses {lo:.0f}-{hi:.0f} mm")
-            if g is not None and "robust" in Path(p).name:
-                ok = 100 * s["rate"] >= g[0] and (q["collisions"] == 0 or not g[1])
-                cell = ("" if ok else "**missed:** ") + cell
-            cells.append(cell)
-        lines.append(f"| {c} | " + (f"{gs} | " if goals else "") + " | ".join(cells) + " |")
-    seeds = sorted({r["seed"] for r in runs})
-    eps = sorted({r["episodes"] for r in runs})
-    cpu = cpu_label(data.get("cpu"))
-    lines.append("")
-    lines.append(f"Settled success pooled over seeds {', '.join(map(str, seeds))} "
-                 f"({'/'.join(map(str, eps))} goals each) with its Wilson 95 % interval, "
-                 "collisions, the median final distance to the goal (the mean of the seeds' "
-                 "medians), the misses' count and final distance (min-max)"
-                 + ("; **missed:** a robust policy below issue 21's goal" if goals else "")
-                 + f". From `{data.get('path', '')}` (`robust_students.py --table`), run on "
-                 f"{cpu}.")
-    return "\n".join(lines)
-
-
-def latency_table(paths: list) -> str:
-    """The per-decision latency of robust exports from ``bench_policy.py``'s JSON files."""
-    lines = ["| file | entry | median (us) | p95 (us) | target (us) |", "|---|---|---|---|---|"]
-    cpus = set()
-    for pth in paths:
-        d = json.loads(Path(pth).read_text())
-        cpus.add(cpu_label(d.get("cpu")))
-        for r in d["bench_policy"]:
-            for k, v in r["entries"].items():
-                mark = "**" if k == r["best_entry"] else ""
-                lines.append(f"| `{Path(r['policy']).name}` | {mark}{k}{mark} | "
-                             f"{v['median_us']:.1f} | {v['p95_us']:.1f} | {r['target_us']:g} |")
-    lines.append("")
-    lines.append(f"One thread, batch 1, at a state 40 steps into an episode at 0.25 kg (the observer "
-                 f"running); from {', '.join(f'`{p}`' for p in paths)}, run on "
-                 f"{', '.join(sorted(cpus))}; bold: the fastest way to run the file's whole "
-                 "decision.")
-    for pth in paths:
-        for r in json.loads(Path(pth).read_text())["bench_policy"]:
-            e = r["entries"]
-            ref = next((v for k, v in e.items() if k.startswith("reference: the student's "
-                                                                 "folded graph")), None)
-            whole = r["best_us"]
-            lat = r.get("latency_us")
-            line = (f"- `{Path(r['policy']).name}` (target {r['target_us']:g} us): whole decision "
-                    f"{whole:.1f} us, **{'met' if r['meets_target'] else 'not met'}**")
-            if ref is not None:
-                line += (f", {whole / ref['median_us']:.2f}x the plain student's folded ONNX "
-                         f"graph in the same run ({ref['median_us']:.1f} us)")
-            if lat is not None:
-                line += (f"; latency, observation to action with the model step computed ahead, "
-                         f"{lat:.1f} us, **{'met' if r['latency_meets_target'] else 'not met'}**")
-            lines.append(line + ".")
-    return "\n".join(lines)
-
-
-def teacher_bar_table(data: dict) -> str:
-    """The table of ``docs/teacher_n2_conditions.json`` (issue 21 item 4: the N = 2 teacher now,
-    and with the paper's options on the same goals, per condition and seed, against the bar)."""
-    bar = {"nominal": ">= 97 %"}
-    lines = ["| Condition | Seed | Teacher now | 95 % CI | Coll. | Steps | Before (paper's options) "
-             "| Coll. | Bar |", "|---|---|---|---|---|---|---|---|---|"]
-    causes = data.get("misses_by_cause", {}).get("paper_options", {})
-    for cond, rec in data["conditions"].items():
-        before = {r["seed"]: r for r in rec["paper_options"]["per_seed"]}
-        for r in rec["teacher"]["per_seed"]:
-            b = before.get(r["seed"], {})
-            why = causes.get(cond, {}).get(str(r["seed"]), {})
-            parts = [f"{v} {k.replace('_', ' ').replace('ik rejected', 'IK')}"
-                     for k, v in why.items() if v and k in ("ik_rejected", "yaw_limit_cycle")]
-            lo, hi = r["wilson95_pct"]
-            lines.append(
-                f"| {cond} ({r['episodes']}) | {r['seed']} | {r['settled_pct']:.1f} % | "
-                f"[{lo:.1f}, {hi:.1f}] | {r['collisions']} | {r['mean_steps_to_settle']:.1f} | "
-                f"{b.get('settled_pct', float('nan')):.1f} %"
-                + (f" ({', '.join(parts)})" if parts else "")
-                + f" | {b.get('collisions', '-')} | {bar.get(cond, '>= 95 %')} |")
-    lines.append("")
-    lines.append(f"From `{data.get('path', '')}` (`robust_students.py --teacher-bar`), run on "
-                 f"{cpu_label(data.get('cpu'))}; bar met: **{data.get('bar_met')}**.")
-    return "\n".join(lines)
+# the tables live in hybridrl.report (scripts/report.py writes them into the docs)
+pooled = report.robust_pooled
+policies = report.robust_policies
+_kind = report._kind
+table = report.robust_table
+latency_table = report.robust_latency_table
+teacher_bar_table = report.teacher_bar_table
 
 
 def plot(paths: list, out: Path) -> list:
@@ -324,19 +195,6 @@ def plot(paths: list, out: Path) -> list:
     return [str(f) for f in files]
 
 
-def write_doc(doc: Path, name: str, text: str):
-    """Replace the block between ``<!-- robust_students:NAME -->`` and
-    ``<!-- /robust_students:NAME -->`` in ``doc`` (appended at the end if absent)."""
-    a, b = f"<!-- robust_students:{name} -->", f"<!-- /robust_students:{name} -->"
-    s = doc.read_text()
-    block = f"{a}\n{text}\n{b}"
-    if a in s and b in s:
-        s = s[:s.index(a)] + block + s[s.index(b) + len(b):]
-    else:
-        s = s.rstrip("\n") + "\n\n" + block + "\n"
-    doc.write_text(s)
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--policies", nargs="+", default=[])
@@ -346,26 +204,21 @@ def main(argv=None):
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--out", type=Path)
     ap.add_argument("--table", type=Path, help="print the table of a saved run")
-    ap.add_argument("--doc", type=Path, help="with --table: write it into this markdown file")
     ap.add_argument("--latency", nargs="+", type=Path,
-                    help="bench_policy.py JSON files of robust exports: print (--doc: write) "
-                         "their latency table")
+                    help="bench_policy.py JSON files of robust exports: print their latency table")
     ap.add_argument("--plot", nargs="+", type=Path,
                     help="saved runs (one panel each): draw settled success per condition")
     ap.add_argument("--figure", type=Path, default=None,
                     help="with --plot: the figure's path without suffix (default: beside the "
                          "first JSON)")
     ap.add_argument("--teacher-bar", type=Path,
-                    help="docs/teacher_n2_conditions.json: print (--doc: write) its table")
+                    help="docs/teacher_n2_conditions.json: print its table")
     a = ap.parse_args(argv)
     for src, make in ((a.teacher_bar, teacher_bar_table), (a.table, table)):
-        if src is not None:  # a saved JSON's table, printed (--doc: written there too)
+        if src is not None:  # a saved JSON's table (the docs' copy: scripts/report.py)
             data = json.loads(src.read_text())
             data["path"] = str(src)
-            text = make(data)
-            if a.doc is not None:
-                write_doc(a.doc, src.stem, text)
-            print(text)
+            print(make(data))
             return
     if a.plot is not None:
         for pth in a.plot:
@@ -375,10 +228,7 @@ def main(argv=None):
         print(json.dumps({"figure": files}))
         return
     if a.latency is not None:
-        text = latency_table(a.latency)
-        if a.doc is not None:
-            write_doc(a.doc, "latency", text)
-        print(text)
+        print(latency_table(a.latency))
         return
     if not a.policies or a.out is None:
         ap.error("--policies and --out are needed (or --table JSON)")

@@ -27,7 +27,7 @@ estimator-gated teacher (``estimator=true`` on top of that config) runs at
 ``--estimator-conditions`` ("none" to skip; ``--estimator-cfg key=value`` for it alone, e.g.
 ``gate_radius=0.06``).  ``--append-to JSON`` stores a run in that file's ``supplementary``
 list (the figure and table then show it beside the main run).  ``--plot`` writes
-``docs/figures/robustness.{png,pdf}`` (``--plot-only JSON...`` redraws from saved results;
+``--plot-stem``.{png,pdf} (default under ``outputs/figures/``; ``--plot-only JSON...`` redraws from saved results;
 ``plot_robustness`` is callable by other scripts).  Prints one JSON object last.
 """
 
@@ -432,8 +432,10 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=None, help="envs stepped at once")
     ap.add_argument("--max-steps", type=int, default=500, help="episode length (protocol: 500)")
     ap.add_argument("--out", default=None, help="JSON file for the result")
-    ap.add_argument("--plot", action="store_true", help="write docs/figures/robustness.{png,pdf}")
-    ap.add_argument("--plot-stem", default=str(ROOT / "docs" / "figures" / "robustness"))
+    ap.add_argument("--plot", action="store_true", help="write the figure at --plot-stem")
+    ap.add_argument("--plot-stem", default=str(ROOT / "outputs" / "figures" / "robustness"),
+                    help="figure path without suffix (the committed one, docs/figures/robustness, "
+                         "is drawn by scripts/report.py)")
     ap.add_argument("--plot-only", nargs="+", default=None, metavar="JSON",
                     help="redraw the plot from saved result files and exit")
     ap.add_argument("--note", default=None, help="free text stored in the JSON (e.g. scale)")
