@@ -47,7 +47,7 @@ env:                   # observation options of the goal env (HybridArmEnv)
   history: 1          # frames in the observation: H - 1 past [x_slow, action] frames follow it (1: none)
   history_stride: 1   # steps between those frames (lags s, 2s, .., (H-1)s)
   history_actions: true  # frames carry the applied action (false: states only, no copycat shortcut)
-  compile_plant: false # step the plant with torch.compile (plant.integrate.compiled_step: ~2.6x at large batch; the first step per batch size compiles, 15-60 s)
+  compile_plant: false # step the plant with torch.compile (plant.integrate.compiled_step: faster at large batch, see docs/results.md section 1; the first step per batch size compiles, 15-60 s)
   train_plants: [nominal]  # plants of the training rollouts, cycled per batch (nominal | massX | payloadX); the teacher stays nominal
 
 labeller:              # hybridrl.teachers.labeller.Labeller

@@ -293,7 +293,21 @@ def human_summary(summary: dict) -> str:
     ex = summary.get("export") or {}
     if ex.get("onnx"):
         lines.append(f"  export: {ex.get('onnx')} (and {ex.get('pt2')}, {ex.get('json')})")
-    lines.append(f"  run directory: {summary.get('run_dir')}")
+    rd = summary.get("run_dir")
+    lines.append(f"  run directory: {rd} (summary.json, config.yaml, export/, checkpoints/, tb/)")
+    lines.append("next:")
+    if ex.get("onnx"):
+        task = summary.get("task")
+        lines.append(f"  python scripts/evaluate.py policy={ex['onnx']} "
+                     + (f"task={task} " if task and task != "raw" else "")
+                     + "episodes=500 seed=1000   # score the export")
+    lines.append(f"  tensorboard --logdir {rd}/tb   # the fits' losses, held-out success per round")
+    if summary.get("rounds"):
+        lines.append(f"  python scripts/experiments/figures.py distill --summary {rd}/summary.json "
+                     f"--out {rd}/figures/distill   # plot the run")
+    elif (summary.get("training") or {}).get("curve"):
+        lines.append(f"  python scripts/experiments/figures.py rq6 --run 'this run={rd}/summary.json' "
+                     f"--out {rd}/figures/curve   # plot the learning curve")
     return "\n".join(lines)
 
 

@@ -128,3 +128,26 @@ def test_human_summary_pools_seeds_with_an_interval():
     assert f"settled 85.0 % [{100 * lo:.1f}, {100 * hi:.1f}] on 200 goals" in text
     assert "collisions 1 of 200" in text and "2 min 5 s" in text and "e/student.onnx" in text
     assert "teacher" not in text
+    # the next steps name this run's files
+    assert "python scripts/evaluate.py policy=e/student.onnx episodes=500 seed=1000" in text
+    assert "tensorboard --logdir r/tb" in text
+
+
+def test_human_summary_plots_a_distillation_run(tmp_path):
+    """The printed plot command runs on the run directory it names."""
+    import shlex
+    import subprocess
+    import sys
+
+    rd = tmp_path / "run"
+    rd.mkdir()
+    summary = json.loads((ROOT / "models" / "n2_dagger_student.run.json").read_text())
+    (rd / "summary.json").write_text(json.dumps(summary))
+    (rd / "config.yaml").write_text((ROOT / "models" / "n2_dagger_student.config.yaml").read_text())
+    summary["run_dir"] = str(rd)
+    text = train.human_summary(summary)
+    cmd = next(line.split("#")[0] for line in text.splitlines() if "figures.py distill" in line)
+    argv = shlex.split(cmd)
+    argv[0] = sys.executable
+    subprocess.run(argv, cwd=ROOT, check=True, capture_output=True)
+    assert (rd / "figures" / "distill.png").stat().st_size > 1000

@@ -338,8 +338,9 @@ class CompiledStep:
     """``step(p, x, u)`` (default dt, substeps, rigid_every) through ``torch.compile``.
 
     Same scheme and arithmetic as ``step``; inductor fuses each block of ``_block`` (one rigid
-    refresh and its ``rigid_every`` substeps) into one C++ loop over the batch, about 2.6x the
-    eager step at batch 4096 on one thread (``scripts/bench_env.py``; ``docs/integrator_study.md``).
+    refresh and its ``rigid_every`` substeps) into one C++ loop over the batch, several times the
+    eager step at batch 4096 (the ratio per CPU: ``scripts/bench_env.py``, ``docs/results.md``
+    section 1).
     The end-stop passes are taken without the eager early exit (``_stop_impulses(branch_free=
     True)``, the same result) so that each block is one graph.  Results agree with ``step`` to
     float32 round-off of the fused arithmetic (relative 1e-5 on the pressures, tested).
