@@ -774,7 +774,7 @@ FIGURES = {
                           "--teacher-summary docs/run_summaries/n3_narrow_256.json "
                           "--title 'N = 3 narrow task: the stages of the paper at a reduced scale' "
                           "--out docs/figures/distill_n3_narrow"),
-    "rollout3d_n3": (["models/n3_widened_student.onnx", "models/n3_widened_student.json"],
+    "rollout3d_n3": (["models/n3_widened_student.onnx"],
                      f"{_FIG} rollout3d --policy models/n3_widened_student.onnx --seed 1000 "
                      "--out docs/figures/rollout3d_n3"),
     "robust_students": (["docs/robust_students_n2.json", "docs/robust_students_n3.json"],
