@@ -463,6 +463,9 @@ class EvaluateConfig:
     action_gap: bool = key(default=False)
     out: Optional[str] = key(check=_out_dir, null="no file", default=None)
     threads: int = key(ge=1, default=1)
+    # an .onnx export run as one compiled call per arm and decision (hybridrl.fast_policy /
+    # robust.FastRobustPolicy): the deployment path whose latency bench_policy.py reports
+    fast: bool = key(default=False)
 
 
 def _student_onnx(v) -> str | None:

@@ -520,6 +520,27 @@ def student_from_robust_onnx(path):
  _F_PATM, _F_RGT, _F_MDOTMAX, _F_LAM, _F_HEAD) = range(15)
 
 
+def _pack_layers(Ws, bs) -> tuple:
+    """(layer table [5 per layer], weights float32, widest layer) of ``_fast_mlp_flat``: each
+    layer's W^T [in, out] row-major and its bias when in <= ``AXPY_MAX_IN``, else W [out, in],
+    the bias, then W^T again; the table gives (out, in, offset of the first matrix, of the bias,
+    of W^T or -1)."""
+    import numpy as np
+
+    wf, layers = [], []
+    off = 0
+    for W, b in zip(Ws, bs):
+        wide = W.shape[1] > AXPY_MAX_IN  # wide: W for dot products and W^T for sparse inputs
+        layers += [W.shape[0], W.shape[1], off, off + W.size, off + W.size + b.size if wide
+                   else -1]
+        wf += [np.ascontiguousarray(W if wide else W.T).ravel(), b]
+        off += W.size + b.size
+        if wide:
+            wf.append(np.ascontiguousarray(W.T).ravel())
+            off += W.size
+    return layers, np.concatenate(wf).astype(np.float32), max(max(W.shape) for W in Ws)
+
+
 def _fast_pack(p: ArmParams, rb: dict, mlp: tuple, obs_dim: int) -> tuple:
     """(f64 float64, ipar int64, f32 float32) of ``_fast_decide`` for arm ``p``, the robust
     record ``rb`` of a robust export's metadata, ``_mlp_arrays`` of its student and the
@@ -550,18 +571,7 @@ def _fast_pack(p: ArmParams, rb: dict, mlp: tuple, obs_dim: int) -> tuple:
     fpar = np.concatenate([head, C, d_th, link, mass, com.ravel(), inertia.ravel(), mask, gain,
                            lim])
     sincos, th_idx, rest_idx, Ws, bs, relu = mlp
-    wf, layers = [], []
-    off = 0
-    for W, b in zip(Ws, bs):
-        wide = W.shape[1] > AXPY_MAX_IN  # wide: W for dot products and W^T for sparse inputs
-        layers += [W.shape[0], W.shape[1], off, off + W.size, off + W.size + b.size if wide
-                   else -1]
-        wf += [np.ascontiguousarray(W if wide else W.T).ravel(), b]
-        off += W.size + b.size
-        if wide:
-            wf.append(np.ascontiguousarray(W.T).ravel())
-            off += W.size
-    width = max(max(W.shape) for W in Ws)
+    layers, wf, width = _pack_layers(Ws, bs)
     ip = np.zeros(_I_HEAD, np.int64)
     ip[[_I_N, _I_DS, _I_EE, _I_GOAL, _I_D]] = (n, int(rb["student_obs_dim"]), int(rb["p_ee"][0]),
                                                int(rb["p_goal"][0]), int(obs_dim))
@@ -572,7 +582,6 @@ def _fast_pack(p: ArmParams, rb: dict, mlp: tuple, obs_dim: int) -> tuple:
         ip[k] = o
         o += arr.size
     ip[_I_NTH], ip[_I_NREST] = th_idx.size, rest_idx.size
-    wf = np.concatenate(wf).astype(np.float32)
     # the work vectors ride at the ends of the constant ones (fewer arguments to unbox per
     # call): f64 = [fpar | w64], f32 = [weights | w32]
     ip[_I_W64], ip[_I_W32] = fpar.size, wf.size

@@ -200,6 +200,7 @@ def bench_files(path: Path, repeats: int, warmup: int, rounds: int = 30, aoti: b
     .pt2 compiled by AOTInductor (not loadable by ``load_policy``: compiled code)."""
     import onnxruntime as ort
 
+    from hybridrl.fast_policy import FastPolicy
     from hybridrl.policy import load_policy
 
     path = Path(path)
@@ -223,6 +224,16 @@ def bench_files(path: Path, repeats: int, warmup: int, rounds: int = 30, aoti: b
             entries[f.name] = lambda lp=lp: lp.run_one(xn)
             entries[f"{f.name} torch_call"] = lambda lp=lp: lp(x)
             entries[f"{f.name} session_run"] = lambda s=sess, k=name: s.run(None, {k: xn})[0]
+            if q is None:  # a float file: also as one compiled call (hybridrl.fast_policy)
+                try:
+                    fp = FastPolicy(f)
+                except (ValueError, KeyError):  # not a network it runs (folded, goal_error)
+                    fp = None
+                if fp is not None:
+                    x64 = xn[0].astype(np.float64)
+                    info[f.name]["fast_max_action_diff"] = float(np.abs(
+                        fp.step(x64) - lp.run_one(xn)[0]).max())
+                    entries[f"{f.name} fast"] = lambda fp=fp: fp.step(x64)
         else:
             prog = lp.module
 
@@ -292,9 +303,16 @@ def bench_files(path: Path, repeats: int, warmup: int, rounds: int = 30, aoti: b
     for k in ("numpy_diff", "aoti_compile_seconds"):
         if k in info:
             out[k] = info[k]
-    best = min(r["median_us"] for r in out["files"].values())
+    # a file's cost: its fastest way to run (ONNX Runtime's bound call, or FastPolicy's one
+    # compiled call with the same weights)
+    for r in out["files"].values():
+        r["best_way"], r["best_us"] = min(
+            [("onnx run_one", r["median_us"])]
+            + ([("FastPolicy (numba)", r["fast"]["median_us"])] if "fast" in r else []),
+            key=lambda t: t[1])
+    best = min(r["best_us"] for r in out["files"].values())
     out.update(target_us=TARGET_US.get(n), best_us=best,
-               best_file=min(out["files"], key=lambda f: out["files"][f]["median_us"]),
+               best_file=min(out["files"], key=lambda f: out["files"][f]["best_us"]),
                meets_target=TARGET_US.get(n) is None or best <= TARGET_US[n],
                load_avg=list(os.getloadavg()))
     return out
@@ -401,7 +419,7 @@ def _print_files(r: dict) -> None:
               f"{(f'{x:.2f}' if x else '-'):>8}", file=sys.stderr)
     for f, v in r["files"].items():
         line(f"{f} {v['widths']}", v)
-        for k in ("torch_call", "session_run"):
+        for k in ("torch_call", "session_run", "fast"):
             if k in v:
                 line(f"  {k}", v[k])
     for k, v in r["floors"].items():

@@ -115,8 +115,24 @@ def build(cfg: dict):
         task = cfg["task"] or meta.get("task") or "raw"
         env_kwargs = dict(meta.get("obs_options", {}))
         p = presets(n)
+        kind = lp.kind
+        if cfg["fast"]:  # the same network as one compiled call per arm (its own weights)
+            if path.suffix != ".onnx":
+                raise ConfigError(f"fast=true runs an .onnx export; got policy={str(path)!r}")
+            try:
+                if lp.stateful:
+                    from hybridrl.robust import FastRobustPolicy
+
+                    lp = FastRobustPolicy(path, threads=int(cfg["threads"]))
+                else:
+                    from hybridrl.fast_policy import FastPolicy
+
+                    lp = FastPolicy(path)
+            except ValueError as err:  # a network FastPolicy does not run (goal_error, ...)
+                raise ConfigError(f"fast=true: {str(path)!r}: {err}") from None
+            kind = f"{kind}, fast (numba)"
         pol = PolicyAdapter(lp)
-        meta = {"policy": str(path), "kind": lp.kind, **{k: meta.get(k) for k in
+        meta = {"policy": str(path), "kind": kind, **{k: meta.get(k) for k in
                                                            ("N", "task", "algo", "config_hash",
                                                             "robust")}}
     sampler = GOAL_SAMPLERS[task](p)  # goals of the nominal task
