@@ -3,10 +3,13 @@
     env = make_env("goal", params=3, batch_size=64, seed=0)
 
 ``ENVS`` maps a task name to its env class; ``GOAL_SAMPLERS`` (in ``goals``) maps a goal
-distribution's name to its sampler class.
+distribution's name to its sampler class.  With gymnasium installed, importing the package
+registers the Gymnasium id ``hybridrl/HybridArm-v0`` (``gym_env``).
 """
 
 from __future__ import annotations
+
+import importlib.util
 
 from .goal_env import HybridArmEnv, default_state_bounds
 from .goals import GOAL_SAMPLERS, UniformGoalSampler
@@ -34,3 +37,7 @@ def make_env(name: str = "goal", **kwargs):
 
 __all__ = ["ENVS", "GOAL_SAMPLERS", "HybridArmEnv", "UniformGoalSampler", "default_state_bounds",
            "make_env"]
+
+if importlib.util.find_spec("gymnasium") is not None:  # optional dependency: the Gymnasium ids
+    from . import gym_env as _gym_env
+    _gym_env.register_envs()
