@@ -1,5 +1,5 @@
 seed: 1
-run_dir: /work/runs/n3w_small
+run_dir: ../runs/n3w_small
 resume: true
 progress: true
 threads: 1
@@ -49,7 +49,7 @@ eval:
   export: true
 algo:
   name: bc
-  dataset_in: /work/runs/n3w_s1/data/round_0
+  dataset_in: ../runs/n3w_s1/data/round_0
   demo_keep: all
   demo_labels: fresh
   label_jacobian: false

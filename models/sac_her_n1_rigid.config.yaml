@@ -1,5 +1,5 @@
 seed: 0
-run_dir: /work/runs/rq6_n1_rigid_norm
+run_dir: ../runs/rq6_n1_rigid_norm
 resume: false
 progress: true
 threads: 1

@@ -1,5 +1,5 @@
 seed: 0
-run_dir: /work/runs/rq6_n2_full_norm
+run_dir: ../runs/rq6_n2_full_norm
 resume: true
 progress: false
 threads: 1

@@ -8,7 +8,8 @@ the key, exit status 2, nothing created), builds the arm, the task's goal sample
 ``hybridrl.algos.ALGOS[algo.name]``, evaluates the result with the protocol, exports it and
 prints one JSON summary last.  SIGINT / SIGTERM stop the run with the labeller pool closed.
 
-Run directory: ``config.yaml`` (resolved), ``tb/`` (TensorBoard events), ``checkpoints/``,
+Run directory: ``config.yaml`` (resolved; absolute paths written relative to the repository,
+``portable_config``), ``tb/`` (TensorBoard events), ``checkpoints/``,
 ``data/`` (schema datasets), ``export/``, ``summary.json``.
 """
 
@@ -28,7 +29,8 @@ from omegaconf import DictConfig, OmegaConf
 from hybridrl.config import (BadInput, ConfigError, check_train, compose, debug,
                              refuse_bad_input)
 
-CONF = str(Path(__file__).resolve().parent.parent / "conf")
+ROOT = Path(__file__).resolve().parent.parent
+CONF = str(ROOT / "conf")
 
 
 def validate(cfg: dict) -> None:
@@ -67,6 +69,22 @@ def validate(cfg: dict) -> None:
     if cfg["labeller"]["backend"] == "ray" and importlib.util.find_spec("ray") is None:
         raise ConfigError("labeller.backend=ray needs Ray (pip install 'hybridrl[ray]'); "
                           "allowed here: serial, local")
+
+
+def portable_config(cfg, root: str | Path = ROOT):
+    """``cfg`` as ``run_dir/config.yaml`` keeps it and as its ``config_hash`` is taken: every
+    absolute path (any string value that is one) made relative to the repository root
+    (``os.path.relpath``: ``runs/x`` for a run inside the checkout, ``../runs/x`` beside it).
+    The file is what is copied beside a committed export (``models/<name>.config.yaml``): it
+    names no machine's directory layout, and a run hashes alike wherever the checkout lies.
+    Relative paths are kept as given (the commands in the docs run from the repository root)."""
+    if isinstance(cfg, dict):
+        return {k: portable_config(v, root) for k, v in cfg.items()}
+    if isinstance(cfg, (list, tuple)):
+        return [portable_config(v, root) for v in cfg]
+    if isinstance(cfg, str) and os.path.isabs(cfg):
+        return os.path.relpath(cfg, root)
+    return cfg
 
 
 def _progress(enabled: bool):
@@ -144,8 +162,9 @@ def run_pipeline(cfg: dict, run_dir: str | Path, teacher_api=None) -> dict:
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     saved = run_dir / "config.yaml"
+    kept = portable_config(cfg)  # what the file holds and the hash is taken of
     if cfg.get("resume") and saved.exists():
-        old = OmegaConf.to_container(OmegaConf.load(saved))
+        old = portable_config(OmegaConf.to_container(OmegaConf.load(saved)))
 
         def comparable(c):  # a run may be extended: its frame budget may change on resume
             c = {k: (dict(v) if isinstance(v, dict) else v) for k, v in c.items()}
@@ -154,7 +173,7 @@ def run_pipeline(cfg: dict, run_dir: str | Path, teacher_api=None) -> dict:
                     c[grp].pop(key, None)
             return c
 
-        old_c, new_c = comparable(old), comparable(dict(cfg))
+        old_c, new_c = comparable(old), comparable(kept)
         diff = sorted(k for k in set(old_c) | set(new_c)
                       if k not in ("resume", "run_dir", "progress") and old_c.get(k) != new_c.get(k))
         if diff:
@@ -168,7 +187,7 @@ def run_pipeline(cfg: dict, run_dir: str | Path, teacher_api=None) -> dict:
                     keys.append(f"{k} (run: {o!r}, now: {n!r})")
             raise ConfigError("resume=true with a config that differs from the run's: "
                               + ", ".join(keys))
-    OmegaConf.save(OmegaConf.create(cfg), saved)
+    OmegaConf.save(OmegaConf.create(kept), saved)
     t0 = time.perf_counter()
     ctx = build_context(cfg, run_dir, teacher_api)
     try:
@@ -177,7 +196,7 @@ def run_pipeline(cfg: dict, run_dir: str | Path, teacher_api=None) -> dict:
         t_train = time.perf_counter() - t0
         summary = {"algo": cfg["algo"]["name"], "arm": cfg["arm"]["n"], "task": cfg["task"]["name"],
                    "teacher": cfg["teacher"]["name"], "profile": cfg["budget"].get("name"),
-                   "seed": cfg["seed"], "config_hash": config_hash(cfg), "run_dir": str(run_dir),
+                   "seed": cfg["seed"], "config_hash": config_hash(kept), "run_dir": str(run_dir),
                    "train_seconds": t_train, "cpu": cpu_info(), **out}
         if out.get("policy_wrapper") == "joint":
             summary["evaluation_note"] = ("joint-space goals: the student's input is not the "
@@ -192,7 +211,7 @@ def run_pipeline(cfg: dict, run_dir: str | Path, teacher_api=None) -> dict:
             if out.get("policy_wrapper") == "joint":
                 extra.update(obs_dim=actor.obs_dim, goal_space="joint",
                              input_layout="[observation without its p_goal block, q_goal [2N]]")
-            summary["export"] = export_student(ctx, cfg, actor, extra)
+            summary["export"] = export_student(ctx, kept, actor, extra)
         summary["wall_seconds"] = time.perf_counter() - t0
         summary = _finite(summary)
         write_json(run_dir / "summary.json", summary)

@@ -143,21 +143,41 @@ def _assert_run_outputs(run_dir: Path, summary: dict, ckpt: str):
     assert a_pt.shape == (5, 4) and torch.allclose(a_pt, a_ox, atol=1e-5)
 
 
+def _record_evaluations(mp) -> list:
+    """Wrap ``algos.common.eval_student``: every call's (weights, episodes, seed, result)."""
+    from hybridrl.algos import common as C
+
+    calls, real = [], C.eval_student
+
+    def recording(ctx, actor, episodes, seed, **kw):
+        r = real(ctx, actor, episodes, seed, **kw)
+        calls.append({"weights": {k: v.detach().clone() for k, v in actor.state_dict().items()},
+                      "episodes": episodes, "seed": seed, "result": r})
+        return r
+    mp.setattr(C, "eval_student", recording)
+    return calls
+
+
 @pytest.fixture(scope="module")
 def chain(tmp_path_factory):
     """bc -> dagger (seeded by BC's demos) -> td3bc and sac_finetune (on DAgger's aggregate)."""
     tmp = tmp_path_factory.mktemp("chain")
     out = {}
-    out["bc"] = run(tmp, "bc", ["algo=bc", "algo.demo_keep=all"])
+    # BC fits 60 epochs (still well under a second on its few samples): two would leave the
+    # held-out error where an untrained student's is, and a test of the fit could not tell
+    out["bc"] = run(tmp, "bc", ["algo=bc", "algo.demo_keep=all", "budget.epochs=60"])
     bc_data = out["bc"][0]["dataset"]
     out["dagger"] = run(tmp, "dagger", ["algo=dagger", f"algo.dataset_in={bc_data}",
                                         "budget.dagger_rounds=2", "algo.stop_on_plateau=false"])
     agg = out["dagger"][0]["dataset"]
     ck = Path(out["dagger"][1]) / "checkpoints" / "round_2.pt"
-    out["td3bc"] = run(tmp, "td3bc", ["algo=td3bc", f"algo.dataset_in={agg}", "algo.updates=20",
-                                      "algo.log_every=10", "algo.batch_size=64",
-                                      "algo.critic_widths=[32]", "algo.eval_every=10",
-                                      "algo.eval_episodes=2", "algo.precision=bf16"])
+    with pytest.MonkeyPatch.context() as mp:  # TD3+BC's closed-loop scores, as they are taken
+        out["td3bc_evals"] = _record_evaluations(mp)
+        out["td3bc"] = run(tmp, "td3bc", ["algo=td3bc", f"algo.dataset_in={agg}",
+                                          "algo.updates=20", "algo.log_every=10",
+                                          "algo.batch_size=64", "algo.critic_widths=[32]",
+                                          "algo.eval_every=10", "algo.eval_episodes=2",
+                                          "algo.precision=bf16"])
     out["sac_finetune"] = run(tmp, "ft", ["algo=sac_finetune", f"algo.dataset_in={agg}",
                                           f"algo.actor_in={ck}", "algo.frames=60", "algo.envs=2",
                                           "algo.batch_size=32", "algo.warmup_updates=5",
@@ -167,11 +187,30 @@ def chain(tmp_path_factory):
 
 
 def test_bc_smoke_and_heldout_action_error(chain):
+    from hybridrl.algos.fitting import split_by_episode
+    from hybridrl.data import load_dataset
+    from hybridrl.data import schema as S
+    from hybridrl.policy import load_checkpoint
+
     s, d = chain["bc"]
     _assert_run_outputs(d, s, "bc.pt")
-    assert s["demos"]["episodes"] == 6 and s["fit"]["epochs"] == 2
-    assert 0 < s["heldout_action_rms"] < 2
+    assert s["demos"]["episodes"] == 6 and s["fit"]["epochs"] == 60
     assert s["evaluation"]["student_seed1000"]["episodes"] == 3
+    # the held-out error is the saved student's on the held-out episodes (the fit's split and
+    # clipped targets), and below that of predicting the training targets' mean: the fit learned
+    data = load_dataset(s["dataset"])
+    cfg = config(TINY + ["algo=bc"])
+    tr, va = split_by_episode(data, cfg["fit"]["val_frac"], cfg["seed"])
+    assert len(tr) and len(va) and s["fit"]["val_samples"] == len(va)
+    clip = cfg["fit"]["target_clip"]
+    target = data.get(S.TEACHER_ACTION).float().clamp(-clip, clip)
+    actor, _ = load_checkpoint(d / "checkpoints" / "bc.pt")
+    with torch.no_grad():
+        pred = actor(data.get(S.OBS).float()[va])
+    rms = float((pred - target[va]).pow(2).mean().sqrt())
+    assert s["heldout_action_rms"] == pytest.approx(rms, rel=1e-5)
+    mean_rms = float((target[tr].mean(0) - target[va]).pow(2).mean().sqrt())
+    assert s["heldout_action_rms"] < 0.95 * mean_rms, (s["heldout_action_rms"], mean_rms)
 
 
 def test_dagger_reads_bc_demos_and_aggregate_accounting(chain):
@@ -213,13 +252,25 @@ def test_dagger_reads_bc_demos_and_aggregate_accounting(chain):
 
 
 def test_td3bc_and_finetune_read_the_dagger_aggregate(chain):
+    from hybridrl.policy import load_checkpoint
+
     s, d = chain["td3bc"]
     _assert_run_outputs(d, s, "td3bc.pt")
     assert s["transitions"] == chain["dagger"][0]["rounds"][-1]["aggregate"]
     assert s["updates"] == 20 and s["precision"] == "bf16"
-    # the learning curve: the initial actor, then every eval_every updates, the last included
+    # the learning curve: the initial actor, then every eval_every updates, the last included;
+    # each point is the protocol's score of the actor as it was at that update (on the curve's
+    # eval_episodes goals of eval_seed), the last one the returned (saved) actor's
     assert [p["updates"] for p in s["curve"]] == [0, 10, 20]
-    assert all(0 <= p["success"] <= 1 for p in s["curve"])
+    evals = [e for e in chain["td3bc_evals"] if e["seed"] == 90000]
+    assert len(evals) == 3 and all(e["episodes"] == 2 for e in evals)
+    assert s["curve"] == [{"updates": u, "success": e["result"]["success"]["rate"],
+                           "collision": e["result"]["collision"]["rate"]}
+                          for u, e in zip((0, 10, 20), evals)]
+    w = [e["weights"] for e in evals]
+    assert all(any(not torch.equal(a[k], b[k]) for k in a) for a, b in zip(w, w[1:]))  # trained
+    saved = load_checkpoint(d / "checkpoints" / "td3bc.pt")[0].state_dict()
+    assert all(torch.equal(saved[k], v) for k, v in w[-1].items())
     s, d = chain["sac_finetune"]
     _assert_run_outputs(d, s, "sac_finetune.pt")
     assert s["replay_seeded"] == chain["dagger"][0]["rounds"][-1]["aggregate"]
@@ -479,14 +530,39 @@ def test_beta_one_executes_the_teacher():
     assert (ro0.data["action"] == 0).all() and not (ro0.data["teacher_action"] == 0).all()
 
 
-def test_checkpoint_selection_by_heldout_success(tmp_path):
+def test_checkpoint_selection_by_heldout_success(tmp_path, monkeypatch):
+    from hybridrl.algos import common as C
+    from hybridrl.policy import load_checkpoint
+
+    # the held-out rollouts run as in a real fit, but the tiny student settles none of them;
+    # the rates returned are scripted so that the selection shows: epoch 2 has the best, which
+    # is neither the last epoch nor (validation MSE falls every epoch) the lowest-MSE one
+    scripted = iter([0.5, 1.0, 0.5])
+    seen = []  # (the rate returned, the actor's weights) at every selection call
+    real = C.selection_fn
+
+    def recording(ctx, cfg, seed):
+        fn = real(ctx, cfg, seed)
+
+        def score(actor):
+            fn(actor)
+            rate = next(scripted)
+            seen.append((rate, {k: v.clone() for k, v in actor.state_dict().items()}))
+            return rate
+        return score
+
+    monkeypatch.setattr(C, "selection_fn", recording)
     s, d = run(tmp_path, "sel", ["algo=bc", "algo.demo_keep=all", "budget.epochs=3",
                                  "fit.select=success", "fit.select_every=1",
                                  "fit.select_episodes=2", "eval.final=false"])
     hist = torch.load(d / "fits" / "bc.state", weights_only=True)["st"]["history"]
     rates = [h["select_success"] for h in hist]
-    assert len(rates) == 3 and all(0 <= r <= 1 for r in rates)
-    assert s["fit"]["select_success"] == max(rates)
+    # one selection per epoch, its rate recorded; the best epoch is kept and saved
+    assert rates == [r for r, _ in seen] == [0.5, 1.0, 0.5]
+    assert s["fit"]["select_success"] == 1.0 and s["fit"]["best_epoch"] == 2
+    saved = load_checkpoint(d / "checkpoints" / "bc.pt")[0].state_dict()
+    assert all(torch.equal(saved[k], v) for k, v in seen[1][1].items())
+    assert not all(torch.equal(saved[k], v) for k, v in seen[2][1].items())
     # among the epochs with the best held-out success, the lowest validation MSE is kept
     top = [h for h in hist if h["select_success"] == max(rates)]
     assert s["fit"]["best_epoch"] == min(top, key=lambda h: h["val_mse"])["epoch"]

@@ -166,16 +166,15 @@ def _children(pid):
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux /proc")
-@pytest.mark.parametrize("sig,group,status", [
-    pytest.param(signal.SIGINT, True, 130, marks=pytest.mark.xfail(
-        strict=False, reason="known: in the whole suite from a fresh clone (3 of 3 runs) the "
-        "SIGINT to the group was not acted on (exit 0 / 90 s timeout); alone it passes, in the "
-        "foreground and the background; cause not found yet")),
-    (signal.SIGTERM, False, 143)])
+@pytest.mark.parametrize("sig,group,status", [(signal.SIGINT, True, 130),
+                                              (signal.SIGTERM, False, 143)])
 def test_a_killed_run_closes_the_labeller_pool(tmp_path, sig, group, status):
     """Ctrl-C in a terminal (SIGINT to the whole process group) or SIGTERM to the main process
     while the local labeller pool works: one line, the pool shut down, no leaked-semaphore
-    warning, no worker left behind."""
+    warning, no worker left behind.  The kill lands while the worker is still starting or
+    labelling the chunks it was handed: the pool abandons that work (its workers terminated),
+    where it used to wait for it, 25-55 s on this machine and past the 90 s below in the whole
+    suite from a fresh clone (cold imports, the other test worker on the CPUs)."""
     # a demonstration budget far beyond what runs before the kill: the run must not finish first
     cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), "algo=bc", "teacher=lqr",
            "labeller.backend=local", "labeller.workers=1", "progress=false",

@@ -48,6 +48,27 @@ def test_ladder_refits_the_aggregate_at_each_depth(tmp_path):
     c = OmegaConf.to_container(OmegaConf.load(saved))
     c["fit"].update(select="success", select_every=1, select_episodes=2)
     OmegaConf.save(OmegaConf.create(c), saved)
-    out = ladder.main(["--run-dir", str(run), "--depths", "2", "--width", "8", "--epochs", "1",
-                       "--episodes", "2", "--seeds", "1000", "--work-dir", str(tmp_path / "w2")])
-    assert out["depths"]["2"]["fit"]["select_success"] is not None
+    calls, real = [], ladder.selection_fn
+
+    def recording(ctx, cfg, seed):  # the ladder's selection, its rates as returned
+        fn = real(ctx, cfg, seed)
+
+        def score(actor):
+            rate = fn(actor)
+            calls.append((seed, cfg["fit"]["select_episodes"], rate))
+            return rate
+        return score
+
+    ladder.selection_fn = recording
+    try:
+        out = ladder.main(["--run-dir", str(run), "--depths", "2", "--width", "8", "--epochs",
+                           "1", "--episodes", "2", "--seeds", "1000", "--work-dir",
+                           str(tmp_path / "w2")])
+    finally:
+        ladder.selection_fn = real
+    # one epoch, selected on DAgger's held-out seed with the run's episodes: the one rate taken
+    # is the kept checkpoint's, and it is a rate of 2 episodes
+    fit = out["depths"]["2"]["fit"]
+    assert [(sd, ep) for sd, ep, _ in calls] == [(90_000 + cfg["seed"], 2)]
+    assert fit["select_success"] == calls[0][2] and fit["best_epoch"] == 1
+    assert fit["select_success"] * 2 in (0.0, 1.0, 2.0)

@@ -6,7 +6,8 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from hybridrl.envs import ENVS, HybridArmEnv, UniformGoalSampler, make_env
+from hybridrl.envs import HybridArmEnv, UniformGoalSampler, make_env
+from hybridrl.envs.goals import NarrowGoalSampler
 from hybridrl.plant import collision_potential, collision_report, forward_kinematics, max_reach, presets
 from hybridrl.plant.kinematics import joint_limits, touching_angle
 
@@ -308,10 +309,20 @@ def test_goal_sampler(n):
 
 
 def test_registry_and_named_sampler():
-    assert ENVS["goal"] is HybridArmEnv
-    env = make_env("goal", params=1, batch_size=2, goal_sampler="uniform", seed=0)
-    assert isinstance(env.goal_sampler, UniformGoalSampler)
-    assert env.reset()["desired_goal"].shape == (2, 3)
+    """make_env builds the registered env with the keyword arguments given (the same env as the
+    constructor's), and a sampler given by name is built on the env's own arm."""
+    env = make_env("goal", params=2, batch_size=3, seed=5)
+    ref = HybridArmEnv(2, batch_size=3, seed=5)
+    assert type(env) is HybridArmEnv and env.params.n == 2 and env.batch_size == (3,)
+    assert torch.equal(env.reset()["desired_goal"], ref.reset()["desired_goal"])
+    env = make_env("goal", params=2, batch_size=3, goal_sampler="narrow", seed=5)
+    assert isinstance(env.goal_sampler, NarrowGoalSampler) and env.goal_sampler.p.n == 2
+    ref = HybridArmEnv(2, batch_size=3, seed=5, goal_sampler=NarrowGoalSampler(presets(2)))
+    td, td_ref = env.reset(), ref.reset()
+    assert torch.equal(td["desired_goal"], td_ref["desired_goal"])
+    assert torch.equal(td["goal_q"], td_ref["goal_q"])
+    with pytest.raises(ValueError, match="unknown goal sampler"):
+        make_env("goal", params=2, goal_sampler="ring")
 
 
 def test_float64_matches_float32():

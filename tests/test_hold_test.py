@@ -6,8 +6,11 @@ def test_hold_test_runs_tiny(tmp_path):
     out = mod.main(["--per-bin", "1", "--steps", "20", "--table", str(tmp_path / "t.md")])
     assert [r["bin_kpa"] for r in out["rows"]] == [30.0, 50.0, 70.0]
     for r in out["rows"]:
-        assert r["goals"] == 1 and 0 <= r["held"] <= 1
-        assert all(v >= 0 for v in r["ring_after_1mm_kick_mm"])
+        # held: the end effector never left 10 mm of its goal, read from the same peaks; the
+        # kicked bellows moves the end effector (a ring of exactly zero would be no kick at all)
+        assert r["goals"] == 1 and len(r["peak_excursion_mm"]) == 1
+        assert r["held"] == sum(pk < 10.0 for pk in r["peak_excursion_mm"])
+        assert all(v > 0.05 for v in r["ring_after_1mm_kick_mm"])
     assert "30 kPa" in (tmp_path / "t.md").read_text()
 
 

@@ -1,5 +1,8 @@
 """The labeller pool: same labels on every backend, input order kept, worker death survived."""
 
+import signal
+import threading
+
 import numpy as np
 import pytest
 
@@ -127,3 +130,48 @@ def test_start_starts_and_pins_every_worker():
         lab.start()
         procs = list(lab._pool._processes.values())
         assert all(os.sched_getaffinity(pr.pid) == set(cpus) for pr in procs)
+
+
+class SlowTeacher(GravityPDTeacher):
+    """A teacher whose every call takes a minute: work that an interrupt must not wait for."""
+
+    def label(self, x, q_goal):
+        import time
+
+        time.sleep(60)
+        return super().label(x, q_goal)
+
+
+@pytest.mark.skipif(threading.current_thread() is not threading.main_thread(),
+                    reason="signal handlers are set in the main thread only")
+def test_close_abandons_the_chunks_of_an_interrupted_call():
+    """A KeyboardInterrupt (Ctrl-C, or SIGTERM turned into one) while the workers label: close()
+    terminates them at once instead of waiting for chunks whose labels nobody reads; after a
+    call that returned, close() stops the idle workers in order (exit status 0)."""
+    import time
+
+    x, qg = _data(40, 4)
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGALRM, interrupt)
+    lab = Labeller(SlowTeacher, backend="local", workers=2, chunk_size=10, pin=False)
+    try:
+        lab.start()  # both workers up: the interrupt lands while they label
+        procs = list(lab._pool._processes.values())
+        signal.setitimer(signal.ITIMER_REAL, 0.5)
+        with pytest.raises(KeyboardInterrupt):
+            lab.label(x, qg)  # 4 chunks of a minute each on 2 workers
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+        t0 = time.monotonic()
+        lab.close()
+        took = time.monotonic() - t0
+    assert took < 20, f"close() waited {took:.0f} s for the abandoned chunks"
+    assert [p.exitcode for p in procs] == [-signal.SIGTERM] * 2
+    with Labeller(GravityPDTeacher, backend="local", workers=2, chunk_size=10, pin=False) as lab:
+        lab.label(x, qg)
+        procs = list(lab._pool._processes.values())
+    assert [p.exitcode for p in procs] == [0, 0]

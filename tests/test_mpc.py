@@ -18,7 +18,6 @@ from hybridrl.plant import collision_report, step
 from hybridrl.plant.kinematics import touching_angle
 from hybridrl.plant.linearize import discretize, equilibrium_state, holding_inputs, linearize_slow
 from hybridrl.plant.params import presets
-from hybridrl.teachers.base import Controller
 from hybridrl.teachers.mpc import TwoTimescaleMPC
 from hybridrl.teachers.qp import StageQP
 
@@ -56,8 +55,55 @@ def _riccati_first_gain(Ad, Bd, Q, R, Qf, H):
     return K
 
 
-def test_protocol():
-    assert isinstance(TwoTimescaleMPC(P3), Controller)
+def test_act_and_reset_behave_as_the_controller_interface():
+    """``Controller`` by behaviour (isinstance on the runtime-checkable Protocol checks only the
+    method names): act on real states gives u [B, 2N] float64 within the actuator limits, the
+    holding input at an equilibrium that is its own target; act_normalized lies in [-1, 1] and
+    maps back to the held commands; reset clears what the calls left (held commands, the outer
+    step's phase, the previous target), so the same input after it gives the same output."""
+    p = P3
+    # reference_preview: the previous target matters (a moving reference); relin_tol below
+    # every target change here: each outer step linearizes at its own target (reset keeps a
+    # solver that is still within relin_tol of the next target, by design)
+    mpc = TwoTimescaleMPC(p, reference_preview=True, relin_tol=(1e-3, 1e-5))
+    q0 = torch.tensor([[0.0, 0.064, 0.3, 0.066, -0.2, 0.062],
+                       [0.4, 0.064, 0.5, 0.062, -0.3, 0.066]], dtype=torch.float64)
+    x, _ = equilibrium_state(p, q0)
+    far = torch.tensor([[2.5, 0.075, 1.2, 0.075, -1.0, 0.058]] * 2, dtype=torch.float64)
+    mpc.reset(2)
+    u = mpc.act(x, TARGET.expand(2, -1))
+    assert u.shape == (2, 2 * p.n) and u.dtype == torch.float64 and torch.isfinite(u).all()
+    assert (u[:, 0::2].abs() <= p.tau_max).all() and (u[:, 1::2].abs() <= p.mdot_max).all()
+    assert ((mpc.last_P_cmd >= 0) & (mpc.last_P_cmd <= p.P_max)).all()
+    assert torch.equal(u[:, 0::2], mpc.last_tau)  # u carries the held torque
+    # an arm at rest at its target: the holding input, and (P_cmd = P) no valve flow
+    mpc.reset(2)
+    u_hold = mpc.act(x, q0)
+    tau0, P0 = holding_inputs(p, q0)
+    assert torch.allclose(u_hold[:, 0::2], tau0, atol=1e-6 * p.tau_max, rtol=0)
+    assert torch.allclose(mpc.last_P_cmd, P0, atol=1e-6 * p.P_max, rtol=0)
+    assert u_hold[:, 1::2].abs().max() < 1e-6 * p.mdot_max
+    # a target far outside the box saturates the torque, clipped to tau_max
+    mpc.reset(2)
+    u_far = mpc.act(x, far)
+    assert (u_far[:, 0::2].abs() <= p.tau_max).all()
+    assert torch.isclose(u_far[:, 0::2].abs().max(), torch.tensor(p.tau_max, dtype=u.dtype))
+    # reset clears the state five calls left: held commands toward another target, the outer
+    # step's phase (a new step at the fourth call), and a previous target near enough to read
+    # as a moving reference (its velocity below max_ref_rate) if it were kept
+    near = TARGET.expand(2, -1) + torch.tensor([0.01, 2e-4] * p.n, dtype=torch.float64)
+    for tg in (far, far, far, near, near):
+        mpc.act(x, tg)
+    mpc.reset(2)
+    u2 = mpc.act(x, TARGET.expand(2, -1))
+    torch.testing.assert_close(u2, u, rtol=0, atol=1e-9)
+    mpc.reset(2)
+    a = mpc.act_normalized(x, TARGET.expand(2, -1))
+    assert a.shape == (2, 2 * p.n) and a.abs().max() <= 1
+    tau, P_cmd = action_to_commands(p, a)
+    torch.testing.assert_close(tau, mpc.last_tau, rtol=0, atol=1e-12)
+    torch.testing.assert_close(P_cmd, mpc.last_P_cmd, rtol=0, atol=1e-9)
+    torch.testing.assert_close(tau, u[:, 0::2], rtol=0, atol=1e-9)
 
 
 @pytest.mark.parametrize("terminal", ["Q", "dare"])

@@ -1,6 +1,7 @@
 """scripts/experiments/payload_stiffness.py: the paper's MPC's pitch stiffness and the sag it
 leaves under a tip payload (the linear part only, on a few goals)."""
 
+import pytest
 from scriptload import load_script
 
 
@@ -13,8 +14,15 @@ def test_pitch_stiffness_is_soft_and_predicts_the_sag(tmp_path):
     K = lin["K_pitch_Nm_per_rad"]
     # the DARE gain at Ts = 20 ms with the paper's weights: a few N m/rad, well below the
     # sqrt(Q_theta / R_tau) = 10 N m/rad of a continuous design with the same weights
-    assert lin["K_continuous_same_weights_Nm_per_rad"] == 10.0
-    assert 0.5 < K["min"] <= K["max"] < 5.0
+    from hybridrl.plant import presets
+    from hybridrl.teachers.mpc import TwoTimescaleMPC
+
+    c = TwoTimescaleMPC(presets(2))
+    w = lin["weights"]
+    assert (w["Q_theta"], w["R_tau"]) == (float(c.Q[0, 0]), float(c.R[0, 0]))
+    K_c = lin["K_continuous_same_weights_Nm_per_rad"]
+    assert K_c == pytest.approx((w["Q_theta"] / w["R_tau"]) ** 0.5, rel=1e-12)
+    assert 0.5 < K["min"] <= K["max"] < 0.5 * K_c
     # the tip load stays far below the torque bound: the sag is stiffness, not saturation
     assert lin["dG_pitch_Nm"]["max"] < 0.2 * lin["tau_max_Nm"]
     # the static offset is about the load over the stiffness (offset * K / dG near 1; gravity's

@@ -10,7 +10,6 @@ from hybridrl.actions import action_to_commands
 from hybridrl.plant import presets
 from hybridrl.plant.dynamics import split_state
 from hybridrl.plant.linearize import equilibrium_state, linearize_slow
-from hybridrl.teachers.base import Controller
 from hybridrl.teachers.closedloop import run_closed_loop
 from hybridrl.teachers.estimator import DisturbanceEstimator
 from hybridrl.teachers.lqr import LQR, dlqr, linearize_slow_fd, segment_block_mask, slow_lqr_gain
@@ -83,15 +82,30 @@ def test_decoupled_gain_is_block_diagonal_and_stabilizing():
 
 @pytest.mark.parametrize("make", [lambda p: LQR(p), lambda p: LQR(p, decoupled=True),
                                   lambda p: DecoupledPID(p)])
-def test_controller_protocol_and_action_roundtrip(make):
+def test_controller_interface_and_action_roundtrip(make):
+    """``Controller`` by behaviour (isinstance on the runtime-checkable Protocol checks only the
+    method names): u [B, 2N] float64 within the limits, the torque held in ``last_tau``; a far
+    target saturates the torque at tau_max; reset clears integrators, the previous target and
+    the inner loop's state, so the same input after it gives the same output; the normalized
+    action maps back to the commands."""
     c = make(P3)
-    assert isinstance(c, Controller)
     q0 = torch.tensor([[0.0, 0.06] * 3, [0.2, 0.065, 0.3, 0.062, -0.1, 0.064]], dtype=D)
     x, _ = equilibrium_state(P3, q0)
     c.reset(2)
     tgt = torch.tensor([[0.1, 0.062, 0.2, 0.063, -0.1, 0.061]] * 2, dtype=D)
     u = c.act(x, tgt)
-    assert u.shape == (2, 6)
+    assert u.shape == (2, 6) and u.dtype == D and torch.isfinite(u).all()
+    assert (u[:, 0::2].abs() <= P3.tau_max).all() and (u[:, 1::2].abs() <= P3.mdot_max).all()
+    assert torch.equal(u[:, 0::2], c.last_tau)
+    assert ((c.last_P_cmd >= 0) & (c.last_P_cmd <= P3.P_max)).all()
+    far = torch.tensor([[3.0, 0.079, 1.7, 0.079, -3.0, 0.079]] * 2, dtype=D)
+    for _ in range(5):  # a target far away (the integrators wind), then one near tgt
+        u_far = c.act(x, far)
+        assert (u_far[:, 0::2].abs() <= P3.tau_max).all()
+    assert u_far[:, 0::2].abs().max() == P3.tau_max  # saturated, clipped to the limit
+    c.act(x, tgt + 1e-3)
+    c.reset(2)
+    torch.testing.assert_close(c.act(x, tgt), u, rtol=0, atol=1e-12)
     c.reset(2)
     a = c.act_normalized(x, tgt)
     assert a.shape == (2, 6) and a.abs().max() <= 1

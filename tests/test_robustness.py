@@ -102,7 +102,12 @@ def test_tiny_sweep_well_formed(tmp_path):
                 assert r["rate"] == pytest.approx(r["k"] / 4)
                 assert 0.0 <= r["low"] <= r["rate"] <= r["high"] <= 1.0
                 assert r["high"] - r["low"] > 0.3  # 4 episodes: a wide interval
-            assert v["pooled"]["final_distance_mm"]["median"] >= 0
+            # one seed: the pooled figures are that seed's, from the same episodes (in mm)
+            fd, fd1 = v["pooled"]["final_distance_mm"], v["per_seed"]["1000"]["final_distance_mm"]
+            assert fd == pytest.approx(fd1, rel=1e-9)
+            miss = v["pooled"]["miss_final_distance_mm"]
+            n_miss = 4 - v["pooled"]["success"]["k"]
+            assert (miss is None) == (n_miss == 0) and (miss is None or miss["n"] == n_miss)
     assert (tmp_path / "fig.png").stat().st_size > 1000
     assert (tmp_path / "fig.pdf").stat().st_size > 1000
     # a supplementary run (another estimator gate) is stored inside the main file

@@ -151,3 +151,43 @@ def test_human_summary_plots_a_distillation_run(tmp_path):
     argv[0] = sys.executable
     subprocess.run(argv, cwd=ROOT, check=True, capture_output=True)
     assert (rd / "figures" / "distill.png").stat().st_size > 1000
+
+
+def _strings(o):
+    if isinstance(o, dict):
+        for v in o.values():
+            yield from _strings(v)
+    elif isinstance(o, list):
+        for v in o:
+            yield from _strings(v)
+    elif isinstance(o, str):
+        yield o
+
+
+def test_the_saved_config_holds_no_absolute_path(tmp_path):
+    """run_dir/config.yaml (the file copied beside a committed export as
+    models/<name>.config.yaml) names every path relative to the repository: given absolute
+    (run_dir, algo.dataset_in), they are written relative and still lead there; the export's
+    config_hash is the hash of that file; resuming with the same absolute paths is the same run."""
+    import os
+
+    from omegaconf import OmegaConf
+
+    from hybridrl.policy import config_hash, load_policy
+
+    _, d0 = run(tmp_path, "demos", ["algo=bc", "algo.demo_keep=all", "eval.final=false",
+                                    "eval.export=false"])
+    data = d0 / "data" / "round_0"
+    ov = ["algo=bc", f"algo.dataset_in={data}", "eval.final=false"]
+    s, d = run(tmp_path, "fit", ov)
+    assert os.path.isabs(s["run_dir"]) and os.path.isabs(str(data))  # given absolute
+    saved = OmegaConf.to_container(OmegaConf.load(d / "config.yaml"))
+    assert [v for v in _strings(saved) if os.path.isabs(v)] == []
+    assert (ROOT / saved["run_dir"]).resolve() == d.resolve()
+    assert (ROOT / saved["algo"]["dataset_in"]).resolve() == data.resolve()
+    h = config_hash(saved)
+    assert s["config_hash"] == h == load_policy(s["export"]["onnx"]).metadata["config_hash"]
+    assert train.portable_config({"a": ["/x/y", "rel/z", 3]}, "/x") == {"a": ["y", "rel/z", 3]}
+    cfg = config(TINY + ov + ["resume=true"])
+    cfg["run_dir"] = str(d)
+    train.run_pipeline(cfg, d, teacher_api=StandInAPI)  # no "differs from the run's"

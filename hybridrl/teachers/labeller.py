@@ -27,14 +27,17 @@ nothing is lost and nothing is labelled twice (completed chunks are kept by chun
 Interruption: local workers start with SIGINT ignored, so a Ctrl-C in a terminal (sent to the
 whole process group) reaches only the main process; its ``KeyboardInterrupt`` unwinds to
 ``close()`` (a ``with`` block or a ``finally``), which shuts the pool down and releases its
-semaphores.  A script that wants the same on SIGTERM turns it into ``KeyboardInterrupt``
-(``scripts/train.py`` does).
+semaphores.  Work that was still in flight (the interrupted ``label`` or ``start`` call's
+chunks) is abandoned: ``close()`` terminates those workers instead of waiting for them, since
+waiting means a worker still importing and building its teacher (tens of seconds from a fresh
+clone, more on a loaded machine) and then labelling every chunk already handed to it, and
+nobody reads those labels.  A script that wants the same on SIGTERM turns it into
+``KeyboardInterrupt`` (``scripts/train.py`` does).
 """
 
 from __future__ import annotations
 
 import multiprocessing
-import multiprocessing.context
 import os
 import signal
 import threading
@@ -73,37 +76,34 @@ def _sigint_ignored():
             signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # a pending SIGINT arrives here
 
 
-class _SpawnWorker(multiprocessing.context.SpawnProcess):
-    """A spawned worker that inherits SIGINT ignored (through exec; Python then installs no
-    KeyboardInterrupt handler), so that it is not interrupted while importing."""
+class _Pool(ProcessPoolExecutor):
+    """The local backend's executor: workers start with SIGINT ignored, and ``abandon``.
 
-    def start(self):
+    ``_spawn_process`` (CPython 3.11's hook, which starts one worker and records it in
+    ``_processes``) runs inside ``_sigint_ignored``: the worker inherits SIGINT ignored (through
+    fork, or exec for spawn; Python then installs no KeyboardInterrupt handler), so it is not
+    interrupted while importing, and a Ctrl-C meanwhile is raised in this process only once
+    the worker is recorded, so that ``abandon`` and ``shutdown`` know every worker there is.
+    """
+
+    def _spawn_process(self):
         with _sigint_ignored():
-            super().start()
+            super()._spawn_process()
 
-
-class _ForkWorker(multiprocessing.context.ForkProcess):
-    def start(self):
-        with _sigint_ignored():
-            super().start()
-
-
-class _SpawnContext(multiprocessing.context.SpawnContext):
-    Process = _SpawnWorker
-
-
-class _ForkContext(multiprocessing.context.ForkContext):
-    Process = _ForkWorker
-
-
-def _worker_context():
-    """The default start method's context, its workers started with SIGINT ignored."""
-    ctx = multiprocessing.get_context()  # what ProcessPoolExecutor takes by default
-    if isinstance(ctx, multiprocessing.context.SpawnContext):
-        return _SpawnContext()
-    if isinstance(ctx, multiprocessing.context.ForkContext):
-        return _ForkContext()
-    return ctx
+    def abandon(self) -> None:
+        """Shut down without the work in flight: every worker is terminated (SIGTERM; SIGKILL
+        after 5 s), pending calls are cancelled, and the executor's manager thread, which
+        sees the workers gone, fails the running futures and releases the queues."""
+        procs = list((self._processes or {}).values())
+        for p in procs:
+            if p.exitcode is None:
+                p.terminate()
+        self.shutdown(wait=True, cancel_futures=True)
+        for p in procs:  # joined already where the manager thread ran; here if it never started
+            p.join(5)
+            if p.exitcode is None:
+                p.kill()
+                p.join()
 
 
 def _init_worker(factory, slot=None, cpus=None, barrier=None):
@@ -222,6 +222,7 @@ class Labeller:
         self.max_restarts = int(max_restarts)
         self.pin = bool(pin) and hasattr(os, "sched_setaffinity")
         self._pool = None
+        self._busy = False  # a local call's chunks are in flight (set until it returns: close)
         self._barrier = None
         self._actors = None
         self._serial = None
@@ -236,9 +237,16 @@ class Labeller:
         self.close()
 
     def close(self):
+        """Shut the pool down (and Ray's actors).  Idle local workers are stopped in order; if
+        a call was interrupted with chunks still in flight, its workers are terminated instead
+        (module docstring, "Interruption")."""
         if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
+            pool, self._pool = self._pool, None
+            busy, self._busy = self._busy, False
+            if busy:
+                pool.abandon()
+            else:
+                pool.shutdown(wait=True, cancel_futures=True)
         if self._actors is not None:
             import ray
 
@@ -308,13 +316,12 @@ class Labeller:
         return done, 0
 
     def _new_pool(self):
-        ctx = _worker_context()
+        ctx = multiprocessing.get_context()  # what ProcessPoolExecutor takes by default
         cpus = sorted(os.sched_getaffinity(0)) if self.pin else None
         slot = ctx.Value("i", 0) if self.pin else None
         self._barrier = ctx.Barrier(self.workers)
-        return ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx,
-                                   initializer=_init_worker,
-                                   initargs=(self.factory, slot, cpus, self._barrier))
+        return _Pool(max_workers=self.workers, mp_context=ctx, initializer=_init_worker,
+                     initargs=(self.factory, slot, cpus, self._barrier))
 
     def start(self, x=None, q_goal=None, d_hat=None) -> float:
         """Start every worker and build its teacher now (not inside the first ``label`` call);
@@ -335,9 +342,11 @@ class Labeller:
         elif self.backend == "local":
             if self._pool is None:
                 self._pool = self._new_pool()
+            self._busy = True
             futs = [self._pool.submit(_start_worker, x, qg, d) for _ in range(self.workers)]
             for f in futs:
                 f.result()
+            self._busy = False
         else:  # ray: every actor created and given the warm-up rows
             import ray
 
@@ -352,6 +361,7 @@ class Labeller:
         while pending_ids:
             if self._pool is None:
                 self._pool = self._new_pool()
+            self._busy = True
             futs = {self._pool.submit(_label_chunk, cid, x[chunks[cid]], qg[chunks[cid]],
                                       self._kill, _rows(d, chunks[cid]), self._jac): cid
                     for cid in pending_ids}
@@ -374,6 +384,7 @@ class Labeller:
                     raise RuntimeError(f"labelling workers died {restarts} times in one call "
                                        f"(max_restarts={self.max_restarts})")
             pending_ids = [cid for cid in range(len(chunks)) if cid not in done]
+        self._busy = False
         return done, restarts
 
     def _ray_actors(self):
