@@ -236,6 +236,47 @@ def pipelines(root: Path) -> str:
     return "\n".join(out)
 
 
+# the AVX2 bound: each pipeline's fits at the AVX2 CPU's measured fp32 throughput, the rest
+# scaled by the two make runs' ratio of non-fit time (issue 22 item 3)
+FIT_BENCH_AVX2 = {2: "docs/bench_fit_n2_zen3.json", 3: "docs/bench_fit_n3_zen3.json"}
+GOAL_MIN = {2: 60, 3: 150}
+
+
+def _fit_seconds(s: dict, rate: float | None = None) -> float:
+    """Seconds a run's fits took (or would take at ``rate`` samples/s): train samples x epochs
+    over the fit's measured throughput, summed over its rounds."""
+    return sum(r["fit"]["train_samples"] * r["fit"]["epochs"] / (rate or r["fit"]["samples_per_s"])
+               for r in s.get("rounds", []) if r.get("fit"))
+
+
+def pipeline_bound(root: Path) -> str:
+    intel, avx2 = (_load(root, src) for src in MAKE_RUNS)
+    factor = ((avx2["wall_seconds"] - _fit_seconds(avx2))
+              / (intel["wall_seconds"] - _fit_seconds(intel)))
+    rows, cpu = [], _cpu(avx2.get("cpu"))
+    for label, src in PIPELINES:
+        s = _load(root, src)
+        n = int(s["arm"])
+        fb = _load(root, FIT_BENCH_AVX2[n])
+        rate = fb["fp32_samples_per_s"]
+        fit_i, wall = _fit_seconds(s), s["wall_seconds"]
+        fit_a = _fit_seconds(s, rate)
+        est = (wall - fit_i) * factor + fit_a
+        rows.append([label, _minsec(wall), f"{100 * fit_i / wall:.0f} %",
+                     f"{rate:,.0f} ({fb['widths']})", _minsec(fit_a), _minsec(est),
+                     f"{GOAL_MIN[n]} min", "**within**" if est <= 60 * GOAL_MIN[n] else "over"])
+    out = _table(["pipeline", "wall time (Intel, bf16 fits)", "fit share", f"fp32 fit, samples/s "
+                  f"on {cpu}, 2 threads", "its fits there", "bound there", "goal", ""], rows)
+    out += ["", f"An estimate from measurements, not a run: each pipeline's fits (train samples x "
+            f"epochs, from its summary) at the fp32 throughput `scripts/bench_fit.py --threads 2 "
+            f"--precisions fp32` measured on {cpu} (`{FIT_BENCH_AVX2[2]}`, `{FIT_BENCH_AVX2[3]}`), "
+            f"plus the rest of its wall time (demonstrations, labels, rollouts, evaluation) times "
+            f"{factor:.2f}, the ratio of the two `make run`s' non-fit time above (the same profile "
+            "on both CPUs; the Intel run predates the teacher's observer, so the ratio also "
+            "carries the observer's cost and overstates the CPU's share)."]
+    return "\n".join(out)
+
+
 # ---------------------------------------------------------------------------------------------
 # robust students (issue 21): the tables of scripts/experiments/robust_students.py
 # ---------------------------------------------------------------------------------------------
@@ -390,9 +431,13 @@ def _robust_block(rel: str, fn=robust_table):
 # ---------------------------------------------------------------------------------------------
 # plant, controllers, teacher
 # ---------------------------------------------------------------------------------------------
+# Intel Xeon (AMX), AMD EPYC Zen 1 (AVX2), AMD EPYC Zen 3 (AVX2)
+PLANT_RUNS = ("docs/bench_env_issue12.json", "docs/bench_env_avx2.json", "docs/bench_env_zen3.json")
+
+
 def plant_speed(root: Path) -> str:
     rows = []
-    for src in ("docs/bench_env_issue12.json", "docs/bench_env_avx2.json"):
+    for src in PLANT_RUNS:
         d = _load(root, src)
         cpu = _cpu(d.get("cpu"))
         if cpu == "not recorded":
@@ -400,21 +445,28 @@ def plant_speed(root: Path) -> str:
         mj = d["mujoco_rigid_steps_per_s"]
         for key, label in (("plant_eager", "eager `step`"), ("plant", "`compiled_step`")):
             sps = d[f"{key}_steps_per_s"]
-            rows.append([cpu, d["threads"], label, f"{sps:,.0f}",
+            # before the bench's fix: 4-step blocks, the eager step's blocks interleaved
+            method = (f"{d['block_steps']} steps, own pass" if "block_steps" in d
+                      else "4 steps, interleaved with eager")
+            rows.append([cpu, d["threads"], label, method, f"{sps:,.0f}",
                          f"{d.get(f'{key}_cpu_us_per_step', float('nan')):.1f}",
                          f"**{sps / mj:.2f}x**", f"{mj:,.0f} (MuJoCo {d['mujoco_version']})",
                          f"`{src}`"])
-    out = _table(["CPU", "threads", "path", "env steps/s (N = 3, B = 4096)", "CPU us per step",
+    out = _table(["CPU", "threads", "path", "timed blocks", "env steps/s (N = 3, B = 4096)",
+                  "CPU us per step",
                   "vs MuJoCo, same run", "MuJoCo rigid chain, steps/s", "source"], rows)
     out += ["", "`python scripts/bench_env.py --n 3 --batch 4096 --threads T --no-env`; MuJoCo "
             "steps the rigid chain alone (5 x 1 ms Euler per env step), the plant the whole "
-            "coupled model (20 substeps per 5 ms).  Goal: >= 2x MuJoCo and >= 200k env steps/s."]
+            "coupled model (20 substeps per 5 ms).  Goal: >= 2x MuJoCo and >= 200k env steps/s.  "
+            "*Timed blocks*: env steps per timed block and whether each plant step had its own "
+            "pass against MuJoCo; the older runs' 4-step blocks interleaved with the eager step "
+            "kept the compiled step at ~1.5 of 2 cores (`plant_cpu_per_wall` in the JSON)."]
     return "\n".join(out)
 
 
 MPC_RUNS = ("docs/run_summaries/bench_mpc_n3_quiet_scalar.json",
             "docs/run_summaries/bench_mpc_n3_quiet_scalar_rerun.json",
-            "docs/bench_mpc_avx2/bench_mpc_n3.json")
+            "docs/bench_mpc_avx2/bench_mpc_n3.json", "docs/bench_mpc_zen3/bench_mpc_n3.json")
 
 
 def mpc_latency(root: Path) -> str:
@@ -671,6 +723,39 @@ def rl_offline(root: Path) -> str:
     out += ["", "The paper: SAC fine-tuning falls to 14-15 %; TD3+BC is its open \"proper test\"."]
     return "\n".join(out)
 
+
+def fast_latency(root: Path) -> str:
+    """The plain students' cost per decision, ONNX Runtime against FastPolicy's one compiled
+    call, from ``bench_policy.py``'s JSON (issue 22's latency goals)."""
+    rows = []
+    cpus = set()
+    srcs = [s for s in FAST_BENCH if (Path(root) / s).is_file()]
+    for src in srcs:
+        d = _load(root, src)
+        cpus.add(_cpu(d.get("cpu")))
+        for r in d["bench_policy"]:
+            for f, v in r["files"].items():
+                if v.get("variant") or not f.endswith(".onnx"):
+                    continue
+                fast = v.get("fast")
+                rows.append([f"`{f}`", str(v["widths"]), f"{v['median_us']:.1f}",
+                             f"{fast['median_us']:.1f} / {fast['p95_us']:.1f}" if fast else "-",
+                             f"{v.get('fast_max_action_diff', float('nan')):.1e}" if fast else "-",
+                             f"{r['target_us']:g}",
+                             ("**met**" if v["best_us"] <= r["target_us"] else "not met")
+                             + f" ({v['best_way']})", f"`{src}`"])
+    out = _table(["file", "network", "ONNX Runtime, bound call (us)",
+                  "FastPolicy median / p95 (us)", "max action diff", "goal (us)",
+                  "goal, fastest way", "source"], rows)
+    out += ["", f"`python scripts/bench_policy.py policy=FILE`, one thread, batch 1, interleaved "
+            f"rounds; run on {', '.join(sorted(cpus)) or '-'}.  The students' closed-loop "
+            "success is the file's (the same network; `scripts/evaluate.py fast=true` settles "
+            "the same goals)."]
+    return "\n".join(out)
+
+
+FAST_BENCH = ("docs/bench_fast_n2.json", "docs/bench_fast_n3.json")
+
 # ---------------------------------------------------------------------------------------------
 # registry
 # ---------------------------------------------------------------------------------------------
@@ -701,6 +786,8 @@ BLOCKS = {
     "depth_ladder_n3_narrow": _table_md("docs/depth_ladder_n3_narrow.json",
                                         " (`scripts/experiments/depth_ladder.py`)"),
     "rq6": rq6,
+    "fast_latency": fast_latency,
+    "pipeline_bound": pipeline_bound,
     "calibration": calibration,
     "rq2": rq2,
     "narrow_stages": narrow_stages,

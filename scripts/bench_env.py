@@ -32,6 +32,7 @@ import argparse
 import json
 import os
 import statistics
+import sys
 import time
 
 import numpy as np
@@ -74,7 +75,11 @@ def _best_rate(fn, B, steps, repeats):
 
 
 def _steps_per_block(B):
-    return max(3, min(200, 20000 // B))
+    # at least ~1e5 env steps per timed block (24 steps at B = 4096, ~0.1-0.3 s): blocks of
+    # 20k env steps (4 steps at B = 4096, ~60 ms) measured each engine's per-block start-up
+    # (its worker threads waking, the other engine's caches) as much as its stepping, and
+    # moved the same code between 1.9x and 2.5x MuJoCo from run to run on a Zen 3 EPYC
+    return max(3, min(200, 100_000 // B))
 
 
 def _plant_fn(p, x0, u, compiled=False):
@@ -282,7 +287,7 @@ def main():
     ap.add_argument("--batch", type=int, default=4096)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--dtype", choices=("float32", "float64"), default="float32")
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=15)  # best-of: the machine is shared
     ap.add_argument("--no-env", action="store_true", help="time the plant only")
     ap.add_argument("--plant", choices=("both", "compiled", "eager"), default="both",
                     help="which plant step to time (compiled: plant.integrate.compiled_step, "
@@ -302,9 +307,11 @@ def main():
     p = presets(args.n)
     g = torch.Generator().manual_seed(0)
     batches = sorted(extra | {args.batch})
-    out = {"n": p.n, "threads": torch.get_num_threads(), "dtype": args.dtype, "dt_s": p.dt,
+    out = {"command": "python scripts/bench_env.py " + " ".join(sys.argv[1:]),
+           "n": p.n, "threads": torch.get_num_threads(), "dtype": args.dtype, "dt_s": p.dt,
            "substeps": p.substeps, "rigid_every": p.rigid_every, "batch": args.batch,
            "cpus": os.cpu_count(), "cpu": cpu_info(),
+           "block_steps": _steps_per_block(args.batch), "passes": "one per plant step",
            "load_avg_start": [round(v, 2) for v in os.getloadavg()]}
     try:
         import hybridrl.envs  # noqa: F401
@@ -321,7 +328,18 @@ def main():
     for kind, B, c in tqdm(jobs, desc="bench"):
         tag = "" if c == "compiled" else "_eager"
         if kind == "compare":
-            out.update(compare(p, B, dtype, args.repeats, g, args.threads, mujoco, plants))
+            # each plant step against MuJoCo in a pass of its own: interleaved with the eager
+            # step's blocks, the compiled step kept ~1.5 of 2 cores busy instead of 2 (two
+            # OpenMP runtimes, torch's and the one inductor's C++ links, handing the cores
+            # over), which is not how either runs in use; MuJoCo's figures are the first pass's
+            for i, c2 in enumerate(plants):
+                r = compare(p, B, dtype, args.repeats, g, args.threads, mujoco, (c2,))
+                out.update(r if i == 0 else {k: v for k, v in r.items() if "eager" in k})
+                if i > 0 and "mujoco_rigid_steps_per_s" in r:
+                    out[f"mujoco_rigid_steps_per_s_{c2}_pass"] = r["mujoco_rigid_steps_per_s"]
+            if len(plants) == 2:
+                out["ratio_compiled_over_eager"] = round(
+                    out["plant_steps_per_s"] / out["plant_eager_steps_per_s"], 3)
             for c2 in plants:
                 t2 = "" if c2 == "compiled" else "_eager"
                 out[f"steps_per_s{t2}_b{B}"] = out[f"plant{t2}_steps_per_s"]

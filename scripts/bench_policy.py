@@ -231,8 +231,13 @@ def bench_files(path: Path, repeats: int, warmup: int, rounds: int = 30, aoti: b
                     fp = None
                 if fp is not None:
                     x64 = xn[0].astype(np.float64)
-                    info[f.name]["fast_max_action_diff"] = float(np.abs(
-                        fp.step(x64) - lp.run_one(xn)[0]).max())
+                    # the largest action difference on 256 observations of a fifth of x's
+                    # scale (x itself saturates every action of these students at +-1, where
+                    # any two forward passes agree)
+                    X = 0.2 * torch.randn(256, D, generator=torch.Generator().manual_seed(1))
+                    info[f.name]["fast_max_action_diff"] = max(float(np.abs(
+                        fp.step(xi.astype(np.float64)) - lp.run_one(xi[None])[0]).max())
+                        for xi in X.numpy())
                     entries[f"{f.name} fast"] = lambda fp=fp: fp.step(x64)
         else:
             prog = lp.module
