@@ -203,7 +203,9 @@ def make_run(root: Path) -> str:
     out = _table(["CPU", "fit precision", f"student, settled ({n} goals, seed {seeds[0]})",
                   "coll.", "teacher, same goals", "wall time, whole pipeline", "summary"], rows)
     out += ["", "`make run` from a fresh clone (`scripts/train.py algo=dagger`, the default "
-            "profile); goal: >= 85 % in <= 15 min on a 2-core machine."]
+            "profile); goal: >= 85 % in <= 15 min on a 2-core machine.  A summary without a CPU "
+            "record (`make_run_default.json`) predates the CPU stamp and the teacher's "
+            "disturbance observer (issue 14): its teacher is not today's."]
     return "\n".join(out)
 
 
