@@ -613,6 +613,18 @@ def _valid(tp, meta, v) -> bool:
     return choices is None or v in choices
 
 
+def keys_help(schema) -> str:
+    """One line per key of a flat schema: ``name=DEFAULT  what it allows`` (a script's
+    ``--help``)."""
+    hints = typing.get_type_hints(schema)
+    rows = []
+    for f in dataclasses.fields(schema):
+        d = f.default if f.default is not dataclasses.MISSING else "(required)"
+        d = "null" if d is None else str(d).lower() if isinstance(d, bool) else d
+        rows.append(f"  {f.name}={d}".ljust(28) + f"  {describe(hints[f.name], f.metadata)}")
+    return "\n".join(rows)
+
+
 def describe(tp, meta) -> str:
     """What a key allows, in words: ``"an integer >= 1"``, ``"null (every core) or ..."``."""
     if "allowed" in meta:

@@ -20,13 +20,9 @@ import argparse
 import json
 import os
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -50,8 +46,7 @@ def main(argv=None) -> int:
     from hybridrl.config import compose
     from hybridrl.sysinfo import cpu_info
 
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from train import run_pipeline
+    from hybridrl.pipeline import CONF, run_pipeline
 
     with tempfile.TemporaryDirectory(prefix="bench_rl_") as tmp:
         overrides = [
@@ -62,7 +57,7 @@ def main(argv=None) -> int:
             "algo.init_random_frames=0", f"env.max_steps={a.max_steps}", "env.compile_plant=true",
             "eval.final=false", "eval.export=false", "eval.teacher=false",
             f"threads={a.threads}", f"run_dir={tmp}", "progress=true"]
-        cfg = compose(Path(__file__).resolve().parent.parent / "conf", overrides)
+        cfg = compose(CONF, overrides)
         load0 = [round(v, 2) for v in os.getloadavg()]
         t0, c0 = time.perf_counter(), time.process_time()
         summary = run_pipeline(cfg, tmp)

@@ -79,17 +79,6 @@ class RolloutDemoConfig:
     size: int = key(ge=100, le=1200, default=480)
 
 
-def _evaluate_script():
-    """``scripts/evaluate.py`` as a module (its ``parse`` / ``build`` construct the policy)."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("_evaluate_script",
-                                                  Path(__file__).resolve().parent / "evaluate.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def parse(argv) -> dict:
     """``key=value`` arguments -> the checked config (``ConfigError`` naming the key)."""
     cfg = parse_keys(argv, RolloutDemoConfig)
@@ -102,7 +91,8 @@ def parse(argv) -> dict:
 def build(cfg: dict):
     """(arm params, plant params, task, protocol policy, goal sampler, env kwargs, meta) as
     ``scripts/evaluate.py``'s ``build`` makes them for this policy and task."""
-    ev = _evaluate_script()
+    from hybridrl import evaluation as ev
+
     argv = [f"policy={cfg['policy']}", "threads=1"]
     if cfg["task"] is not None:
         argv.append(f"task={cfg['task']}")

@@ -24,15 +24,13 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 
+from hybridrl.algos.common import eval_student, fit_student, selection_fn
+from hybridrl.data import schema as S
+from hybridrl.eval.protocol import pooled
+from hybridrl.pipeline import build_context
+from hybridrl.policy import save_checkpoint
+
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT / "scripts"))
-
-from train import build_context  # noqa: E402
-
-from hybridrl.algos.common import eval_student, fit_student, selection_fn  # noqa: E402
-from hybridrl.data import schema as S  # noqa: E402
-from hybridrl.eval.protocol import pooled  # noqa: E402
-from hybridrl.policy import save_checkpoint  # noqa: E402
 
 # paper, Table "Three-segment arm" (widened task, pooled over seeds 1000 / 2000)
 PAPER_N3 = {2: "within the seed spread", 3: "94.2 % (final)", 4: "within the seed spread",

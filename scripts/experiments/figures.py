@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import matplotlib
@@ -466,11 +465,12 @@ def _cmd_hold(a):
     if a.json and Path(a.json).exists():
         data, source = json.loads(Path(a.json).read_text().strip().splitlines()[-1]), a.json
     elif a.run or not a.json:
-        sys.path.insert(0, str(ROOT / "scripts" / "experiments"))
         import contextlib
         import io
 
-        import hold_test
+        from hybridrl.scripts import load_script
+
+        hold_test = load_script("experiments/hold_test.py")
 
         with contextlib.redirect_stdout(io.StringIO()):
             data = hold_test.main(["--n", str(a.n)])

@@ -64,15 +64,14 @@ import torch
 from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT / "scripts"))
+from hybridrl.plant import presets, step
+from hybridrl.plant.linearize import equilibrium_state
+from hybridrl.policy import StudentActor, actor_from_onnx, export, load_policy
+from hybridrl.scripts import load_script
+from hybridrl.sysinfo import cpu_info
 
-import bench_mpc  # noqa: E402  (scripts/bench_mpc.py: sample_targets and the MPC benchmark)
-import bench_policy  # noqa: E402  (scripts/bench_policy.py: the students' latency targets)
-
-from hybridrl.plant import presets, step  # noqa: E402
-from hybridrl.plant.linearize import equilibrium_state  # noqa: E402
-from hybridrl.policy import StudentActor, actor_from_onnx, export, load_policy  # noqa: E402
-from hybridrl.sysinfo import cpu_info  # noqa: E402
+bench_mpc = load_script("bench_mpc.py")  # sample_targets and the MPC benchmark
+bench_policy = load_script("bench_policy.py")  # the students' latency targets
 from hybridrl.teachers.lqr import LQR  # noqa: E402
 from hybridrl.teachers.pid import DecoupledPID  # noqa: E402
 

@@ -38,9 +38,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT / "scripts"))
-
-from hybridrl import report  # noqa: E402
+from hybridrl import report
 
 # payload0.25@40: a pick-up in the middle of the motion (beyond the issue's list: most episodes
 # settle before step 100, about 80 steps in the mean, so that at step 100 meets fewer of them)
@@ -97,7 +95,7 @@ def _run(policy: str, condition: str, seed: int, episodes: int) -> dict:
     """One evaluate.py run in this worker (one thread)."""
     import torch
 
-    import evaluate as ev
+    from hybridrl import evaluation as ev
     from hybridrl.eval.protocol import SETTLED, evaluate
 
     torch.set_num_threads(1)
@@ -242,7 +240,7 @@ def main(argv=None):
             policy_keys(pth)
     except ValueError as err:
         ap.error(str(err))
-    import evaluate as ev
+    from hybridrl import evaluation as ev
     from hybridrl.config import ConfigError
     from hybridrl.sysinfo import cpu_info
 
