@@ -30,7 +30,10 @@ from omegaconf import OmegaConf
 
 from hybridrl.config import ConfigError, check_train, compose
 
-ROOT = Path(__file__).resolve().parent.parent  # the checkout (portable_config's paths)
+# the checkout (portable_config's paths are relative to it); for an installed (non-editable)
+# package, whose parent is site-packages, the working directory instead
+_HERE = Path(__file__).resolve().parent.parent
+ROOT = _HERE if (_HERE / "pyproject.toml").is_file() else Path.cwd()
 CONF = Path(__file__).resolve().parent / "conf"  # the config groups (``conf/`` links here)
 
 
