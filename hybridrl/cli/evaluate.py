@@ -39,7 +39,8 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from hybridrl.config import BadInput, refuse_bad_input
+from hybridrl.cli import run_main
+from hybridrl.config import BadInput, refuse_bad_input  # noqa: F401
 # the evaluation's parts live in hybridrl.evaluation (hybridrl.evaluate runs it from Python);
 # importable from the script as before (robust_students.py, rollout_demo.py, tests)
 from hybridrl.evaluation import (ARMS, _teacher_cfg, build, load, parse,  # noqa: F401
@@ -82,8 +83,4 @@ def main(argv=None):
 
 def entry() -> None:
     """``hybridrl-evaluate`` (``python scripts/evaluate.py``): bad input in one line, exit 2."""
-    try:
-        main()
-    except BadInput as err:
-        print(err, file=sys.stderr)
-        raise SystemExit(err.code) from None
+    run_main(main)

@@ -19,6 +19,7 @@ import sys
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from hybridrl.cli import run_main
 from hybridrl.config import BadInput, ConfigError, compose, debug, refuse_bad_input  # noqa: F401
 # the pipeline's parts, importable from the script as before (tests, experiment scripts)
 from hybridrl.pipeline import (CONF, EXTENDABLE, ROOT, build_context, human_summary,  # noqa: F401
@@ -72,8 +73,4 @@ def hydra_main(dcfg: DictConfig) -> None:
 
 def entry() -> None:
     """``hybridrl-train`` (``python scripts/train.py``): bad input in one line, exit 2."""
-    try:
-        main()
-    except BadInput as err:
-        print(err, file=sys.stderr)
-        raise SystemExit(err.code) from None
+    run_main(main)
