@@ -746,13 +746,26 @@ def fast_latency(root: Path) -> str:
                              f"{r['target_us']:g}",
                              ("**met**" if v["best_us"] <= r["target_us"] else "not met")
                              + f" ({v['best_way']})", f"`{src}`"])
+                short = Path(f).stem.replace("_student", "")
+                closed = [Path(root) / f"docs/run_summaries/fast_{short}_seed{sd}.json"
+                          for sd in (1000, 2000)]
+                run = Path(root) / "models" / f"{Path(f).stem}.run.json"
+                if all(c.is_file() for c in closed) and run.is_file():
+                    fast_k = [_load(root, str(c.relative_to(root)))["success"] for c in closed]
+                    ev = _load(root, str(run.relative_to(root)))["evaluation"]
+                    file_k = [ev[f"student_seed{sd}"]["success"] for sd in (1000, 2000)]
+                    rows[-1].append(", ".join(f"{a['k']}/{a['n']}" for a in fast_k)
+                                    + " (ONNX file: "
+                                    + ", ".join(f"{b['k']}/{b['n']}" for b in file_k) + ")")
+                else:
+                    rows[-1].append("-")
     out = _table(["file", "network", "ONNX Runtime, bound call (us)",
                   "FastPolicy median / p95 (us)", "max action diff", "goal (us)",
-                  "goal, fastest way", "source"], rows)
+                  "goal, fastest way", "source", "FastPolicy settled, seeds 1000, 2000"], rows)
     out += ["", f"`python scripts/bench_policy.py policy=FILE`, one thread, batch 1, interleaved "
-            f"rounds; run on {', '.join(sorted(cpus)) or '-'}.  The students' closed-loop "
-            "success is the file's (the same network; `scripts/evaluate.py fast=true` settles "
-            "the same goals)."]
+            f"rounds; run on {', '.join(sorted(cpus)) or '-'}.  Settled: `scripts/evaluate.py "
+            "policy=FILE fast=true episodes=500 seed=S` (`docs/run_summaries/fast_*.json`) beside "
+            "the ONNX file's own score on the same goals (`models/*.run.json`)."]
     return "\n".join(out)
 
 
