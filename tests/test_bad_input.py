@@ -137,16 +137,24 @@ def _run(args, tmp, env=None):
     ("train.py", ["fit.lr=abc"], "fit.lr"),
     ("evaluate.py", ["policy={d}/corrupt.onnx"], "corrupt.onnx"),
     ("export.py", ["bogus=1", "checkpoint=c.pt", "out=o"], "bogus"),
+    # a committed model is not overwritten unless told (its files are compared below)
+    ("export.py", ["policy={m}/n2_dagger_student_small.onnx", "out={m}/n2_dagger_student_small"],
+     "overwrite=true"),
+    ("quantize.py", ["policy={m}/n2_dagger_student_small.onnx", "variants=fp32_folded"],
+     "overwrite=true"),
+    ("quantize.py", ["policy={m}/n2_dagger_student_small.onnx", "episodes=0"], "episodes"),
 ])
 def test_a_user_sees_one_line_and_status_2(script, args, name, files, tmp_path):
     """The real command line: stderr is the one line, stdout is empty, Hydra made no dir."""
-    args = [a.format(d=files) for a in args]
+    args = [a.format(d=files, m=ROOT / "models") for a in args]
+    models = {f: f.stat().st_mtime_ns for f in (ROOT / "models").iterdir()}
     r = _run([str(ROOT / "scripts" / script), *args, f"hydra.run.dir={tmp_path}/hydra"]
              if script == "train.py" else [str(ROOT / "scripts" / script), *args], tmp_path)
     assert r.returncode == 2, r.stderr[-2000:]
     assert len(r.stderr.strip().splitlines()) == 1 and name in r.stderr, r.stderr[-2000:]
     assert "Traceback" not in r.stderr and r.stdout == ""
     assert not (tmp_path / "hydra").exists()
+    assert {f: f.stat().st_mtime_ns for f in (ROOT / "models").iterdir()} == models
 
 
 def test_debug_flag_on_the_command_line(tmp_path):

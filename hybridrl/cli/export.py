@@ -2,7 +2,7 @@
 
     python scripts/export.py checkpoint=runs/x/checkpoints/round_2.pt out=models/n2_student
     python scripts/export.py checkpoint=... out=... config=runs/x/config.yaml
-    python scripts/export.py policy=models/n2_student.onnx out=models/n2_student   # re-export
+    python scripts/export.py policy=models/n2_student.onnx out=models/n2_student overwrite=true
 
 Keys (``key=value``): ``checkpoint`` (a ``hybridrl.policy.save_checkpoint`` file) or ``policy``
 (an existing ONNX export of this project, whose weights and metadata are carried over: for
@@ -10,7 +10,8 @@ re-exporting a file whose checkpoint is gone, e.g. onto a newer export format), 
 path stem: writes ``<out>.pt2``, ``<out>.onnx``, ``<out>.json``), ``config`` (with
 ``checkpoint``: the run's resolved config; default: ``config.yaml`` two levels above the
 checkpoint, i.e. the run directory's), ``int8`` (``true``: also ``<out>_int8.onnx``, ONNX
-Runtime's dynamic int8 weights; default false).  The metadata (N, observation layout and
+Runtime's dynamic int8 weights; default false), ``overwrite`` (``true``: replace existing
+files at ``out``; default false: refused, so a committed model is not overwritten by accident).  The metadata (N, observation layout and
 options, encoding, action map, limits, config hash) is embedded in both files.  Prints one JSON
 object last; the re-export is checked to act as the source file does (max action difference on
 4,096 random observations in the JSON).
@@ -22,8 +23,9 @@ import json
 import sys
 from pathlib import Path
 
-KEYS = ("checkpoint", "policy", "out", "config", "int8")
-USAGE = "usage: export.py (checkpoint=PATH [config=PATH] | policy=FILE.onnx) out=STEM [int8=true]"
+KEYS = ("checkpoint", "policy", "out", "config", "int8", "overwrite")
+USAGE = ("usage: export.py (checkpoint=PATH [config=PATH] | policy=FILE.onnx) out=STEM "
+         "[int8=true] [overwrite=true]")
 
 
 def _refuse(msg: str):
@@ -42,8 +44,16 @@ def _parse(argv) -> dict:
         args[k] = v
     if "out" not in args or ("checkpoint" in args) == ("policy" in args):
         _refuse(f"give out= and exactly one of checkpoint= or policy=; {USAGE}")
-    if args.get("int8", "false").lower() not in ("true", "false"):
-        _refuse(f"int8={args['int8']!r}; allowed: true, false")
+    for k in ("int8", "overwrite"):
+        if args.get(k, "false").lower() not in ("true", "false"):
+            _refuse(f"{k}={args[k]!r}; allowed: true, false")
+    # the files export() writes: an existing one (a committed model) only with overwrite=true
+    suffixes = (".pt2", ".onnx", ".json") + (("_int8.onnx",)
+                                             if args.get("int8", "false").lower() == "true" else ())
+    there = [f"{args['out']}{x}" for x in suffixes if Path(f"{args['out']}{x}").exists()]
+    if there and args.get("overwrite", "false").lower() != "true":
+        _refuse(f"out={args['out']}: would overwrite {', '.join(there)}; give overwrite=true "
+                "to replace them")
     src = Path(args.get("checkpoint") or args["policy"])
     if not src.is_file():
         _refuse(f"{'checkpoint' if 'checkpoint' in args else 'policy'}={src}: no such file")

@@ -24,6 +24,8 @@ Keys (``key=value``):
   out_dir       where the variants go (default: beside the policy, ``<stem>_<variant>.onnx``)
   out           optional JSON report path
   repeats       single-decision timings per file (one thread, default 3000)
+  overwrite     true: replace existing variant files / report (default false: refused, so
+                a committed model is not overwritten by accident)
 
 Every variant and the float file are evaluated on the same goals (same seeds), timed on one
 thread on observations from the calibration rollouts (median and p95 of ``LoadedPolicy.run_one``,
@@ -49,7 +51,7 @@ DEFAULTS = {"policy": None, "variants": "int8_dynamic,int8_dynamic_inner,int8_st
                                       "int8_static_inner",
             "calib_goals": 256, "calib_seed": 70000, "calib_method": "minmax",
             "calib_obs": 4096, "episodes": 500, "seeds": "1000,2000", "max_drop": 0.5,
-            "out_dir": None, "out": None, "repeats": 3000}
+            "out_dir": None, "out": None, "repeats": 3000, "overwrite": "false"}
 ALL_VARIANTS = ("int8_dynamic", "int8_dynamic_inner", "int8_static", "int8_static_inner",
                 "fp32_folded")
 
@@ -94,6 +96,17 @@ def parse(argv) -> dict:
     p = Path(cfg["policy"])
     if not p.is_file() or p.suffix != ".onnx":
         _refuse(f"policy={p}: not an .onnx file")
+    if str(cfg["overwrite"]).lower() not in ("true", "false"):
+        _refuse(f"overwrite={cfg['overwrite']!r}; allowed: true, false")
+    cfg["overwrite"] = str(cfg["overwrite"]).lower() == "true"
+    # the files it writes (each variant beside the policy or in out_dir, the report): an
+    # existing one (a committed model) only with overwrite=true
+    out_dir = Path(cfg["out_dir"] or p.parent)
+    there = [str(f) for f in [out_dir / f"{p.stem}_{v}.onnx" for v in cfg["variants"]]
+             + ([Path(cfg["out"])] if cfg["out"] else []) if f.exists()]
+    if there and not cfg["overwrite"]:
+        _refuse(f"would overwrite {', '.join(there)}; give overwrite=true to replace them, or "
+                "out_dir= / out= elsewhere")
     return cfg
 
 
