@@ -157,6 +157,7 @@ def run_pipeline(cfg: dict, run_dir: str | Path, teacher_api=None) -> dict:
 
     from hybridrl.algos import ALGOS
     from hybridrl.algos.common import export_student, final_evaluation, write_json
+    from hybridrl.algos.runfiles import json_safe
     from hybridrl.policy import config_hash
     from hybridrl.sysinfo import cpu_info
 
@@ -217,24 +218,13 @@ def run_pipeline(cfg: dict, run_dir: str | Path, teacher_api=None) -> dict:
                              input_layout="[observation without its p_goal block, q_goal [2N]]")
             summary["export"] = export_student(ctx, kept, actor, extra)
         summary["wall_seconds"] = time.perf_counter() - t0
-        summary = _finite(summary)
+        summary = json_safe(summary)
         write_json(run_dir / "summary.json", summary)
     finally:
         ctx.writer.flush()
         ctx.writer.close()
         ctx.labeller.close()
     return summary
-
-
-def _finite(o):
-    """JSON-safe copy: non-finite floats become null (strict JSON has no NaN)."""
-    if isinstance(o, float):
-        return o if o == o and abs(o) != float("inf") else None
-    if isinstance(o, dict):
-        return {k: _finite(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_finite(v) for v in o]
-    return o
 
 
 def _headline(summary):

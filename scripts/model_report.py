@@ -15,28 +15,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 
 import torch
 from tqdm import tqdm
 
+from hybridrl.algos.runfiles import json_safe
 from hybridrl.plant import presets
 from hybridrl.plant import calibration as C
-
-
-def _clean(v):
-    """JSON-safe: NaN/inf -> None, tensors/numpy scalars -> float, recursive."""
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_clean(x) for x in v]
-    if isinstance(v, bool) or v is None or isinstance(v, str):
-        return v
-    if isinstance(v, int):
-        return v
-    v = float(v)
-    return v if math.isfinite(v) else None
 
 
 def main():
@@ -84,7 +70,7 @@ def main():
     out.update(C.holding_figures(p, q, q_above))
     out["paper"] = C.PAPER
     out["wall_s"] = time.time() - t0
-    print(json.dumps(_clean(out)))
+    print(json.dumps(json_safe(out)))
 
 
 if __name__ == "__main__":

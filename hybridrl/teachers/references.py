@@ -40,6 +40,7 @@ import torch
 from ..plant.kinematics import collision_report, joint_limits
 from ..plant.linearize import holding_inputs
 from ..plant.params import ArmParams
+from .ik import home  # noqa: F401  (q_0 [2N], the references' start; ik.home)
 
 DT = 0.005
 MARGIN = 0.10  # rad, the MPC's touching-angle margin
@@ -53,11 +54,6 @@ FIVE_LEG = {"ramp_s": 1.0, "hold_s": 0.5,
                      ((-1.20, -1.70, 1.00), (0.061, 0.073, 0.062)),
                      ((0.0, 0.0, 0.0), (0.060, 0.060, 0.060))]}
 BENCHMARKS = {"single_target": SINGLE_TARGET, "five_leg": FIVE_LEG}
-
-
-def home(p: ArmParams, dtype=torch.float64) -> torch.Tensor:
-    """q_0 [2N]: every joint at 0, every bellows at L_rest."""
-    return torch.tensor([0.0, p.L_rest] * p.n, dtype=dtype)
 
 
 def _waypoint(p: ArmParams, theta3, L3) -> list:

@@ -45,6 +45,7 @@ import torch
 import yaml
 from tqdm import tqdm
 
+from hybridrl.algos.runfiles import json_safe
 from hybridrl.envs.goals import GOAL_SAMPLERS
 from hybridrl.eval.metrics import rate
 from hybridrl.eval.protocol import (COLLISION, DIVERGED, EVAL_SEEDS, SETTLED, TIMEOUT,
@@ -135,19 +136,6 @@ def _pool(results):
     return out
 
 
-def _finite(obj):
-    """JSON-safe copy: non-finite floats as null."""
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if np.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj
-
-
 def run(policy_path, n: int, episodes: int, seeds, task: str = "raw", teacher_overrides=(),
         conditions=None, estimator_conditions=None, batch=None, max_steps: int = 500,
         progress: bool = True, threads: int | None = None, partial_out=None,
@@ -234,7 +222,7 @@ def run(policy_path, n: int, episodes: int, seeds, task: str = "raw", teacher_ov
             out["results"][name][cond] = {"per_seed": per_seed, "pooled": _pool(rs),
                                           "wall_s": time.perf_counter() - t_c}
             if partial_out:
-                Path(partial_out).write_text(json.dumps(_finite({**out, "partial": True}),
+                Path(partial_out).write_text(json.dumps(json_safe({**out, "partial": True}),
                                                         indent=1))
     bar.close()
     if teacher_from is not None:
@@ -463,12 +451,12 @@ def main(argv=None):
         res["note"] = a.note
     if a.append_to:
         main_res = json.loads(Path(a.append_to).read_text())
-        sup = _finite({k: v for k, v in res.items() if k not in ("paper", "paper_text")})
+        sup = json_safe({k: v for k, v in res.items() if k not in ("paper", "paper_text")})
         sup["label"] = a.note or " ".join(a.estimator_cfg) or "supplementary"
         main_res.setdefault("supplementary", []).append(sup)
         res = main_res
     res["table_md"] = table(res)
-    res = _finite(res)
+    res = json_safe(res)
     if a.append_to:
         a.out = a.append_to
     if a.plot:

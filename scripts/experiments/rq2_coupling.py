@@ -45,6 +45,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from hybridrl.algos.runfiles import json_safe
 from hybridrl.plant import calibration as C
 from hybridrl.plant import coupling as K
 from hybridrl.plant import presets
@@ -351,8 +352,8 @@ def main(argv=None):
         "wall_s": time.time() - t0,
     }
     pathlib.Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-    pathlib.Path(a.json).write_text(json.dumps(_clean(out), indent=1) + "\n")
-    print(json.dumps(_clean(out)))
+    pathlib.Path(a.json).write_text(json.dumps(json_safe(out), indent=1) + "\n")
+    print(json.dumps(json_safe(out)))
     return out
 
 
@@ -364,17 +365,6 @@ def _cpu_name() -> str:
     except OSError:
         pass
     return platform.machine()
-
-
-def _clean(v):
-    """JSON-safe: NaN/inf -> None, recursive."""
-    if isinstance(v, dict):
-        return {str(k): _clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_clean(x) for x in v]
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    return v
 
 
 if __name__ == "__main__":
