@@ -53,6 +53,7 @@ from hybridrl.plant.params import presets
 from hybridrl.plant.scalar import scalar_step
 from hybridrl.sysinfo import cpu_info
 from hybridrl.teachers.mpc import TwoTimescaleMPC
+from hybridrl.timing import median_p95
 
 
 def sample_targets(p, n_targets: int, gen: torch.Generator, margin: float = 0.25):
@@ -98,8 +99,8 @@ def _stats(v):
     v = v[np.isfinite(v)]
     if v.size == 0:
         return dict(n=0)
-    return dict(n=int(v.size), median_ms=float(np.median(v)), p95_ms=float(np.percentile(v, 95)),
-                mean_ms=float(v.mean()), max_ms=float(v.max()))
+    return dict(n=int(v.size), **median_p95(v, 1.0, "ms"), mean_ms=float(v.mean()),
+                max_ms=float(v.max()))
 
 
 def main():

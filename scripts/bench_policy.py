@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from hybridrl.sysinfo import cpu_info
+from hybridrl.timing import median_p95
 
 TARGET_US = {2: 10.0, 3: 100.0}  # issue 13's goals (the paper: 180 and 320 us)
 # issue 21: one decision of a robust (stateful) policy, observer included
@@ -95,8 +96,7 @@ def bench(actor, stem, repeats, warmup, meta):
 
 
 def _stats_us(fn, x, repeats, warmup) -> dict:
-    ts = _samples_ns(lambda: fn(x), repeats, warmup)
-    return {"median_us": float(np.median(ts) / 1e3), "p95_us": float(np.percentile(ts, 95) / 1e3)}
+    return median_p95(_samples_ns(lambda: fn(x), repeats, warmup), 1e3, "us")
 
 
 def _samples_ns(fn, repeats, warmup, pre=None) -> np.ndarray:
@@ -294,8 +294,7 @@ def bench_files(path: Path, repeats: int, warmup: int, rounds: int = 30, aoti: b
     base_med = float(np.median(np.concatenate(base)) / 1e3) if base else None
     for k in entries:
         ts = np.concatenate(samples[k])
-        r = {"median_us": float(np.median(ts) / 1e3), "p95_us": float(np.percentile(ts, 95) / 1e3),
-             "round_medians_us": round_medians[k]}
+        r = {**median_p95(ts, 1e3, "us"), "round_medians_us": round_medians[k]}
         if base_med:
             r["speedup_vs_float_onnx"] = base_med / r["median_us"]
         fname = k.split(" ")[0]
@@ -401,8 +400,7 @@ def bench_robust(path: Path, repeats: int, warmup: int, rounds: int = 30,
            "entries": {}}
     for k, ts in samples.items():
         ts = np.concatenate(ts)
-        out["entries"][k] = {"median_us": float(np.median(ts) / 1e3),
-                             "p95_us": float(np.percentile(ts, 95) / 1e3), "calls": len(ts)}
+        out["entries"][k] = {**median_p95(ts, 1e3, "us"), "calls": len(ts)}
     best = min((STEP, f"{stem.name}.onnx"), key=lambda k: out["entries"][k]["median_us"])
     target = TARGET_ROBUST_US.get(n, 1e18)
     out.update(target_us=TARGET_ROBUST_US.get(n), best_entry=best,

@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from tqdm import tqdm
+from hybridrl.timing import median_p95
 
 PROG = "quantize.py"
 DEFAULTS = {"policy": None, "variants": "int8_dynamic,int8_dynamic_inner,int8_static,"
@@ -136,7 +137,7 @@ def _timing(lp, obs: np.ndarray, repeats: int) -> dict:
         t0 = time.perf_counter_ns()
         lp.run_one(x)
         ts[i] = time.perf_counter_ns() - t0
-    return {"median_us": float(np.median(ts) / 1e3), "p95_us": float(np.percentile(ts, 95) / 1e3)}
+    return median_p95(ts, 1e3, "us")
 
 
 def main(argv=None):

@@ -63,17 +63,18 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-ROOT = Path(__file__).resolve().parents[2]
 from hybridrl.plant import presets, step
 from hybridrl.plant.linearize import equilibrium_state
 from hybridrl.policy import StudentActor, actor_from_onnx, export, load_policy
 from hybridrl.scripts import load_script
 from hybridrl.sysinfo import cpu_info
+from hybridrl.teachers.lqr import LQR
+from hybridrl.teachers.pid import DecoupledPID
+from hybridrl.timing import median_p95
 
+ROOT = Path(__file__).resolve().parents[2]
 bench_mpc = load_script("bench_mpc.py")  # sample_targets and the MPC benchmark
 bench_policy = load_script("bench_policy.py")  # the students' latency targets
-from hybridrl.teachers.lqr import LQR  # noqa: E402
-from hybridrl.teachers.pid import DecoupledPID  # noqa: E402
 
 CONTROL_STEP_MS = 5.0
 MPC_CADENCE_MS = 20.0
@@ -96,12 +97,10 @@ PAPER = {
 
 def stats(wall_ns, cpu_ns=None) -> dict:
     """{"n", "median_ms", "p95_ms"[, "cpu_median_ms", "cpu_p95_ms"]} of samples in ns."""
-    w = np.asarray(wall_ns, dtype=float) / 1e6
-    out = {"samples": int(w.size), "median_ms": float(np.median(w)),
-           "p95_ms": float(np.percentile(w, 95))}
+    out = {"samples": int(np.size(wall_ns)), **median_p95(wall_ns, 1e6, "ms")}
     if cpu_ns is not None:
-        c = np.asarray(cpu_ns, dtype=float) / 1e6
-        out.update(cpu_median_ms=float(np.median(c)), cpu_p95_ms=float(np.percentile(c, 95)))
+        c = median_p95(cpu_ns, 1e6, "ms")
+        out.update(cpu_median_ms=c["median_ms"], cpu_p95_ms=c["p95_ms"])
     return out
 
 
