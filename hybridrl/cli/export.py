@@ -34,14 +34,12 @@ def _refuse(msg: str):
 
 
 def _parse(argv) -> dict:
-    args = {}
-    for a in argv:
-        if "=" not in a:
-            _refuse(f"argument {a!r} is not key=value; {USAGE}")
-        k, v = a.split("=", 1)
-        if k not in KEYS:
-            _refuse(f"unknown key {k!r}; allowed: {', '.join(KEYS)}")
-        args[k] = v
+    from hybridrl.config import ConfigError, key_values
+
+    try:
+        args = key_values(argv, KEYS, USAGE)
+    except ConfigError as err:
+        _refuse(str(err))
     if "out" not in args or ("checkpoint" in args) == ("policy" in args):
         _refuse(f"give out= and exactly one of checkpoint= or policy=; {USAGE}")
     for k in ("int8", "overwrite"):

@@ -65,14 +65,12 @@ def _refuse(msg):
 def parse(argv) -> dict:
     from hybridrl.quantize import CALIB_METHODS
 
-    cfg = dict(DEFAULTS)
-    for a in argv:
-        if "=" not in a:
-            _refuse(f"argument {a!r} is not key=value; keys: {', '.join(DEFAULTS)}")
-        k, v = a.split("=", 1)
-        if k not in DEFAULTS:
-            _refuse(f"unknown key {k!r}; allowed: {', '.join(DEFAULTS)}")
-        cfg[k] = v
+    from hybridrl.config import ConfigError, key_values
+
+    try:
+        cfg = {**DEFAULTS, **key_values(argv, DEFAULTS, f"keys: {', '.join(DEFAULTS)}")}
+    except ConfigError as err:
+        _refuse(str(err))
     for k in ("calib_goals", "calib_seed", "calib_obs", "episodes", "repeats"):
         try:
             cfg[k] = int(cfg[k])
