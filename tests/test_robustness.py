@@ -86,10 +86,9 @@ def test_teacher_config_reads_yaml_and_checks_keys():
 @pytest.mark.skipif(not STUDENT.exists(), reason="no exported N=2 student")
 def test_tiny_sweep_well_formed(tmp_path):
     out = tmp_path / "rob.json"
-    res = rob.main(["--policy", str(STUDENT), "--n", "2", "--episodes", "4", "--seeds", "1000",
-                    "--conditions", "nominal,payload0.25", "--estimator-conditions", "payload0.25",
-                    "--max-steps", "40", "--out", str(out), "--plot",
-                    "--plot-stem", str(tmp_path / "fig")])
+    res = rob.main([f"policy={STUDENT}", "arm=n2", "episodes=4", "seeds=[1000]",
+                    "conditions=[nominal,payload0.25]", "estimator_conditions=[payload0.25]",
+                    "max_steps=40", f"out={out}", "plot=true", f"plot_stem={tmp_path / 'fig'}"])
     saved = json.loads(out.read_text())
     assert saved["results"].keys() == {"student", "teacher", "teacher_estimator"}
     assert set(saved["results"]["teacher_estimator"]) == {"payload0.25"}
@@ -111,10 +110,9 @@ def test_tiny_sweep_well_formed(tmp_path):
     assert (tmp_path / "fig.png").stat().st_size > 1000
     assert (tmp_path / "fig.pdf").stat().st_size > 1000
     # a supplementary run (another estimator gate) is stored inside the main file
-    rob.main(["--policy", str(STUDENT), "--n", "2", "--episodes", "2", "--seeds", "1000",
-              "--conditions", "none", "--estimator-conditions", "payload0.25",
-              "--estimator-cfg", "gate_radius=0.06", "--max-steps", "20",
-              "--append-to", str(out), "--note", "gate 0.06 m"])
+    rob.main([f"policy={STUDENT}", "arm=n2", "episodes=2", "seeds=[1000]", "conditions=[]",
+              "estimator_conditions=[payload0.25]", "estimator_cfg=[gate_radius=0.06]",
+              "max_steps=20", f"append_to={out}", "note=gate 0.06 m"])
     saved2 = json.loads(out.read_text())
     assert saved2["results"] == saved["results"]
     sup = saved2["supplementary"][0]
@@ -124,13 +122,13 @@ def test_tiny_sweep_well_formed(tmp_path):
     assert "gate 0.06 m" in saved2["table_md"]
     # --teacher-from: only the student is re-run, the teacher rows are carried over verbatim
     out3 = tmp_path / "rob3.json"
-    rob.main(["--policy", str(STUDENT), "--n", "2", "--episodes", "4", "--seeds", "1000",
-              "--conditions", "nominal,payload0.25", "--max-steps", "40",
-              "--teacher-from", str(out), "--out", str(out3)])
+    rob.main([f"policy={STUDENT}", "arm=n2", "episodes=4", "seeds=[1000]",
+              "conditions=[nominal,payload0.25]", "max_steps=40", f"teacher_from={out}",
+              f"out={out3}"])
     saved3 = json.loads(out3.read_text())
     assert saved3["results"]["teacher"] == saved2["results"]["teacher"]
     assert saved3["results"]["student"]["nominal"]["pooled"]["success"] == \
         saved["results"]["student"]["nominal"]["pooled"]["success"]
     with pytest.raises(ValueError, match="does not match"):
-        rob.main(["--policy", str(STUDENT), "--n", "2", "--episodes", "3", "--seeds", "1000",
-                  "--conditions", "nominal", "--max-steps", "40", "--teacher-from", str(out)])
+        rob.main([f"policy={STUDENT}", "arm=n2", "episodes=3", "seeds=[1000]",
+                  "conditions=[nominal]", "max_steps=40", f"teacher_from={out}"])

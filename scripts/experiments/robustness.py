@@ -16,29 +16,31 @@ Per policy, condition and seed: settled success, collisions and divergence with 
 intervals, steps to settle and the final distance; pooled over the seeds; plus the final
 distance of the misses (paper: every teacher miss ends 10 to 32 mm from the goal).
 
-    python scripts/experiments/robustness.py --policy models/n2_dagger_student.pt2 --n 2 \\
-        --episodes 200 --seeds 1000 2000 --teacher-cfg ik_starts=yaw \\
-        --estimator-conditions payload0.25,mass1.4 --out docs/robustness_n2.json --plot
+    python scripts/experiments/robustness.py policy=models/n2_dagger_student.pt2 arm=n2 \\
+        episodes=200 seeds=[1000,2000] teacher_cfg=[ik_starts=yaw] \\
+        estimator_conditions=[payload0.25,mass1.4] out=docs/robustness_n2.json plot=true
 
 Conditions are ``nominal``, ``massX`` (plant masses and inertias times X) and ``payloadX``
-(X kg at the end effector).  ``--teacher-cfg key=value`` overrides the teacher config read
+(X kg at the end effector).  ``teacher_cfg=[key=value,...]`` overrides the teacher config read
 from ``conf/teacher/<name>.yaml`` (keys: hybridrl/teachers/goal_teacher.py); the
 estimator-gated teacher (``estimator=true`` on top of that config) runs at
-``--estimator-conditions`` ("none" to skip; ``--estimator-cfg key=value`` for it alone, e.g.
-``gate_radius=0.06``).  ``--append-to JSON`` stores a run in that file's ``supplementary``
-list (the figure and table then show it beside the main run).  ``--plot`` writes
-``--plot-stem``.{png,pdf} (default under ``outputs/figures/``; ``--plot-only JSON...`` redraws from saved results;
+``estimator_conditions`` (``[]`` to skip; ``estimator_cfg=[key=value]`` for it alone, e.g.
+``[gate_radius=0.06]``).  ``append_to=JSON`` stores a run in that file's ``supplementary``
+list (the figure and table then show it beside the main run).  ``plot=true`` writes
+``plot_stem``.{png,pdf} (default under ``outputs/figures/``; ``plot_only=[JSON,...]`` redraws
+from saved results; a committed file is replaced only with ``overwrite=true``;
 ``plot_robustness`` is callable by other scripts).  Prints one JSON object last.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import shlex
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import torch
@@ -46,6 +48,10 @@ import yaml
 from tqdm import tqdm
 
 from hybridrl.algos.runfiles import json_safe
+from hybridrl.cli import run_main
+from hybridrl.cli.args import (arm, arm_n, creatable, existing_file, existing_files, key, parse,
+                               refuse_committed, seeds)
+from hybridrl.config import ConfigError
 from hybridrl.envs.goals import GOAL_SAMPLERS
 from hybridrl.eval.metrics import rate
 from hybridrl.eval.protocol import (COLLISION, DIVERGED, EVAL_SEEDS, SETTLED, TIMEOUT,
@@ -58,6 +64,7 @@ from hybridrl.teachers.perturb import parse_condition, plant_for
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_CONDITIONS = "nominal,mass1.2,mass1.4,payload0.10,payload0.25"
 TASKS = ("raw", "narrow", "widened")
+PROG = "robustness.py"
 
 # The figures the paper's text states (success, %); the figure itself is not in the source.
 # N = 2 nominal: "MPC teacher / student, identical goals 95.0 / 92.4 %" (Table "Two-segment arm").
@@ -111,6 +118,20 @@ def teacher_config(overrides, name: str = "mpc") -> dict:
         raise ValueError(f"unknown teacher key(s) {sorted(unknown)}; allowed: {sorted(known)}")
     cfg.update(over)
     return cfg
+
+
+def _conditions(v) -> str | None:
+    for c in v:
+        try:
+            parse_condition(c)
+        except ValueError as err:
+            return str(err)
+    return None
+
+
+def _overrides(v) -> str | None:
+    bad = [kv for kv in v if "=" not in str(kv)]
+    return f"{bad[0]!r} is not key=value" if bad else None
 
 
 def _pool(results):
@@ -400,74 +421,88 @@ def table(res: dict) -> str:
     return "\n".join(lines)
 
 
+@dataclass
+class Keys:
+    policy: Optional[str] = key(check=existing_file, null="none: plot_only only",
+                                allowed="the path of an exported student (.pt2 / .onnx / .json)",
+                                default=None)
+    arm: str = arm("n2")
+    episodes: int = key(ge=1, default=200)
+    seeds: list[int] = seeds(EVAL_SEEDS)
+    task: str = key(choices=TASKS, default="raw")
+    teacher_cfg: list[str] = key(check=_overrides, default=[])
+    conditions: list[str] = key(check=_conditions, default=DEFAULT_CONDITIONS.split(","))
+    estimator_conditions: list[str] = key(check=_conditions, default=["payload0.25", "mass1.4"])
+    estimator_cfg: list[str] = key(check=_overrides, default=[])
+    append_to: Optional[str] = key(check=existing_file, null="no", default=None)
+    batch: Optional[int] = key(ge=1, null="every episode at once", default=None)
+    max_steps: int = key(ge=1, default=500)
+    out: Optional[str] = key(check=creatable, null="no file", default=None)
+    plot: bool = key(default=False)
+    plot_stem: str = key(check=creatable, default=str(ROOT / "outputs" / "figures" / "robustness"))
+    plot_only: Optional[list[str]] = key(check=existing_files, length=(1, None),
+                                         null="run the sweep", default=None)
+    note: Optional[str] = key(default=None)
+    teacher_from: Optional[str] = key(check=existing_file, null="run the teacher", default=None)
+    overwrite: bool = key(default=False)
+
+
+def _check(cfg: dict) -> None:
+    if cfg["policy"] is None and not cfg["plot_only"]:
+        raise ConfigError("policy=null: needs the path of an exported student (unless "
+                          "plot_only=[JSON,...])")
+    for name in ("teacher_cfg", "estimator_cfg"):
+        try:
+            teacher_config([*cfg["teacher_cfg"], *cfg[name]])
+        except ValueError as err:
+            raise ConfigError(f"{name}={cfg[name]!r}: {err}") from None
+    if cfg["plot"] or cfg["plot_only"]:
+        refuse_committed(cfg, "plot_stem", *(cfg["plot_stem"] + s for s in (".png", ".pdf")))
+    if not cfg["plot_only"]:
+        refuse_committed(cfg, "out", cfg["out"])
+        refuse_committed(cfg, "append_to", cfg["append_to"])
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--policy", default=None, help="exported student (.pt / .onnx / .json)")
-    ap.add_argument("--n", type=int, default=2)
-    ap.add_argument("--episodes", type=int, default=200, help="episodes per seed")
-    ap.add_argument("--seeds", type=int, nargs="+", default=list(EVAL_SEEDS))
-    ap.add_argument("--task", default="raw", choices=TASKS)
-    ap.add_argument("--teacher-cfg", nargs="*", default=[], metavar="KEY=VALUE")
-    ap.add_argument("--conditions", default=DEFAULT_CONDITIONS)
-    ap.add_argument("--estimator-conditions", default="payload0.25,mass1.4",
-                    help="conditions for the estimator-gated teacher ('none' to skip)")
-    ap.add_argument("--estimator-cfg", nargs="*", default=[], metavar="KEY=VALUE",
-                    help="overrides for the estimator-gated teacher only (e.g. gate_radius=0.06)")
-    ap.add_argument("--append-to", default=None, metavar="JSON",
-                    help="store this run in JSON's 'supplementary' list (labelled by --note) "
-                         "instead of writing --out; --plot then redraws from that file")
-    ap.add_argument("--batch", type=int, default=None, help="envs stepped at once")
-    ap.add_argument("--max-steps", type=int, default=500, help="episode length (protocol: 500)")
-    ap.add_argument("--out", default=None, help="JSON file for the result")
-    ap.add_argument("--plot", action="store_true", help="write the figure at --plot-stem")
-    ap.add_argument("--plot-stem", default=str(ROOT / "outputs" / "figures" / "robustness"),
-                    help="figure path without suffix (the committed one, docs/figures/robustness, "
-                         "is drawn by scripts/report.py)")
-    ap.add_argument("--plot-only", nargs="+", default=None, metavar="JSON",
-                    help="redraw the plot from saved result files and exit")
-    ap.add_argument("--note", default=None, help="free text stored in the JSON (e.g. scale)")
-    ap.add_argument("--teacher-from", default=None, metavar="JSON",
-                    help="reuse the teacher rows of an earlier run on the same goals "
-                         "(same n, task, seeds, episodes, batch, max steps): student only")
-    a = ap.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    a = parse(PROG, Keys, argv, __doc__, _check)
+    if a is None:
+        return None
     torch.set_num_threads(1)
-    if a.plot_only:
-        res = [json.loads(Path(f).read_text()) for f in a.plot_only]
-        paths = plot_robustness(res, a.plot_stem)
+    if a["plot_only"]:
+        res = [json.loads(Path(f).read_text()) for f in a["plot_only"]]
+        paths = plot_robustness(res, a["plot_stem"])
         print(json.dumps({"figures": paths}))
         return {"figures": paths}
-    if a.policy is None:
-        ap.error("--policy is required (unless --plot-only)")
-    res = run(a.policy, a.n, a.episodes, a.seeds, a.task, a.teacher_cfg,
-              parse_conditions(a.conditions), parse_conditions(a.estimator_conditions),
-              batch=a.batch, max_steps=a.max_steps,
-              partial_out=None if a.append_to else a.out, estimator_overrides=a.estimator_cfg,
-              teacher_from=json.loads(Path(a.teacher_from).read_text()) if a.teacher_from
+    out = a["out"]
+    res = run(a["policy"], arm_n(a["arm"]), a["episodes"], a["seeds"], a["task"],
+              a["teacher_cfg"], a["conditions"], a["estimator_conditions"],
+              batch=a["batch"], max_steps=a["max_steps"],
+              partial_out=None if a["append_to"] else out, estimator_overrides=a["estimator_cfg"],
+              teacher_from=json.loads(Path(a["teacher_from"]).read_text()) if a["teacher_from"]
               else None)
-    res["command"] = "python scripts/experiments/robustness.py " + shlex.join(
-        sys.argv[1:] if argv is None else argv)
-    if a.note:
-        res["note"] = a.note
-    if a.append_to:
-        main_res = json.loads(Path(a.append_to).read_text())
+    res["command"] = "python scripts/experiments/robustness.py " + shlex.join(argv)
+    if a["note"]:
+        res["note"] = a["note"]
+    if a["append_to"]:
+        main_res = json.loads(Path(a["append_to"]).read_text())
         sup = json_safe({k: v for k, v in res.items() if k not in ("paper", "paper_text")})
-        sup["label"] = a.note or " ".join(a.estimator_cfg) or "supplementary"
+        sup["label"] = a["note"] or " ".join(a["estimator_cfg"]) or "supplementary"
         main_res.setdefault("supplementary", []).append(sup)
         res = main_res
     res["table_md"] = table(res)
     res = json_safe(res)
-    if a.append_to:
-        a.out = a.append_to
-    if a.plot:
-        res["figures"] = plot_robustness(res, a.plot_stem)
-    if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps(res, indent=1))
+    if a["append_to"]:
+        out = a["append_to"]
+    if a["plot"]:
+        res["figures"] = plot_robustness(res, a["plot_stem"])
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(json.dumps(res, indent=1))
     print(res["table_md"], file=sys.stderr)
     print(json.dumps(res))
     return res
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)
