@@ -28,7 +28,7 @@ def test_campaign_steps_and_diagnosed_region(tmp_path):
     assert hard[-1] == "labeller.backend=ray"
     assert "budget.demo_episodes=3400" in [c for n, _, c in camp.steps(tmp_path, "paper", [])][0]
     hist = cmds["estimator teacher distilled into history students"]
-    assert str(tmp_path / "robustness_n3.json") in hist and hist[-2:] == ["--",
-                                                                          "labeller.backend=ray"]
+    assert f"teacher_from={tmp_path / 'robustness_n3.json'}" in hist
+    assert hist[-1] == 'train=["labeller.backend=ray"]'
     assert names.index("robustness of the final student") < \
         names.index("estimator teacher distilled into history students")

@@ -33,7 +33,7 @@ def test_the_teacher_is_a_policy_spec_and_skips_the_sensor_noise_conditions():
     cfg = ev.parse([*keys, *rs.condition_keys("payload0.25+mass1.4")])
     assert cfg["policy"] == "teacher" and cfg["payload"] == 0.25
     for bad in ("teacher:n2", "teacher-n2-raw", "models/no_such_file.onnx"):
-        with pytest.raises(ValueError, match="--policies"):
+        with pytest.raises(ValueError, match="policies"):
             rs.policy_keys(bad)
     assert not rs.applies("teacher:n2:raw", "payload0.25+noise1")  # the teacher reads the plant
     assert rs.applies("teacher:n2:raw", "payload0.25@100")
@@ -43,8 +43,8 @@ def test_the_teacher_is_a_policy_spec_and_skips_the_sensor_noise_conditions():
 def test_a_small_run_scores_the_file_and_the_table_marks_a_miss(tmp_path):
     student = str(ROOT / "models" / "n2_dagger_student_small.onnx")
     out = tmp_path / "rs.json"
-    rs.main(["--policies", student, "--conditions", "nominal,payload0.25", "--seeds", "1000",
-             "--episodes", "6", "--jobs", "1", "--out", str(out)])
+    rs.main([f"policies=[{student}]", "conditions=[nominal,payload0.25]", "seeds=[1000]",
+             "episodes=6", "jobs=1", f"out={out}"])
     data = json.loads(out.read_text())
     assert [(r["condition"], r["seed"]) for r in data["runs"]] == [("nominal", 1000),
                                                                    ("payload0.25", 1000)]
@@ -52,8 +52,8 @@ def test_a_small_run_scores_the_file_and_the_table_marks_a_miss(tmp_path):
     assert r["command"].endswith("payload=0.25") and r["episodes"] == 6
     assert len(r["miss_final_dist_mm"]) == 6 - r["success"]["k"]
     # the same run again skips what the file holds (resumable)
-    rs.main(["--policies", student, "--conditions", "nominal,payload0.25", "--seeds", "1000",
-             "--episodes", "6", "--jobs", "1", "--out", str(out)])
+    rs.main([f"policies=[{student}]", "conditions=[nominal,payload0.25]", "seeds=[1000]",
+             "episodes=6", "jobs=1", f"out={out}"])
     assert len(json.loads(out.read_text())["runs"]) == 2
     # relabelled as a robust policy, a success under the goal is marked
     for r in data["runs"]:
@@ -65,7 +65,7 @@ def test_a_small_run_scores_the_file_and_the_table_marks_a_miss(tmp_path):
     data["runs"].append({**data["runs"][0], "policy": "teacher:n2:raw"})
     fig_json = tmp_path / "fig_runs.json"
     fig_json.write_text(json.dumps(data))
-    rs.main(["--plot", str(fig_json)])
+    rs.main([f"plot=[{fig_json}]"])
     for suffix in (".png", ".pdf"):
         assert (tmp_path / f"fig_runs{suffix}").stat().st_size > 1000
     assert rs.policies(data["runs"]) == ["robust_x.onnx", "teacher:n2:raw"]  # teacher last

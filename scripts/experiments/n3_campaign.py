@@ -1,8 +1,8 @@
 """The N = 3 distillation campaign of the paper (Table "Three-segment arm") as one command.
 
-    python scripts/experiments/n3_campaign.py --out runs/n3 --scale paper      # the full campaign
-    python scripts/experiments/n3_campaign.py --out runs/n3 --scale small      # this machine's scale
-    python scripts/experiments/n3_campaign.py --out runs/n3 --dry-run          # print the steps
+    python scripts/experiments/n3_campaign.py out=runs/n3 scale=paper      # the full campaign
+    python scripts/experiments/n3_campaign.py out=runs/n3 scale=small      # this machine's scale
+    python scripts/experiments/n3_campaign.py out=runs/n3 dry_run=true     # print the steps
 
 Steps (each a ``scripts/train.py`` or experiment-script call; a step whose output already exists
 is skipped, so an interrupted campaign continues where it stopped, and every train.py run is
@@ -23,20 +23,26 @@ itself resumable):
    perturbed plants, scored on the robustness step's goals (``history_student.py``);
 7. the 3-D rollout figure of the final student.
 
-``--scale small`` is what ran on the 2-core development machine (docs/results.md section 5
-says which parts); ``paper`` uses ``profile=paper`` budgets.  Extra ``key=value`` arguments after
-``--`` go to every train.py call (e.g. ``-- labeller.backend=ray``).  The supervised fits use a
+``scale=small`` is what ran on the 2-core development machine (docs/results.md section 5
+says which parts); ``paper`` uses ``profile=paper`` budgets.  ``train=[key=value,...]`` goes to
+every train.py call (e.g. ``train=[labeller.backend=ray]``; quote an item holding a comma:
+``'train=["student.widths=[256,256]"]'``).  The supervised fits use a
 CUDA GPU when one is present (``fit.device=auto``).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import shlex
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
+
+from hybridrl.cli import run_main
+from hybridrl.cli.args import creatable, key, parse
+from hybridrl.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
@@ -95,23 +101,29 @@ def steps(out: Path, scale: str, extra: list):
                         "fit.select=success", *budget(s, 2), f"algo.hard_region={hr}",
                         f"algo.dataset_in={wid / 'data' / 'aggregate'}"], extra))
     yield ("depth ladder [1024] x 2..5", out / "depth_ladder.json",
-           [PY, str(ROOT / "scripts" / "experiments" / "depth_ladder.py"), "--run-dir", str(hard),
-            "--depths", "2", "3", "4", "5", "--epochs", str(s["ladder_epochs"]),
-            "--episodes", str(s["eval_episodes"]), "--json", str(out / "depth_ladder.json")])
+           [PY, str(ROOT / "scripts" / "experiments" / "depth_ladder.py"), f"run_dir={hard}",
+            "depths=[2,3,4,5]", f"epochs={s['ladder_epochs']}",
+            f"episodes={s['eval_episodes']}", f"out={out / 'depth_ladder.json'}"])
     yield ("robustness of the final student", out / "robustness_n3.json",
-           [PY, str(ROOT / "scripts" / "experiments" / "robustness.py"), "--policy",
-            str(hard / "export" / "student.pt2"), "--n", "3", "--task", "widened",
-            "--episodes", str(s["robust_episodes"]), "--seeds", "1000", "2000",
-            "--out", str(out / "robustness_n3.json")])
+           [PY, str(ROOT / "scripts" / "experiments" / "robustness.py"),
+            f"policy={hard / 'export' / 'student.pt2'}", "arm=n3", "task=widened",
+            f"episodes={s['robust_episodes']}", "seeds=[1000,2000]",
+            f"out={out / 'robustness_n3.json'}"])
     yield ("estimator teacher distilled into history students", out / "history_student_n3.json",
-           [PY, str(ROOT / "scripts" / "experiments" / "history_student.py"), "--n", "3",
-            "--out", str(out / "history"), "--scale", scale, "--variants", "h1:1:1", "h5:5:4",
-            "h5s:5:4:states", "--teacher-from", str(out / "robustness_n3.json"),
-            "--json", str(out / "history_student_n3.json"), *(["--", *extra] if extra else [])])
+           [PY, str(ROOT / "scripts" / "experiments" / "history_student.py"), "arm=n3",
+            f"run_dir={out / 'history'}", f"scale={scale}",
+            "variants=[h1:1:1,h5:5:4,h5s:5:4:states]",
+            f"teacher_from={out / 'robustness_n3.json'}",
+            f"out={out / 'history_student_n3.json'}", *([train_key(extra)] if extra else [])])
     yield ("3-D rollout figure", out / "rollout3d_n3.png",
-           [PY, str(ROOT / "scripts" / "experiments" / "figures.py"), "rollout3d", "--policy",
-            str(hard / "export" / "student.pt2"), "--n", "3", "--seed", "1000",
-            "--out", str(out / "rollout3d_n3")])
+           [PY, str(ROOT / "scripts" / "experiments" / "figures.py"), "figure=rollout3d",
+            f"policy={hard / 'export' / 'student.pt2'}", "arm=n3", "seed=1000",
+            f"out={out / 'rollout3d_n3'}"])
+
+
+def train_key(extra: list) -> str:
+    """``train=[...]``: overrides for train.py, each quoted (an item may hold a comma)."""
+    return "train=[" + ",".join(f'"{e}"' for e in extra) + "]"
 
 
 def diagnosed_region(path: Path) -> dict | None:
@@ -122,29 +134,38 @@ def diagnosed_region(path: Path) -> dict | None:
     return (d.get("diagnostic") or {}).get("failing_region") or None
 
 
+@dataclass
+class Keys:
+    out: Optional[str] = key(check=creatable, null="none: required",
+                             allowed="the campaign directory (one run per step)", default=None)
+    scale: str = key(choices=tuple(sorted(SCALES)), default="paper")
+    dry_run: bool = key(default=False)
+    train: list[str] = key(default=[], allowed="a list of train.py overrides key=value")
+
+
+def _check(a: dict) -> None:
+    if a["out"] is None:
+        raise ConfigError("out: missing; allowed: the campaign directory, e.g. out=runs/n3")
+    bad = [kv for kv in a["train"] if "=" not in str(kv)]
+    if bad:
+        raise ConfigError(f"train={a['train']!r}: {bad[0]!r} is not key=value")
+
+
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else list(argv)
-    extra = []
-    if "--" in argv:
-        i = argv.index("--")
-        argv, extra = argv[:i], argv[i + 1:]
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", required=True, help="campaign directory (one run per step)")
-    ap.add_argument("--scale", choices=sorted(SCALES), default="paper")
-    ap.add_argument("--dry-run", action="store_true", help="print the commands only")
-    a = ap.parse_args(argv)
-    out = Path(a.out)
+    a = parse("n3_campaign.py", Keys, argv, __doc__, _check)
+    if a is None:
+        return
+    out, extra = Path(a["out"]), [str(e) for e in a["train"]]
     out.mkdir(parents=True, exist_ok=True)
     done = []
-    for name, marker, cmd in steps(out, a.scale, extra):
-        if name.startswith("hard-region") and not a.dry_run \
+    for name, marker, cmd in steps(out, a["scale"], extra):
+        if name.startswith("hard-region") and not a["dry_run"] \
                 and diagnosed_region(out / "widened_diagnostic.json") is None:
             print(f"[campaign] {name}: the diagnostic names no failing region; skipped",
                   file=sys.stderr)
             continue
         line = shlex.join(cmd)
-        if a.dry_run:
+        if a["dry_run"]:
             print(line)
             continue
         if marker.exists():
@@ -153,8 +174,8 @@ def main(argv=None):
         print(f"[campaign] {name}:\n  {line}", file=sys.stderr, flush=True)
         subprocess.run(cmd, check=True)
         done.append(name)
-    print(json.dumps({"out": str(out), "scale": a.scale, "ran": done}))
+    print(json.dumps({"out": str(out), "scale": a["scale"], "ran": done}))
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -3,11 +3,11 @@ scored with ``scripts/evaluate.py``'s own parse / build (the same keys, the same
 the goal-reaching protocol, 500 goals per seed at the evaluation seeds.
 
     python scripts/experiments/robust_students.py \\
-        --policies models/n2_robust_student.onnx models/n2_dagger_student_small.onnx \\
-        --out docs/robust_students_n2.json
-    python scripts/experiments/robust_students.py --table docs/robust_students_n2.json
+        policies=[models/n2_robust_student.onnx,models/n2_dagger_student_small.onnx] \\
+        out=docs/robust_students_n2.json overwrite=true
+    python scripts/experiments/robust_students.py table=docs/robust_students_n2.json
 
-Conditions (``--conditions``, comma-separated; each is ``+``-joined parts):
+Conditions (``conditions=[...]``; each is ``+``-joined parts):
   nominal        the nominal plant
   payloadX       X kg at the end effector from the start (``payload=X``)
   payloadX@K     the same load picked up at env step K (``payload=X payload_step=K``)
@@ -15,30 +15,39 @@ Conditions (``--conditions``, comma-separated; each is ``+``-joined parts):
   noiseS         S times the sensor noise model on what the policy sees (``sensor_noise=S``)
 e.g. ``payload0.25+mass1.4``.  Each (policy, condition, seed) is one ``evaluate.py`` run; its
 command line is stored with its result, so any row can be reproduced alone.  Runs go to
-``--jobs`` worker processes (one thread each: default 2, both cores); the JSON is rewritten
-after every run and a rerun with the same ``--out`` skips what it holds (resumable).
-``--table JSON`` prints the markdown table of a saved run against the issue's goals (``GOALS``);
+``jobs`` worker processes (one thread each: default 2, both cores); the JSON is rewritten
+after every run and a rerun with the same ``out`` skips what it holds (resumable; a committed
+file only with ``overwrite=true``).
+``table=JSON`` prints the markdown table of a saved run against the issue's goals (``GOALS``);
 (the docs' copies are written by ``scripts/report.py`` from the same functions);
-``--plot JSON... [--figure PATH]`` draws them (default: beside the first JSON, so a user's own run
-does not overwrite the committed figure).
+``plot=[JSON,...] figure=PATH`` draws them (default: beside the first JSON, so a user's own run
+does not overwrite the committed figure); ``teacher_bar=JSON`` and ``latency=[JSON,...]``
+print those tables.
 Prints one JSON object last.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import re
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parents[2]
 from hybridrl import report
+from hybridrl.cli import run_main
+from hybridrl.cli.args import (creatable, existing_file, existing_files, key, parse,
+                               refuse_committed, seeds)
+from hybridrl.config import ConfigError
+
+PROG = "robust_students.py"
 
 # payload0.25@40: a pick-up in the middle of the motion (beyond the issue's list: most episodes
 # settle before step 100, about 80 steps in the mean, so that at step 100 meets fewer of them)
@@ -77,11 +86,11 @@ def policy_keys(policy: str) -> list:
     if policy.startswith("teacher"):
         parts = policy.split(":")
         if len(parts) != 3 or parts[0] != "teacher":
-            raise ValueError(f"--policies: {policy!r}; allowed: a file or teacher:ARM:TASK "
+            raise ValueError(f"policies: {policy!r}; allowed: a file or teacher:ARM:TASK "
                              "(e.g. teacher:n2:raw)")
         return ["policy=teacher", f"arm={parts[1]}", f"task={parts[2]}"]
     if not Path(policy).is_file():
-        raise ValueError(f"--policies: {policy!r}: no such file")
+        raise ValueError(f"policies: {policy!r}: no such file")
     return [f"policy={policy}"]
 
 
@@ -115,7 +124,7 @@ def _run(policy: str, condition: str, seed: int, episodes: int) -> dict:
 
 
 class _InProcess:
-    """--jobs 1: the runs one after another in this process, lazily (``submit`` returns an
+    """jobs=1: the runs one after another in this process, lazily (``submit`` returns an
     object whose ``result()`` runs it)."""
 
     def __enter__(self):
@@ -193,100 +202,118 @@ def plot(paths: list, out: Path) -> list:
     return [str(f) for f in files]
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--policies", nargs="+", default=[])
-    ap.add_argument("--conditions", default=DEFAULT_CONDITIONS)
-    ap.add_argument("--seeds", nargs="+", type=int, default=[1000, 2000])
-    ap.add_argument("--episodes", type=int, default=500)
-    ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--out", type=Path)
-    ap.add_argument("--table", type=Path, help="print the table of a saved run")
-    ap.add_argument("--latency", nargs="+", type=Path,
-                    help="bench_policy.py JSON files of robust exports: print their latency table")
-    ap.add_argument("--plot", nargs="+", type=Path,
-                    help="saved runs (one panel each): draw settled success per condition")
-    ap.add_argument("--figure", type=Path, default=None,
-                    help="with --plot: the figure's path without suffix (default: beside the "
-                         "first JSON)")
-    ap.add_argument("--teacher-bar", type=Path,
-                    help="docs/teacher_n2_conditions.json: print its table")
-    a = ap.parse_args(argv)
-    for src, make in ((a.teacher_bar, teacher_bar_table), (a.table, table)):
-        if src is not None:  # a saved JSON's table (the docs' copy: scripts/report.py)
-            data = json.loads(src.read_text())
-            data["path"] = str(src)
-            print(make(data))
-            return
-    if a.plot is not None:
-        for pth in a.plot:
-            if not pth.is_file():
-                ap.error(f"--plot: {str(pth)!r}: no such file")
-        files = plot(a.plot, a.figure or a.plot[0].with_suffix(""))
-        print(json.dumps({"figure": files}))
+@dataclass
+class Keys:
+    policies: list[str] = key(default=[], allowed="a list of exported policies (files) or "
+                              "teacher:ARM:TASK, e.g. [models/n2_robust_student.onnx,teacher:n2:raw]")
+    conditions: list[str] = key(default=DEFAULT_CONDITIONS.split(","))
+    seeds: list[int] = seeds()
+    episodes: int = key(ge=1, default=500)
+    jobs: int = key(ge=1, default=2)
+    out: Optional[str] = key(check=creatable, null="none (needed to run)", default=None)
+    table: Optional[str] = key(check=existing_file, null="no", default=None)
+    latency: Optional[list[str]] = key(check=existing_files, length=(1, None), null="no",
+                                       default=None)
+    plot: Optional[list[str]] = key(check=existing_files, length=(1, None), null="no",
+                                    default=None)
+    figure: Optional[str] = key(check=creatable, null="beside the first plot JSON",
+                                default=None)
+    teacher_bar: Optional[str] = key(check=existing_file, null="no", default=None)
+    overwrite: bool = key(default=False)
+
+
+MODES = ("table", "teacher_bar", "plot", "latency")
+
+
+def _check(a: dict) -> None:
+    modes = [m for m in MODES if a[m] is not None]
+    if len(modes) > 1:
+        raise ConfigError(f"{modes[0]} and {modes[1]}: one at a time; allowed: one "
+                          f"of {', '.join(MODES)}, or a run (policies, out)")
+    if a["plot"] is not None:
+        fig = a["figure"] or str(Path(a["plot"][0]).with_suffix(""))
+        refuse_committed({**a, "figure": fig}, "figure", fig + ".png", fig + ".pdf")
+    if modes:
         return
-    if a.latency is not None:
-        print(latency_table(a.latency))
-        return
-    if not a.policies or a.out is None:
-        ap.error("--policies and --out are needed (or --table JSON)")
-    conds = [c.strip() for c in a.conditions.split(",") if c.strip()]
+    if not a["policies"] or a["out"] is None:
+        raise ConfigError(f"policies={a['policies']!r} out={a['out']!r}: a run needs both "
+                          "(or table=JSON, teacher_bar=JSON, plot=[JSON,...], latency=[JSON,...])")
+    refuse_committed(a, "out")
     try:
-        for c in conds:
+        for c in a["conditions"]:
             condition_keys(c)
-        if a.episodes < 1 or a.jobs < 1:
-            raise ValueError(f"--episodes {a.episodes} and --jobs {a.jobs} must be >= 1")
-        for pth in a.policies:
+        for pth in a["policies"]:
             policy_keys(pth)
     except ValueError as err:
-        ap.error(str(err))
+        raise ConfigError(str(err)) from None
     from hybridrl import evaluation as ev
-    from hybridrl.config import ConfigError
-    from hybridrl.sysinfo import cpu_info
 
-    # every run's keys checked before any work (evaluate.py's refusals: one line, exit 2)
-    for pth in a.policies:
-        for c in conds:
+    # every run's keys checked before any work (evaluate.py's refusals)
+    for pth in a["policies"]:
+        for c in a["conditions"]:
             if not applies(pth, c):
                 continue
             try:
-                ev.parse([*policy_keys(pth), f"episodes={a.episodes}", *condition_keys(c)])
+                ev.parse([*policy_keys(pth), f"episodes={a['episodes']}", *condition_keys(c)])
             except ConfigError as err:
-                print(f"robust_students.py: {pth} under {c}: {err}", file=sys.stderr)
-                raise SystemExit(2) from None
+                raise ConfigError(f"{pth} under {c}: {err}") from None
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    a = parse(PROG, Keys, argv, __doc__, _check)
+    if a is None:
+        return
+    for src, make in ((a["teacher_bar"], teacher_bar_table), (a["table"], table)):
+        if src is not None:  # a saved JSON's table (the docs' copy: scripts/report.py)
+            data = json.loads(Path(src).read_text())
+            data["path"] = str(src)
+            print(make(data))
+            return
+    if a["plot"] is not None:
+        paths = [Path(p) for p in a["plot"]]
+        files = plot(paths, Path(a["figure"]) if a["figure"] else paths[0].with_suffix(""))
+        print(json.dumps({"figure": files}))
+        return
+    if a["latency"] is not None:
+        print(latency_table([Path(p) for p in a["latency"]]))
+        return
+    conds, policies, out = a["conditions"], a["policies"], Path(a["out"])
+    from hybridrl.sysinfo import cpu_info
+
     data = {"runs": []}
-    if a.out.exists():
-        data = json.loads(a.out.read_text())
+    if out.exists():
+        data = json.loads(out.read_text())
     done = {_key(r) for r in data["runs"]}
-    todo = [(p, c, s) for p in a.policies for c in conds for s in a.seeds
+    todo = [(p, c, s) for p in policies for c in conds for s in a["seeds"]
             if (p, c, s) not in done and applies(p, c)]
-    data.update(cpu=cpu_info(), episodes=a.episodes, seeds=a.seeds,
-                command="python scripts/experiments/robust_students.py " + " ".join(
-                    sys.argv[1:] if argv is None else argv))
-    a.out.parent.mkdir(parents=True, exist_ok=True)
+    data.update(cpu=cpu_info(), episodes=a["episodes"], seeds=a["seeds"],
+                command="python scripts/experiments/robust_students.py " + " ".join(argv))
+    out.parent.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=a.jobs) if a.jobs > 1 else _InProcess() as pool, \
+    jobs = a["jobs"]
+    with ProcessPoolExecutor(max_workers=jobs) if jobs > 1 else _InProcess() as pool, \
             tqdm(total=len(todo), desc="robust_students", unit="run", file=sys.stderr) as bar:
-        futs = {pool.submit(_run, p, c, s, a.episodes): (p, c, s) for p, c, s in todo}
-        for f in (as_completed(futs) if a.jobs > 1 else futs):
+        futs = {pool.submit(_run, p, c, s, a["episodes"]): (p, c, s) for p, c, s in todo}
+        for f in (as_completed(futs) if jobs > 1 else futs):
             r = f.result()
             data["runs"].append(r)
-            data["runs"].sort(key=lambda r: (a.policies.index(r["policy"])
-                                             if r["policy"] in a.policies else 99,
+            data["runs"].sort(key=lambda r: (policies.index(r["policy"])
+                                             if r["policy"] in policies else 99,
                                              conds.index(r["condition"])
                                              if r["condition"] in conds else 99, r["seed"]))
-            tmp = a.out.with_suffix(".tmp")
+            tmp = out.with_suffix(".tmp")
             tmp.write_text(json.dumps(data, indent=1, default=float))
-            tmp.replace(a.out)
+            tmp.replace(out)
             bar.set_postfix_str(f"{Path(r['policy']).stem} {r['condition']} {r['seed']}: "
                                 f"{100 * r['success']['rate']:.1f} %")
             bar.update()
     data["wall_s"] = time.perf_counter() - t0
-    data["path"] = str(a.out)
+    data["path"] = str(out)
     print(table(data), file=sys.stderr)
-    print(json.dumps({"out": str(a.out), "runs": len(data["runs"]), "wall_s": data["wall_s"]}))
+    print(json.dumps({"out": str(out), "runs": len(data["runs"]), "wall_s": data["wall_s"]}))
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

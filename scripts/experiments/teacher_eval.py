@@ -6,20 +6,29 @@
 * the N = 3 failure analysis: outcomes, longest in-tolerance streak of the timeouts, collisions
   by pair type, and the holding pressure (fraction of P_max) of failures vs successes.
 
-    python scripts/experiments/teacher_eval.py --episodes 500 --seeds 1000 2000
+    python scripts/experiments/teacher_eval.py episodes=500 seeds=[1000,2000]
+    python scripts/experiments/teacher_eval.py cases=[n3:widened,n3:narrow] out=teacher.json
+
+``cases``: ARM:TASK pairs; ``out``: a JSON rewritten after every evaluation (partial runs keep
+what finished); ``table``: a markdown file for the table.  A committed file is replaced only
+with ``overwrite=true``.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Optional
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from hybridrl.cli import run_main
+from hybridrl.cli.args import creatable, key, parse, refuse_committed, seeds
 from hybridrl.envs.goals import GOAL_SAMPLERS, admission_rates
 from hybridrl.eval.protocol import COLLISION, SETTLED, TIMEOUT, evaluate, pooled
 from hybridrl.plant import presets
@@ -45,15 +54,36 @@ def failure_analysis(p, rec, task):
     return out
 
 
+CASES = tuple(f"{arm}:{task}" for arm, task in PAPER)
+
+
+def _cases(v) -> str | None:
+    bad = [c for c in v if c not in CASES]
+    return f"{bad[0]!r}; allowed: {', '.join(CASES)}" if bad else None
+
+
+@dataclass
+class Keys:
+    episodes: int = key(ge=1, default=500)
+    seeds: list[int] = seeds()
+    cases: list[str] = key(length=(1, None), check=_cases, default=list(CASES),
+                           allowed=f"a non-empty list of {', '.join(CASES)}")
+    admission_draws: int = key(ge=1, default=400)
+    table: Optional[str] = key(check=creatable, null="no file", default=None)
+    out: Optional[str] = key(check=creatable, null="no file", default=None)
+    overwrite: bool = key(default=False)
+
+
+def _check(a: dict) -> None:
+    refuse_committed(a, "out", a["out"])
+    refuse_committed(a, "table", a["table"])
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--episodes", type=int, default=500)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[1000, 2000])
-    ap.add_argument("--cases", nargs="+", default=["n2:raw", "n3:narrow", "n3:widened"])
-    ap.add_argument("--admission-draws", type=int, default=400)
-    ap.add_argument("--table", default=None)
-    ap.add_argument("--out", default=None, help="JSON written after every evaluation (partial runs keep what finished)")
-    a = ap.parse_args(argv)
+    cfg = parse("teacher_eval.py", Keys, argv, __doc__, _check)
+    if cfg is None:
+        return None
+    a = SimpleNamespace(**cfg)
     torch.set_num_threads(1)
     out = {"admission_n3": admission_rates(presets(3), a.admission_draws, seed=0), "cases": []}
     lines = ["| Arm | Task | Seed | Success | 95 % CI | Coll. | Steps | Paper |", "|---|---|---|---|---|---|---|---|"]
@@ -94,4 +124,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)
