@@ -2,8 +2,8 @@
 
 Closed-loop runs of one N-segment arm (5 ms steps) from home toward random feasible targets under
 ``TwoTimescaleMPC`` (PIQP, ``sparse_multistage`` KKT, update() + solve), one thread.  The plant is
-stepped by ``plant.scalar.scalar_step`` (``--plant scalar``, the default: the compiled batch-1
-step a single-arm loop runs) or by ``hybridrl.plant.step`` at batch 1 (``--plant torch``, the
+stepped by ``plant.scalar.scalar_step`` (``plant=scalar``, the default: the compiled batch-1
+step a single-arm loop runs) or by ``hybridrl.plant.step`` at batch 1 (``plant=torch``, the
 loop of the results before issue 13 item 3); the two agree to round-off.  The plant step is not
 timed; what runs between two solves (the plant, the controller's inner-loop calls) decides how
 cold the solver's caches are, so the choice moves the timings: the output names the plant path
@@ -20,32 +20,35 @@ controller's whole outer step (feedforward, deviation coordinates, bounds, QP). 
 linearize or set up a new solver (the first of each reference) are reported separately, not in
 the hot-path columns.
 
-    python scripts/bench_mpc.py --n 3 --solves 600
-    python scripts/bench_mpc.py --n 3 --solves 600 --plant torch  # the torch plant between solves
-    python scripts/bench_mpc.py --n 4 --soft off --no-affine     # the controller before issue 3's follow-up
+    python scripts/bench_mpc.py arm=n3 solves=600
+    python scripts/bench_mpc.py arm=n3 solves=600 plant=torch  # the torch plant between solves
+    python scripts/bench_mpc.py arm=n4 soft=off affine=false   # the controller before issue 3's follow-up
+    python scripts/bench_mpc.py arm=n3 "solver_settings={eps_abs:1e-6}"
 
 Also reported: failed solves, colliding steps (all, and between adjacent bellows), relaxed solves
 (a soft state box's slack active) and the largest predicted violation (rad, m).  The controller
 runs with its defaults (soft boxes in fallback mode, axial affine correction, no preview) unless
-``--soft`` / ``--no-affine`` say otherwise.
+``soft`` / ``affine=false`` say otherwise.
 
-Prints one JSON object last and writes ``bench_mpc_n{N}.md`` and ``.json`` into ``--out``.
+Prints one JSON object last and writes ``bench_mpc_n{N}.md`` and ``.json`` into ``out`` (a committed file there only with ``overwrite=true``).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
 import platform
-import time
+from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from hybridrl.cli import run_main
+from hybridrl.cli.args import ARMS_ANY, arm, arm_n, creatable, key, parse, refuse_committed
 from hybridrl.plant import collision_report, step
 from hybridrl.plant.kinematics import collision_potential, touching_angle
 from hybridrl.plant.linearize import equilibrium_state, holding_inputs
@@ -103,33 +106,37 @@ def _stats(v):
                 max_ms=float(v.max()))
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, default=3, help="number of segments N (1..5)")
-    ap.add_argument("--solves", type=int, default=600, help="minimum number of outer solves")
-    ap.add_argument("--episode-steps", type=int, default=200, help="5 ms steps per closed-loop run")
-    ap.add_argument("--horizon", type=int, default=25)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=str, default="outputs/bench_mpc", help="folder for the table")
-    ap.add_argument("--solver-setting", action="append", default=[], metavar="KEY=VALUE",
-                    help="PIQP setting for both paths, e.g. eps_abs=1e-6 (repeatable); replaces "
-                         "the controller's default settings")
-    ap.add_argument("--soft", choices=["fallback", "always", "off"], default="fallback",
-                    help="soft state boxes: the exact-penalty QP only when the hard one fails "
-                         "(default), always, or never (hard boxes)")
-    ap.add_argument("--no-affine", action="store_true", help="no affine linearization-error term")
-    ap.add_argument("--plant", choices=PLANTS, default="scalar",
-                    help="how the closed loop steps the one-arm plant between controller calls: "
-                         "'scalar' (default) plant.scalar.scalar_step, one compiled call per 5 ms "
-                         "step, what a single-arm loop runs; 'torch' hybridrl.plant.step at batch 1 "
-                         "(thousands of torch ops per step, which evict the solver's caches; the "
-                         "loop of the results before issue 13 item 3). The controller and its "
-                         "timings are the same either way; the trajectories agree to round-off")
-    a = ap.parse_args()
-    settings = {}
-    for kv in a.solver_setting:
-        k, _, v = kv.partition("=")
-        settings[k] = int(v) if v.lstrip("-").isdigit() else (v == "True" if v in ("True", "False") else float(v))
+@dataclass
+class Keys:
+    arm: str = arm("n3", ARMS_ANY)
+    solves: int = key(ge=1, default=600)  # minimum number of outer solves
+    episode_steps: int = key(ge=1, default=200)  # 5 ms steps per closed-loop run
+    horizon: int = key(ge=1, default=25)
+    seed: int = key(ge=0, default=0)
+    out: str = key(check=creatable, allowed="a folder for the table and the JSON",
+                   default="outputs/bench_mpc")
+    # PIQP settings for both paths, e.g. {eps_abs:1e-6}; replaces the controller's defaults
+    solver_settings: dict = key(default={})
+    # soft state boxes: the exact-penalty QP only when the hard one fails, always, or never
+    soft: str = key(choices=("fallback", "always", "off"), default="fallback")
+    affine: bool = key(default=True)  # false: no affine linearization-error term
+    # between controller calls: 'scalar' plant.scalar.scalar_step (one compiled call per 5 ms
+    # step, a single-arm loop); 'torch' hybridrl.plant.step at batch 1 (before issue 13 item 3)
+    plant: str = key(choices=PLANTS, default="scalar")
+    overwrite: bool = key(default=False)
+
+
+def _check(a: dict) -> None:
+    stem = Path(a["out"]) / f"bench_mpc_{a['arm']}"
+    refuse_committed(a, "out", stem.with_suffix(".json"), stem.with_suffix(".md"))
+
+
+def main(argv=None):
+    cfg = parse("bench_mpc.py", Keys, argv, __doc__, _check)
+    if cfg is None:
+        return None
+    a = SimpleNamespace(**cfg, n=arm_n(cfg["arm"]), no_affine=not cfg["affine"])
+    settings = dict(a.solver_settings)
     torch.set_num_threads(1)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     p = presets(a.n)
@@ -141,7 +148,7 @@ def main():
     x_home, _ = equilibrium_state(p, q_home)
     mpc = TwoTimescaleMPC(p, horizon=a.horizon, num_threads=1, soft_state=a.soft,
                           affine_correction=not a.no_affine,
-                          solver_settings=None if not a.solver_setting else settings)
+                          solver_settings=settings or None)
     settings = dict(mpc.solver_settings)  # the effective settings (the controller's defaults)
     record = []
     colliding = failures = relaxed = colliding_adj = 0
@@ -285,4 +292,4 @@ def markdown(r):
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -31,9 +31,8 @@ def test_ladder_refits_the_aggregate_at_each_depth(tmp_path):
     cfg["run_dir"] = str(run)
     s = train.run_pipeline(cfg, run)
     out_json = tmp_path / "ladder.json"
-    out = ladder.main(["--run-dir", str(run), "--depths", "1", "3", "--width", "8",
-                       "--epochs", "1", "--episodes", "2", "--seeds", "1000",
-                       "--json", str(out_json)])
+    out = ladder.main([f"run_dir={run}", "depths=[1,3]", "width=8", "epochs=1", "episodes=2",
+                       "seeds=[1000]", f"out={out_json}"])
     assert out["aggregate"] == s["aggregate"]
     d1, d3 = out["depths"]["1"], out["depths"]["3"]
     # two more hidden [8] layers: 2 x (8 * 8 + 8) parameters more, nothing else changes
@@ -61,9 +60,8 @@ def test_ladder_refits_the_aggregate_at_each_depth(tmp_path):
 
     ladder.selection_fn = recording
     try:
-        out = ladder.main(["--run-dir", str(run), "--depths", "2", "--width", "8", "--epochs",
-                           "1", "--episodes", "2", "--seeds", "1000", "--work-dir",
-                           str(tmp_path / "w2")])
+        out = ladder.main([f"run_dir={run}", "depths=[2]", "width=8", "epochs=1", "episodes=2",
+                           "seeds=[1000]", f"work_dir={tmp_path / 'w2'}"])
     finally:
         ladder.selection_fn = real
     # one epoch, selected on DAgger's held-out seed with the run's episodes: the one rate taken

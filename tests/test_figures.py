@@ -43,7 +43,7 @@ def test_latency_plot(figures, tmp_path):
 def test_latency_cli_reads_json(figures, tmp_path):
     data = {"rows": [{"n": 2, "key": "pid", "label": "PID", "median_ms": 0.1, "p95_ms": 0.2}]}
     (tmp_path / "l.json").write_text(json.dumps(data))
-    res = figures.main(["latency", "--json", str(tmp_path / "l.json"), "--out", str(tmp_path / "cli")])
+    res = figures.main(["figure=latency", f"json={tmp_path / 'l.json'}", f"out={tmp_path / 'cli'}"])
     _written(res["files"])
 
 
@@ -58,7 +58,7 @@ def test_hold_plot(figures, tmp_path):
     assert res["bins"] == [30.0, 50.0]
     # the CLI reads the hold test's stdout (its JSON is the last line)
     (tmp_path / "h.json").write_text("| table |\n" + json.dumps(data) + "\n")
-    res = figures.main(["hold", "--json", str(tmp_path / "h.json"), "--out", str(tmp_path / "h2")])
+    res = figures.main(["figure=hold", f"json={tmp_path / 'h.json'}", f"out={tmp_path / 'h2'}"])
     _written(res["files"])
 
 
@@ -94,8 +94,8 @@ def test_distill_from_run_summary(figures, tmp_path):
         figures.stages_from_summary({"rounds": [{"round": 0, "success": 0.5123, "collision": 0}]}, 200)
     path = tmp_path / "s.run.json"
     path.write_text(json.dumps(summary))
-    res = figures.main(["distill", "--summary", str(path), "--round-episodes", "200", "--paper-n2",
-                        "--out", str(tmp_path / "cli")])
+    res = figures.main(["figure=distill", f"summary={path}", "round_episodes=200", "paper_n2=true",
+                        f"out={tmp_path / 'cli'}"])
     _written(res["files"])
     lo, hi = wilson_interval(541, 1000)
     assert (res["success"][2]["low"], res["success"][2]["high"]) == (lo, hi)
@@ -135,13 +135,13 @@ def test_labels_plot_uses_the_aggregate_as_labels_spent(figures, tmp_path):
     rounds = [{"round": 0, "aggregate": 1000, "success": 0.5},
               {"round": 1, "aggregate": 1500, "labelled": 500, "success": 0.8}]
     (tmp_path / "s.json").write_text(json.dumps({"rounds": rounds}))
-    res = figures.main(["labels", "--run", f"a={tmp_path / 's.json'}:100",
-                        "--out", str(tmp_path / "lab")])
+    res = figures.main(["figure=labels", f"runs=[a={tmp_path / 's.json'}:100]",
+                        f"out={tmp_path / 'lab'}"])
     assert res["curves"]["a"] == [{"labels": 1000, "success": 0.5},
                                   {"labels": 1500, "success": 0.8}]
     assert all(Path(f).exists() for f in res["files"])
     with pytest.raises(SystemExit, match="LABEL=PATH:HELDOUT_EPISODES"):
-        figures.main(["labels", "--run", "nocolon", "--out", str(tmp_path / "x")])
+        figures.main(["figure=labels", "runs=[nocolon]", f"out={tmp_path / 'x'}"])
 
 
 def test_rq6_curves_from_stream_summaries(figures, tmp_path):
@@ -151,8 +151,8 @@ def test_rq6_curves_from_stream_summaries(figures, tmp_path):
            {"frames": 500_000, "success": 0.5}]
     f = tmp_path / "s.json"
     f.write_text(json.dumps({"training": {"curve": pts}}))
-    res = figures.main(["rq6", "--run", f"N = 1, full plant={f}", "--run", f"other={f}",
-                        "--episodes", "100", "--out", str(tmp_path / "rq6")])
+    res = figures.main(["figure=rq6", f"runs=['N = 1, full plant={f}','other={f}']",
+                        "episodes=100", f"out={tmp_path / 'rq6'}"])
     _written(res["files"])
     assert res["curves"]["N = 1, full plant"]["paper"] == 0.742
     assert res["curves"]["other"]["paper"] is None
@@ -160,4 +160,4 @@ def test_rq6_curves_from_stream_summaries(figures, tmp_path):
     g = tmp_path / "nocurve.json"
     g.write_text(json.dumps({"training": {}}))
     with pytest.raises(SystemExit, match="no training.curve"):
-        figures.main(["rq6", "--run", f"x={g}", "--out", str(tmp_path / "r2")])
+        figures.main(["figure=rq6", f"runs=[x={g}]", f"out={tmp_path / 'r2'}"])

@@ -3,7 +3,7 @@ from scriptload import load_script
 
 def test_hold_test_runs_tiny(tmp_path):
     mod = load_script("scripts/experiments/hold_test.py")
-    out = mod.main(["--per-bin", "1", "--steps", "20", "--table", str(tmp_path / "t.md")])
+    out = mod.main(["per_bin=1", "steps=20", f"table={tmp_path / 't.md'}"])
     assert [r["bin_kpa"] for r in out["rows"]] == [30.0, 50.0, 70.0]
     for r in out["rows"]:
         # held: the end effector never left 10 mm of its goal, read from the same peaks; the

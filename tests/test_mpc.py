@@ -325,12 +325,12 @@ def test_argument_errors():
 
 
 @pytest.mark.parametrize("script,args", [
-    ("scripts/bench_mpc.py", ["--n", "2", "--solves", "12", "--episode-steps", "24"]),
-    ("scripts/bench_mpc.py", ["--n", "2", "--solves", "12", "--episode-steps", "24", "--plant", "torch"]),
-    ("scripts/experiments/rq5_mpc_cost.py", ["--quick"]),
+    ("scripts/bench_mpc.py", ["arm=n2", "solves=12", "episode_steps=24"]),
+    ("scripts/bench_mpc.py", ["arm=n2", "solves=12", "episode_steps=24", "plant=torch"]),
+    ("scripts/experiments/rq5_mpc_cost.py", ["quick=true"]),
 ])
 def test_scripts_run_end_to_end(script, args, tmp_path):
-    out = subprocess.run([sys.executable, str(ROOT / script), *args, "--out", str(tmp_path)],
+    out = subprocess.run([sys.executable, str(ROOT / script), *args, f"out={tmp_path}"],
                          capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])
@@ -339,7 +339,7 @@ def test_scripts_run_end_to_end(script, args, tmp_path):
     else:
         assert res["cached"]["n"] > 0 and res["rebuilt"]["n"] == res["cached"]["n"]
         assert res["failures"] == 0 and res["cached_rebuilt_max_rel_diff_du0"] < 1e-4
-        assert res["plant"] == ("torch" if "torch" in args else "scalar")
+        assert res["plant"] == ("torch" if "plant=torch" in args else "scalar")
         assert res["controller_path"] == "numpy/float batch-1 path"
 
 

@@ -39,6 +39,7 @@ from hybridrl.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[2]
 ARMS = ("n1", "n2", "n3")
+ARMS_ANY = ("n1", "n2", "n3", "n4", "n5")  # every N the presets build (the benches)
 HELP = ("-h", "--help")
 
 
@@ -53,10 +54,10 @@ def key(*, default=dataclasses.MISSING, **meta):
     return f
 
 
-def arm(default="n2", **meta):
-    """The ``arm`` key: ``n1``, ``n2`` or ``n3`` (``null`` only where ``meta`` says what it
-    means)."""
-    return key(choices=ARMS, default=default, **meta)
+def arm(default="n2", choices=ARMS, **meta):
+    """The ``arm`` key: ``n1``, ``n2`` or ``n3`` (a bench: up to ``n5``, ``ARMS_ANY``;
+    ``null`` only where ``meta`` says what it means)."""
+    return key(choices=choices, default=default, **meta)
 
 
 def arm_n(value) -> int | None:

@@ -1,30 +1,34 @@
 """The depth ladder (paper, Table "Three-segment arm": [1024] x 2..5 on one aggregate).
 
 Refits a DAgger run's final aggregate (``RUN/data/aggregate``) with the run's own fit config
-and student encoding, changing only the number of hidden layers of ``--width`` units, and scores
+and student encoding, changing only the number of hidden layers of ``width`` units, and scores
 each refit with the protocol on the run's task at the evaluation seeds:
 
-    python scripts/experiments/depth_ladder.py --run-dir RUN --depths 2 3 4 5 --epochs 20 \
-        --episodes 500 --seeds 1000 2000 --json docs/depth_ladder_n3.json
+    python scripts/experiments/depth_ladder.py run_dir=RUN depths=[2,3,4,5] epochs=20 \\
+        episodes=500 seeds=[1000,2000] out=outputs/depth_ladder_n3.json
 
 Every refit is a fresh network with the same training seed; the fit state of each depth is kept
-under ``--work-dir`` (default ``RUN/ladder``), so an interrupted ladder resumes per epoch.
+under ``work_dir`` (default ``RUN/ladder``), so an interrupted ladder resumes per epoch.
 Prints a markdown table and, last, one JSON object.
 """
 
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Optional
 
 import torch
 from omegaconf import OmegaConf
 
 from hybridrl.algos.common import eval_student, fit_student, selection_fn
+from hybridrl.cli import run_main
+from hybridrl.cli.args import creatable, key, parse, refuse_committed, seeds
 from hybridrl.data import schema as S
 from hybridrl.eval.protocol import pooled
 from hybridrl.pipeline import build_context
@@ -37,21 +41,33 @@ PAPER_N3 = {2: "within the seed spread", 3: "94.2 % (final)", 4: "within the see
             5: "seed-sensitive"}
 
 
+def _run_dir(v) -> str | None:
+    if v is None:
+        return "missing; allowed: a scripts/train.py algo=dagger run directory"
+    return None if (Path(v) / "config.yaml").is_file() else "no config.yaml in it (a train.py run)"
+
+
+@dataclass
+class Keys:
+    run_dir: Optional[str] = key(check=_run_dir, allowed="a scripts/train.py algo=dagger run",
+                                 default=None)
+    depths: list[int] = key(length=(1, None), ge=1, default=[2, 3, 4, 5])
+    width: int = key(ge=1, default=1024)
+    epochs: Optional[int] = key(ge=1, null="the run's fit.epochs", default=None)
+    episodes: int = key(ge=1, default=500)  # evaluation episodes per seed
+    seeds: list[int] = seeds()
+    work_dir: Optional[str] = key(check=creatable, null="RUN/ladder", default=None)
+    out: Optional[str] = key(check=creatable, null="no file", default=None)
+    threads: int = key(ge=1, default=1)
+    overwrite: bool = key(default=False)
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--run-dir", required=True, help="a scripts/train.py algo=dagger run")
-    ap.add_argument("--depths", type=int, nargs="+", default=[2, 3, 4, 5])
-    ap.add_argument("--width", type=int, default=1024)
-    ap.add_argument("--epochs", type=int, default=None, help="default: the run's fit.epochs")
-    ap.add_argument("--episodes", type=int, default=500, help="evaluation episodes per seed")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[1000, 2000])
-    ap.add_argument("--work-dir", default=None)
-    ap.add_argument("--json", default=None)
-    ap.add_argument("--threads", type=int, default=1)
-    a = ap.parse_args(argv)
-    if any(d < 1 for d in a.depths) or a.width < 1:
-        ap.error(f"--depths {a.depths} and --width {a.width} must be positive")
+    argv = sys.argv[1:] if argv is None else list(argv)
+    cfg = parse("depth_ladder.py", Keys, argv, __doc__, lambda c: refuse_committed(c, "out"))
+    if cfg is None:
+        return None
+    a = SimpleNamespace(**cfg)
     torch.set_num_threads(a.threads)
     run = Path(a.run_dir)
     base = OmegaConf.to_container(OmegaConf.load(run / "config.yaml"))
@@ -92,11 +108,10 @@ def main(argv=None):
     table = "\n".join(["| hidden layers | success per seed | pooled (95 % CI) | coll. | val MSE "
                        "| paper |", "|---|---|---|---|---|---|", *rows])
     out["table_md"] = table
-    out["command"] = "python scripts/experiments/depth_ladder.py " + " ".join(
-        sys.argv[1:] if argv is None else argv)
+    out["command"] = "python scripts/experiments/depth_ladder.py " + " ".join(argv)
     print(table, file=sys.stderr)
-    if a.json:
-        Path(a.json).write_text(json.dumps(out, indent=1, default=float))
+    if a.out:
+        Path(a.out).write_text(json.dumps(out, indent=1, default=float))
     print(json.dumps(out, default=float))
     return out
 
@@ -111,4 +126,4 @@ def pooled_summaries(summaries):
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

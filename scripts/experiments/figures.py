@@ -1,12 +1,17 @@
 """The report's figures (matplotlib, Agg backend), each written as PNG and PDF.
 
-    python scripts/experiments/figures.py latency                # docs/latency.json -> outputs/figures/latency
-    python scripts/experiments/figures.py hold --json H.json      # hold_test.py's JSON (last stdout line)
-    python scripts/experiments/figures.py hold --run              # run hold_test.py at its default scale first
-    python scripts/experiments/figures.py distill --summary models/n2_dagger_student.run.json
-    python scripts/experiments/figures.py distill --stages stages.json --teacher-k 434 --teacher-n 500
-    python scripts/experiments/figures.py rq6 --run "N = 1, full plant=RUN/summary.json"
-    python scripts/experiments/figures.py rollout3d --policy models/n3_widened_student.onnx --seed 1000
+    python scripts/experiments/figures.py figure=latency            # docs/latency.json -> outputs/figures/latency
+    python scripts/experiments/figures.py figure=hold json=H.json   # hold_test.py's JSON (last stdout line)
+    python scripts/experiments/figures.py figure=hold run=true      # run hold_test.py at its default scale first
+    python scripts/experiments/figures.py figure=distill summary=models/n2_dagger_student.run.json
+    python scripts/experiments/figures.py figure=distill stages=stages.json teacher_k=434 teacher_n=500
+    python scripts/experiments/figures.py figure=rq6 "runs=['N = 1, full plant=RUN/summary.json']"
+    python scripts/experiments/figures.py figure=rollout3d policy=models/n3_widened_student.onnx seed=1000
+    python scripts/experiments/figures.py figure=distill --help     # that figure's keys
+
+The figure is the key ``figure`` (each figure has its own keys; ``--help`` lists them all).
+A list of runs is one key, its items quoted where they hold a comma or ``: ``; a committed file
+(``docs/figures/``) is replaced only with ``overwrite=true``.
 
 * ``latency``: per-decision cost per method and N (log scale): bars at the median, whiskers up
   to the 95th percentile, the 5 ms control step and the MPC's 20 ms outer cadence as lines
@@ -28,14 +33,17 @@
   ``hybridrl.plant.kinematics.segment_frames``) at a few instants, with the end-effector path
   and the straight line from the start to the goal.
 
-Each subcommand prints one JSON object last (the files written and what was plotted).
+Each figure prints one JSON object last (the files written and what was plotted).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
+import os
+from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Optional
 
 import matplotlib
 
@@ -43,12 +51,17 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from hybridrl.cli import run_main  # noqa: E402
+from hybridrl.cli.args import (arm, arm_n, creatable, existing_file, key, parse,  # noqa: E402
+                               refuse_committed)
+from hybridrl.config import ConfigError, refuse_bad_input  # noqa: E402
 from hybridrl.eval.metrics import wilson_interval  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 # a user's figures go under outputs/ by default; the committed ones in docs/figures/ are drawn
 # by scripts/report.py, which names every --out (hybridrl.report.FIGURES)
 FIG_DIR = ROOT / "outputs" / "figures"
+PROG = "figures.py"
 N_COLORS = {2: "#1f77b4", 3: "#d62728", 1: "#2ca02c", 4: "#9467bd", 5: "#8c564b"}
 
 # paper, Table "Hold test": peak excursion and ring after a 1 mm kick (mm), per bin (kPa)
@@ -164,7 +177,7 @@ def plot_hold(data: dict, stem, tol_mm: float = 10.0, resolution_mm: float = 0.0
     bins = [float(r["bin_kpa"]) for r in rows]
     floor = resolution_mm / 2
     below = {}
-    for ax, (key, pk, title) in zip(axes, panels):
+    for ax, (column, pk, title) in zip(axes, panels):
         seen = set()
 
         def lab(name):  # each legend entry once per panel
@@ -173,7 +186,7 @@ def plot_hold(data: dict, stem, tol_mm: float = 10.0, resolution_mm: float = 0.0
             seen.add(name)
             return name
 
-        vals = [np.asarray(r.get(key, []), dtype=float) for r in rows]
+        vals = [np.asarray(r.get(column, []), dtype=float) for r in rows]
         below[pk] = int(sum((v < resolution_mm).sum() for v in vals))
         for i, (r, v) in enumerate(zip(rows, vals)):
             if v.size:
@@ -473,13 +486,13 @@ def _cmd_hold(a):
         hold_test = load_script("experiments/hold_test.py")
 
         with contextlib.redirect_stdout(io.StringIO()):
-            data = hold_test.main(["--n", str(a.n)])
-        save_to = Path(a.json or ROOT / "outputs" / f"hold_test_n{a.n}.json")
+            data = hold_test.main([f"arm={a.arm}"])
+        save_to = Path(a.json or ROOT / "outputs" / f"hold_test_{a.arm}.json")
         save_to.parent.mkdir(parents=True, exist_ok=True)
         save_to.write_text(json.dumps(data) + "\n")
-        source = f"ran hold_test.py --n {a.n} (its defaults otherwise), saved to {save_to}"
+        source = f"ran hold_test.py arm={a.arm} (its defaults otherwise), saved to {save_to}"
     else:
-        raise SystemExit(f"--json {a.json} does not exist (pass --run to run the hold test)")
+        raise ConfigError(f"json={a.json!r}: no such file (run=true runs the hold test)")
     return {**plot_hold(data, a.out), "source": source, "data": data}
 
 
@@ -496,8 +509,8 @@ def _cmd_distill(a):
 
             n_round = int(yaml.safe_load(cfg_path.read_text())["budget"]["round_eval_episodes"])
         if n_round is None:
-            raise SystemExit("--round-episodes is needed: no <stem>.config.yaml (or a run directory's "
-                             "config.yaml) beside the summary")
+            raise ConfigError("round_episodes=null: needed, there is no <stem>.config.yaml (or "
+                              "a run directory's config.yaml) beside the summary")
         stages, teacher = stages_from_summary(summary, n_round)
         n = summary.get("arm")
         title = a.title or (f"Distillation at N = {n} ({summary.get('task')} task)\nrounds: "
@@ -515,19 +528,17 @@ def _cmd_distill(a):
         title = a.title
         if a.paper_n2:
             paper = dict(PAPER_N2)
-    for item in a.append_summary or []:
-        label, sep, path = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--append-summary {item!r}: expected LABEL=PATH")
+    for item in a.append_summary:
+        label, _, path = item.rpartition("=")
         final, t_extra = final_stage(json.loads(Path(path).read_text()))
         if final is None:
-            raise SystemExit(f"--append-summary {path}: the run has no final evaluation")
+            raise ConfigError(f"append_summary: {path}: the run has no final evaluation")
         stages.append({**final, "label": label})
         teacher = teacher or t_extra
     if a.teacher_summary:
         _, teacher = final_stage(json.loads(Path(a.teacher_summary).read_text()))
         if teacher is None:
-            raise SystemExit(f"--teacher-summary {a.teacher_summary}: no teacher evaluation")
+            raise ConfigError(f"teacher_summary={a.teacher_summary!r}: no teacher evaluation")
     if a.teacher_k is not None:
         teacher = {"k": a.teacher_k, "n": a.teacher_n, "label": "MPC teacher"}
     elif a.teacher_rate is not None:
@@ -560,9 +571,10 @@ def _cmd_rollout3d(a):
     torch.set_num_threads(1)
     pol = load_policy(a.policy, threads=1)
     meta = pol.metadata
-    n = int(meta.get("N", a.n or 0) or a.n)
-    if a.n is not None and a.n != n:
-        raise SystemExit(f"--n {a.n} but the export {a.policy} is for N = {n}")
+    want = arm_n(a.arm)
+    n = int(meta.get("N", want or 0) or want)
+    if want is not None and want != n:
+        raise ConfigError(f"arm={a.arm} but the export {a.policy} is for N = {n}")
     p = presets(n)
     task = a.task or meta.get("task", "raw")
     env_kwargs = dict(meta.get("obs_options", {}))
@@ -576,6 +588,7 @@ def _cmd_rollout3d(a):
              f"{traj['outcome']} after {traj['steps']} steps, final distance "
              f"{traj['final_dist_mm']:.1f} mm")
     out = a.out or str(FIG_DIR / f"rollout3d_n{n}")
+    refuse_committed({**vars(a), "out": out}, "out", out + ".png", out + ".pdf")
     res = plot_rollout3d(traj, p, out, a.snapshots, title)
     return {**res, "n": n, "task": task, "tried": tried, "outcome": traj["outcome"],
             "steps": traj["steps"], "final_dist_mm": traj["final_dist_mm"],
@@ -621,17 +634,14 @@ def plot_labels(curves: dict, stem, title: str | None = None) -> dict:
 
 def _cmd_labels(a):
     curves = {}
-    for item in a.run:
-        try:
-            name, rest = item.split("=", 1)
-            path, n = rest.rsplit(":", 1)
-            n = int(n)
-        except ValueError:
-            raise SystemExit(f"--run {item!r}: expected LABEL=PATH:HELDOUT_EPISODES") from None
+    for item in a.runs:
+        name, rest = item.split("=", 1)
+        path, n = rest.rsplit(":", 1)
+        n = int(n)
         rounds = json.loads(Path(path).read_text()).get("rounds")
         if not rounds:
-            raise SystemExit(f"--run {item!r}: {path} has no 'rounds' (a train.py summary or a "
-                             "dagger_state.json)")
+            raise ConfigError(f"runs: {item!r}: {path} has no 'rounds' (a train.py summary or "
+                              "a dagger_state.json)")
         curves[name] = (rounds, n)
     return plot_labels(curves, a.out, a.title)
 
@@ -672,91 +682,144 @@ def plot_rq6(curves: dict, stem, title: str | None = None) -> dict:
 
 def _cmd_rq6(a):
     curves = {}
-    for item in a.run:
-        try:
-            name, path = item.rsplit("=", 1)
-        except ValueError:
-            raise SystemExit(f"--run {item!r}: expected LABEL=PATH") from None
-        if not Path(path).is_file():
-            raise SystemExit(f"--run {item!r}: no file {path}")
+    for item in a.runs:
+        name, path = item.rsplit("=", 1)
         summ = json.loads(Path(path).read_text())
         tr = summ.get("training", summ)
         pts = tr.get("curve")
         if not pts:
-            raise SystemExit(f"--run {item!r}: {path} has no training.curve (a train.py "
-                             "algo=sac_her algo.collect=stream summary with algo.eval_every > 0)")
+            raise ConfigError(f"runs: {item!r}: {path} has no training.curve (a train.py "
+                              "algo=sac_her algo.collect=stream summary with algo.eval_every > 0)")
         n = int(a.episodes)
         curves[name] = (pts, n, PAPER_RQ6.get(name))
     return plot_rq6(curves, a.out, a.title)
 
 
+def _labelled(form: str, numbered: bool = False):
+    """A ``check=`` for a list of ``LABEL=PATH`` (``numbered``: ``LABEL=PATH:EPISODES``) items,
+    each path an existing file."""
+    def check(v) -> str | None:
+        for item in v or ():
+            item = str(item)
+            label, sep, path = item.partition("=") if numbered else item.rpartition("=")
+            if numbered:
+                path, colon, n = path.rpartition(":")
+                sep = sep if colon and n.isdigit() else ""
+            if not sep or not label or not path:
+                return f"{item!r}: expected {form}"
+            if not os.path.isfile(path):
+                return f"{item!r}: no such file {path!r}"
+        return None
+    return check
+
+
+@dataclass
+class LatencyKeys:
+    figure: str = key(choices=("latency",), default="latency")
+    json: str = key(check=existing_file, default=str(ROOT / "docs" / "latency.json"))
+    out: str = key(check=creatable, allowed="an output stem (.png, .pdf)",
+                   default=str(FIG_DIR / "latency"))
+    metric: str = key(choices=("cpu", "wall"), default="cpu")  # thread CPU time or wall clock
+    overwrite: bool = key(default=False)
+
+
+@dataclass
+class HoldKeys:
+    figure: str = key(choices=("hold",), default="hold")
+    json: Optional[str] = key(null="run the hold test", default=None,
+                              allowed="hold_test.py's output (its last stdout line)")
+    run: bool = key(default=False)  # run hold_test.py first (writes json)
+    arm: str = arm("n3")
+    out: str = key(check=creatable, default=str(FIG_DIR / "hold_test"))
+    overwrite: bool = key(default=False)
+
+
+@dataclass
+class DistillKeys:
+    figure: str = key(choices=("distill",), default="distill")
+    summary: Optional[str] = key(check=existing_file, null="stages", default=None,
+                                 allowed="a train.py run summary (rounds + evaluation)")
+    stages: Optional[str] = key(check=existing_file, null="summary", default=None,
+                                allowed="a JSON list of {label, k, n | rate, low, high, collision}")
+    round_episodes: Optional[int] = key(ge=1, null="the summary's config.yaml", default=None)
+    teacher_k: Optional[int] = key(ge=0, null="no", default=None)
+    teacher_n: Optional[int] = key(ge=1, null="no", default=None)
+    teacher_rate: Optional[float] = key(ge=0, le=1, null="no", default=None)
+    append_summary: list[str] = key(check=_labelled("LABEL=PATH"), default=[],
+                                    allowed="a list of LABEL=PATH (train.py runs' final "
+                                    "evaluations as stages)")
+    teacher_summary: Optional[str] = key(check=existing_file, null="no", default=None)
+    paper_n2: bool = key(default=False)
+    title: Optional[str] = key(default=None)
+    out: str = key(check=creatable, default=str(FIG_DIR / "distill_n2"))
+    overwrite: bool = key(default=False)
+
+
+@dataclass
+class LabelsKeys:
+    figure: str = key(choices=("labels",), default="labels")
+    runs: list[str] = key(length=(1, None), check=_labelled("LABEL=PATH:HELDOUT_EPISODES", True),
+                          default=[], allowed="a non-empty list of LABEL=PATH:HELDOUT_EPISODES")
+    title: Optional[str] = key(default=None)
+    out: str = key(check=creatable, default=str(FIG_DIR / "labels_n2"))
+    overwrite: bool = key(default=False)
+
+
+@dataclass
+class RQ6Keys:
+    figure: str = key(choices=("rq6",), default="rq6")
+    runs: list[str] = key(length=(1, None), check=_labelled("LABEL=PATH"), default=[],
+                          allowed="a non-empty list of LABEL=PATH (a LABEL of PAPER_RQ6 draws "
+                          "the paper's plateau)")
+    episodes: int = key(ge=1, default=200)  # goals per curve point
+    title: Optional[str] = key(default=None)
+    out: str = key(check=creatable, default=str(FIG_DIR / "rq6_curves"))
+    overwrite: bool = key(default=False)
+
+
+@dataclass
+class Rollout3dKeys:
+    figure: str = key(choices=("rollout3d",), default="rollout3d")
+    policy: str = key(check=existing_file, default=str(ROOT / "models" / "n3_widened_student.onnx"))
+    arm: Optional[str] = arm(None, null="the export's N")
+    seed: int = key(ge=0, default=1000)
+    tries: int = key(ge=1, default=1)  # next seeds tried until one settles
+    task: Optional[str] = key(choices=("raw", "narrow", "widened"), null="the export's",
+                              default=None)
+    snapshots: int = key(ge=1, default=4)
+    out: Optional[str] = key(check=creatable, null="outputs/figures/rollout3d_n{N}", default=None)
+    overwrite: bool = key(default=False)
+
+
+COMMANDS = {"latency": (LatencyKeys, _cmd_latency), "hold": (HoldKeys, _cmd_hold),
+            "distill": (DistillKeys, _cmd_distill), "labels": (LabelsKeys, _cmd_labels),
+            "rq6": (RQ6Keys, _cmd_rq6), "rollout3d": (Rollout3dKeys, _cmd_rollout3d)}
+
+
+def _check(a: dict) -> None:
+    if a["figure"] == "distill":
+        if (a["summary"] is None) == (a["stages"] is None):
+            raise ConfigError("summary, stages: give one of them (a train.py run summary, or a "
+                              "JSON list of stages)")
+        if (a["teacher_k"] is None) != (a["teacher_n"] is None):
+            raise ConfigError("teacher_k, teacher_n: give both or neither (the teacher's "
+                              "settled count and its episodes)")
+    if a["figure"] == "hold" and a["json"] and not a["run"] and not Path(a["json"]).exists():
+        raise ConfigError(f"json={a['json']!r}: no such file (run=true runs the hold test)")
+    if a["out"] is not None:
+        refuse_committed(a, "out", *(a["out"] + s for s in (".png", ".pdf")))
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    s = sub.add_parser("latency", help="per-decision cost bars (log scale)")
-    s.add_argument("--json", default=str(ROOT / "docs" / "latency.json"))
-    s.add_argument("--out", default=str(FIG_DIR / "latency"), help="output stem (.png, .pdf)")
-    s.add_argument("--metric", choices=["cpu", "wall"], default="cpu",
-                   help="thread CPU time (default; robust to preemption) or wall-clock time")
-    s.set_defaults(fn=_cmd_latency)
-    s = sub.add_parser("hold", help="hold-test excursions")
-    s.add_argument("--json", default=None, help="hold_test.py output (its last stdout line)")
-    s.add_argument("--run", action="store_true", help="run hold_test.py first (writes --json, "
-                   "default outputs/hold_test_n{N}.json)")
-    s.add_argument("--n", type=int, default=3)
-    s.add_argument("--out", default=str(FIG_DIR / "hold_test"))
-    s.set_defaults(fn=_cmd_hold)
-    s = sub.add_parser("distill", help="distillation progression bars")
-    g = s.add_mutually_exclusive_group(required=True)
-    g.add_argument("--summary", help="train.py run summary (rounds + evaluation)")
-    g.add_argument("--stages", help="JSON list of {label, k, n | rate, low, high, collision}")
-    s.add_argument("--round-episodes", type=int, default=None,
-                   help="held-out episodes per round (default: budget.round_eval_episodes of "
-                        "the summary's <stem>.config.yaml)")
-    s.add_argument("--teacher-k", type=int, default=None)
-    s.add_argument("--teacher-n", type=int, default=None)
-    s.add_argument("--teacher-rate", type=float, default=None)
-    s.add_argument("--append-summary", action="append", metavar="LABEL=PATH",
-                   help="append a train.py run's final evaluation as a stage (repeatable)")
-    s.add_argument("--teacher-summary", metavar="PATH",
-                   help="the teacher line from this train.py run's teacher evaluation")
-    s.add_argument("--paper-n2", action="store_true", help="overlay the paper's N = 2 numbers")
-    s.add_argument("--title", default=None)
-    s.add_argument("--out", default=str(FIG_DIR / "distill_n2"))
-    s.set_defaults(fn=_cmd_distill)
-    s = sub.add_parser("labels", help="held-out success against cumulative teacher labels")
-    s.add_argument("--run", action="append", required=True, metavar="LABEL=PATH:EPISODES",
-                   help="a train.py summary or dagger_state.json and its held-out episodes per "
-                        "round (repeatable)")
-    s.add_argument("--title", default=None)
-    s.add_argument("--out", default=str(FIG_DIR / "labels_n2"))
-    s.set_defaults(fn=_cmd_labels)
-    s = sub.add_parser("rq6", help="SAC + HER learning curves beside the paper's plateaus")
-    s.add_argument("--run", action="append", required=True, metavar="LABEL=PATH",
-                   help="a train.py summary with training.curve; LABEL as in PAPER_RQ6 "
-                        "('N = 1, full plant', ...) draws the paper's plateau (repeatable)")
-    s.add_argument("--episodes", type=int, default=200, help="goals per curve point")
-    s.add_argument("--title", default=None)
-    s.add_argument("--out", default=str(FIG_DIR / "rq6_curves"))
-    s.set_defaults(fn=_cmd_rq6)
-    s = sub.add_parser("rollout3d", help="one episode of an exported student in 3-D")
-    s.add_argument("--policy", default=str(ROOT / "models" / "n3_widened_student.onnx"),
-                   help="an exported .onnx / .pt2 / .json policy (default: the committed N = 3 "
-                        "student, models/n3_widened_student.onnx)")
-    s.add_argument("--n", type=int, default=None, help="N (checked against the export)")
-    s.add_argument("--seed", type=int, default=1000, help="goal seed of the env")
-    s.add_argument("--tries", type=int, default=1, help="next seeds tried until one settles")
-    s.add_argument("--task", default=None, help="raw | narrow | widened (default: the export's)")
-    s.add_argument("--snapshots", type=int, default=4)
-    s.add_argument("--out", default=None, help="output stem (default outputs/figures/rollout3d_n{N})")
-    s.set_defaults(fn=_cmd_rollout3d)
-    a = ap.parse_args(argv)
-    if a.cmd == "distill" and (a.teacher_k is None) != (a.teacher_n is None):
-        raise SystemExit("--teacher-k and --teacher-n go together")
-    res = a.fn(a)
+    schemas = {k: s for k, (s, _) in COMMANDS.items()}
+    cfg = parse(PROG, schemas, argv, __doc__, _check)
+    if cfg is None:
+        return None
+    with refuse_bad_input(PROG):  # what the inputs hold, read before anything is drawn
+        res = COMMANDS[cfg["figure"]][1](SimpleNamespace(**cfg))
     print(json.dumps(res, default=str))
     return res
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

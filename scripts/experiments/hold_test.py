@@ -13,23 +13,28 @@ QP) and the poles of the MPC's closed loop (its DARE gain at Ts, the inner loop 
 over Ts): frequency and damping ratio of the least-damped modes and the spectral radius, i.e.
 whether the loops the paper's limit cycle would need are unstable or marginal in this model.
 
-The pressure bound of the controller (and of the action map) is raised to ``--p-max-kpa``
+The pressure bound of the controller (and of the action map) is raised to ``p_max_kpa``
 (default 100 kPa) so that postures holding at 70 kPa are admissible, as in the paper.
 
-    python scripts/experiments/hold_test.py --n 3 --per-bin 3
+    python scripts/experiments/hold_test.py arm=n3 per_bin=3
+    python scripts/experiments/hold_test.py arm=n3 per_bin=3 damp_L=0 modes=false
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Optional
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from hybridrl.cli import run_main
+from hybridrl.cli.args import arm, arm_n, creatable, key, parse, refuse_committed
 from hybridrl.plant import collision_report, forward_kinematics, mass_matrix, presets, step
 from hybridrl.plant.chamber import feedback_linearizing_flow
 from hybridrl.plant.linearize import (discretize, equilibrium_state, holding_inputs,
@@ -219,20 +224,27 @@ def summarize_modes(lin: dict) -> dict:
     return out
 
 
+@dataclass
+class Keys:
+    arm: str = arm("n3")
+    per_bin: int = key(ge=1, default=3)
+    steps: int = key(ge=1, default=500)
+    seed: int = key(ge=0, default=0)
+    p_max_kpa: float = key(gt=0, default=100.0)
+    table: Optional[str] = key(check=creatable, null="no file", default=None)
+    # bellows viscous damping B_damp on L (N s/m) of plant and controller model alike (study)
+    damp_L: Optional[float] = key(ge=0, null="the preset's", default=None)
+    # false: skip the linear analysis (bellows mode, closed-loop poles per goal)
+    modes: bool = key(default=True)
+    overwrite: bool = key(default=False)
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, default=3)
-    ap.add_argument("--per-bin", type=int, default=3)
-    ap.add_argument("--steps", type=int, default=500)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--p-max-kpa", type=float, default=100.0)
-    ap.add_argument("--table", type=str, default=None, help="write the markdown table here")
-    ap.add_argument("--damp-L", type=float, default=None,
-                    help="bellows viscous damping B_damp on L (N s/m) of plant and controller "
-                         "model alike (study; default the preset's)")
-    ap.add_argument("--no-modes", dest="modes", action="store_false",
-                    help="skip the linear analysis (bellows mode, closed-loop poles per goal)")
-    a = ap.parse_args(argv)
+    cfg = parse("hold_test.py", Keys, argv, __doc__,
+                lambda c: refuse_committed(c, "table", c["table"]))
+    if cfg is None:
+        return None
+    a = SimpleNamespace(**cfg, n=arm_n(cfg["arm"]))
     torch.set_num_threads(1)
     over = {} if a.damp_L is None else {"damp_L": a.damp_L}
     p = presets(a.n, P_max=a.p_max_kpa * 1e3, **over)
@@ -286,4 +298,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -1,7 +1,7 @@
 """Per-decision cost of every controller and of the students (paper, Fig. "progression" (c)).
 
 One thread throughout (``torch.set_num_threads(1)``, PIQP ``num_threads=1``, ONNX Runtime with
-one intra-op thread, sequential).  Per N in ``--n`` (default 2 and 3):
+one intra-op thread, sequential).  Per N in ``arms`` (default ``[n2,n3]``):
 
 * **PID** (``DecoupledPID``) and **LQR** (``LQR``, coupled gain): wall and thread-CPU time of
   ``act(x, target)`` for a batch of one, in closed loop with the plant (``hybridrl.plant.step``,
@@ -9,12 +9,12 @@ one intra-op thread, sequential).  Per N in ``--n`` (default 2 and 3):
   (``sample_targets``).  The first call of each run (LQR: the Riccati gain of a new reference)
   is reported separately as ``first_call``.
 * **MPC** (``TwoTimescaleMPC``): ``scripts/bench_mpc.py`` itself, imported and run with
-  ``--n N --solves S`` (one decision = one outer solve, every 20 ms): *cached* is the QP solve
+  ``arm=nN solves=S`` (one decision = one outer solve, every 20 ms): *cached* is the QP solve
   through PIQP's ``update()`` on a set-up solver, *cached, whole outer step* adds the
   feedforward, deviation coordinates and bounds, *rebuilt* solves the very same problems with
   the sparse matrices assembled and ``qpsolvers.solve_qp`` set up from scratch every call.
 * **Students** (``StudentActor``), one observation [1, D]: torch eager (``inference_mode``),
-  the torch.export program (``.pt2``) and ONNX Runtime, ``--repeats`` calls after ``--warmup``.  N = 2: the committed
+  the torch.export program (``.pt2``) and ONNX Runtime, ``repeats`` calls after ``warmup``.  N = 2: the committed
   export ``models/n2_dagger_student.pt2`` / ``.onnx`` (eager: a ``StudentActor`` of the export's
   config with the ONNX file's weights loaded, checked equal to the .pt2 program); N = 3: a
   fresh ``[1024]*3`` student with the ``(sin, cos)`` encoding (D = 4N + 6 = 18) exported to a
@@ -28,7 +28,7 @@ one intra-op thread, sequential).  Per N in ``--n`` (default 2 and 3):
 * **The recommended deployment file** per N (``RECOMMENDED``: the fastest variant scored within
   0.5 points of the fp32 export in ``docs/results.md`` section 8), loaded by ``load_policy``
   and timed through ``run_one`` (``student_recommended``).  The student backends and this file
-  are timed interleaved, ``--rounds`` rounds of ``--repeats / --rounds`` calls each, so that
+  are timed interleaved, ``rounds`` rounds of ``repeats / rounds`` calls each, so that
   a burst of another process's load does not fall on one backend only.
 
 * **The robust student** per N (``ROBUST``: the student inside the disturbance observer with
@@ -40,15 +40,15 @@ Every row gives the median and the 95th percentile, wall clock and thread CPU ti
 robust to preemption on a shared machine); the machine's load average is recorded before and
 after.  Reference lines: the 5 ms control step and the MPC's 20 ms outer cadence.
 
-    python scripts/experiments/latency.py                       # writes docs/latency.json
-    python scripts/experiments/latency.py --n 2 --repeats 2000 --mpc-solves 100 --out /tmp/l.json
+    python scripts/experiments/latency.py overwrite=true        # rewrites docs/latency.json
+    python scripts/experiments/latency.py arms=[n2] repeats=2000 mpc_solves=100 out=/tmp/l.json
+    python scripts/experiments/latency.py only=controllers out=/tmp/c.json
 
 Prints one JSON object last (the file's content).
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import io
 import json
@@ -57,12 +57,16 @@ import platform
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from hybridrl.cli import run_main
+from hybridrl.cli.args import arm_n, creatable, key, parse, refuse_committed
 from hybridrl.plant import presets, step
 from hybridrl.plant.linearize import equilibrium_state
 from hybridrl.policy import StudentActor, actor_from_onnx, export, load_policy
@@ -170,17 +174,11 @@ def controller_latency(ctrl, p, targets, steps: int, bar=None, plant: str = "tor
 
 
 def mpc_latency(n: int, solves: int, steps: int, seed: int) -> dict:
-    """``scripts/bench_mpc.py --n n --solves solves`` run in-process; its JSON result."""
+    """``scripts/bench_mpc.py arm=nN solves=S`` run in-process; its JSON result."""
     with tempfile.TemporaryDirectory() as tmp:
-        argv = ["bench_mpc.py", "--n", str(n), "--solves", str(solves), "--episode-steps",
-                str(steps), "--seed", str(seed), "--out", tmp]
-        old, sys.argv = sys.argv, argv
-        buf = io.StringIO()
-        try:
-            with contextlib.redirect_stdout(buf):
-                bench_mpc.main()
-        finally:
-            sys.argv = old
+        with contextlib.redirect_stdout(io.StringIO()):
+            bench_mpc.main([f"arm=n{n}", f"solves={solves}", f"episode_steps={steps}",
+                            f"seed={seed}", f"out={tmp}"])
         return json.loads((Path(tmp) / f"bench_mpc_n{n}.json").read_text())
 
 
@@ -262,22 +260,35 @@ def student_latency(actor: StudentActor, pt: Path, onnx_path: Path, repeats: int
     return out
 
 
+def _arms(v) -> str | None:
+    bad = [x for x in v if x not in ("n2", "n3")]
+    return f"{bad[0]!r}; allowed: n2, n3" if bad else None
+
+
+@dataclass
+class Keys:
+    arms: list[str] = key(length=(1, None), check=_arms, default=["n2", "n3"],
+                          allowed="a non-empty list of n2, n3")
+    repeats: int = key(ge=1, default=5000)  # timed calls per student backend
+    warmup: int = key(ge=0, default=300)
+    rounds: int = key(ge=1, default=25)  # interleaved rounds over the student backends
+    ctrl_runs: int = key(ge=1, default=8)  # closed-loop runs for PID and LQR
+    ctrl_steps: int = key(ge=1, default=200)  # 5 ms steps per run
+    mpc_solves: int = key(ge=1, default=300)  # outer solves per N (bench_mpc)
+    seed: int = key(ge=0, default=0)
+    # controllers: PID and LQR only, in closed loop with both plant paths (torch step and the
+    # scalar step), interleaved per run
+    only: str = key(choices=("all", "controllers"), default="all")
+    out: str = key(check=creatable, default=str(ROOT / "docs" / "latency.json"))
+    overwrite: bool = key(default=False)
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, nargs="+", default=[2, 3], choices=[2, 3])
-    ap.add_argument("--repeats", type=int, default=5000, help="timed calls per student backend")
-    ap.add_argument("--warmup", type=int, default=300)
-    ap.add_argument("--rounds", type=int, default=25,
-                    help="interleaved rounds over the student backends (each repeats/rounds calls)")
-    ap.add_argument("--ctrl-runs", type=int, default=8, help="closed-loop runs for PID and LQR")
-    ap.add_argument("--ctrl-steps", type=int, default=200, help="5 ms steps per run")
-    ap.add_argument("--mpc-solves", type=int, default=300, help="outer solves per N (bench_mpc)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--only", choices=["all", "controllers"], default="all",
-                    help="controllers: PID and LQR only, in closed loop with both plant paths "
-                         "(torch step and the scalar step), interleaved per run")
-    ap.add_argument("--out", default=str(ROOT / "docs" / "latency.json"))
-    a = ap.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    cfg = parse("latency.py", Keys, argv, __doc__, lambda c: refuse_committed(c, "out"))
+    if cfg is None:
+        return None
+    a = SimpleNamespace(**cfg, n=[arm_n(x) for x in cfg["arms"]], argv=argv)
     if a.only == "controllers":
         return controllers_only(a)
     torch.set_num_threads(1)
@@ -288,8 +299,7 @@ def main(argv=None):
     import piqp
 
     res = {
-        "command": "python scripts/experiments/latency.py " + " ".join(argv if argv is not None
-                                                                      else sys.argv[1:]),
+        "command": "python scripts/experiments/latency.py " + " ".join(argv),
         "machine": {"processor": platform.processor() or platform.machine(),
                     "cpus": os.cpu_count(), "python": platform.python_version(),
                     "torch": torch.__version__, "onnxruntime": onnxruntime.__version__,
@@ -367,16 +377,16 @@ def main(argv=None):
             rb = bench_policy.bench_robust(rob, min(a.repeats, 3000), a.warmup,
                                            rounds=min(a.rounds, 10))
             det["robust"] = rb
-            for key, ent, lab in (
+            for name, ent, lab in (
                     ("robust_whole", bench_policy.STEP, "robust student, whole decision"),
                     ("robust_latency", bench_policy.STEP_AHEAD,
                      "robust student, latency (model step ahead)")):
                 e = rb["entries"][ent]
-                row(key, lab, {"median_ms": e["median_us"] / 1e3, "p95_ms": e["p95_us"] / 1e3,
+                row(name, lab, {"median_ms": e["median_us"] / 1e3, "p95_ms": e["p95_us"] / 1e3,
                                "n": e["calls"]},
                     f"{rob.name}: observer + goal integrator + student, FastRobustPolicy.step, "
                     "one observation and carry" + (", prepare() run ahead, untimed"
-                                                   if key == "robust_latency" else ""),
+                                                   if name == "robust_latency" else ""),
                     cpu=False)
         if "recommended" in st:
             f = st["recommended_file"]
@@ -414,12 +424,12 @@ def _finish(res: dict, out, t_start: float) -> dict:
 
 
 def controllers_only(a) -> dict:
-    """``--only controllers``: PID and LQR decisions at batch 1, the loop stepped by the torch
+    """``only=controllers``: PID and LQR decisions at batch 1, the loop stepped by the torch
     plant and by the scalar plant, alternating per closed-loop run (so that a change of load
-    hits both alike); one JSON to ``--out``."""
+    hits both alike); one JSON to ``out``."""
     torch.set_num_threads(1)
     t_start = time.perf_counter()
-    res = {"command": "python scripts/experiments/latency.py " + " ".join(sys.argv[1:]),
+    res = {"command": "python scripts/experiments/latency.py " + " ".join(a.argv),
            "threads": 1, "load_avg_start": list(os.getloadavg()), "target_ms": 0.05,
            "detail": {}}
     gen = torch.Generator().manual_seed(a.seed)
@@ -445,4 +455,4 @@ def controllers_only(a) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)
