@@ -80,7 +80,7 @@ def _load(name):
                                             ("rq4_hysteresis", "rq4")])
 def test_script_quick(script, section, tmp_path, capsys):
     out_md = tmp_path / "t.md"
-    args = ["--quick", "--out", str(out_md)] + (["--no-mpc"] if script != "rq1_pressure_loop" else [])
+    args = ["quick=true", f"out={out_md}"] + (["mpc=false"] if script != "rq1_pressure_loop" else [])
     _load(script).main(args)
     last = capsys.readouterr().out.strip().splitlines()[-1]
     js = json.loads(last)

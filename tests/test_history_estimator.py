@@ -4,6 +4,8 @@ run that distills the estimator teacher into a history student on perturbed trai
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -192,11 +194,11 @@ def test_history_student_dry_run_passes_overrides_to_every_train_call(capsys):
     from scriptload import load_script
 
     hs = load_script("scripts/experiments/history_student.py", "history_student")
-    hs.main(["--n", "2", "--out", "runs/h", "--teacher-from", "docs/robustness_n2.json",
-             "--variants", "h1:1:1", "h5s:5:4:states", "--dry-run", "--",
-             "labeller.backend=ray"])
+    ref = Path(__file__).resolve().parents[1] / "docs" / "robustness_n2.json"
+    hs.main(["arm=n2", "run_dir=runs/h", f"teacher_from={ref}", "variants=[h1:1:1,h5s:5:4:states]",
+             "dry_run=true", "train=[labeller.backend=ray]"])
     lines = capsys.readouterr().out.strip().splitlines()
     trains = [ln for ln in lines if "train.py" in ln]
     assert len(trains) == 2 and all(ln.endswith("labeller.backend=ray") for ln in trains)
     assert "env.history_actions=false" in trains[1] and "env.history=5" in trains[1]
-    assert sum("robustness.py" in ln and "--teacher-from" in ln for ln in lines) == 2
+    assert sum("robustness.py" in ln and "teacher_from=" in ln for ln in lines) == 2

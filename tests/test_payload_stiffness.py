@@ -7,8 +7,7 @@ from scriptload import load_script
 
 def test_pitch_stiffness_is_soft_and_predicts_the_sag(tmp_path):
     mod = load_script("scripts/experiments/payload_stiffness.py")
-    out = mod.main(["--n", "2", "--goals", "6", "--episodes", "0", "--json",
-                    str(tmp_path / "s.json")])
+    out = mod.main(["arm=n2", "goals=6", "episodes=0", f"out={tmp_path / 's.json'}"])
     lin = out["linear"]
     assert lin["goals_canonical"] >= 4
     K = lin["K_pitch_Nm_per_rad"]

@@ -88,7 +88,7 @@ def test_coriolis_share_vanishes_at_rest_and_is_quadratic_in_speed():
 def test_script_small_run(tmp_path):
     mod = load_script("scripts/experiments/rq2_coupling.py", "rq2")
     js, fig = tmp_path / "r.json", tmp_path / "fig"
-    out = mod.main(["--n", "3", "2", "--configs", "120", "--json", str(js), "--fig", str(fig)])
+    out = mod.main(["arms=[n3,n2]", "configs=120", f"out={js}", f"figure={fig}"])
     d = json.loads(js.read_text())
     assert d["configs"] == 120 and d["n"] == [3, 2] and d["paper"]["coriolis_share_pct"] == 0.118
     assert (tmp_path / "fig.png").stat().st_size > 10_000 and (tmp_path / "fig.pdf").exists()

@@ -81,6 +81,13 @@ def existing_files(v) -> str | None:
     return f"no such file: {', '.join(map(repr, missing))}" if missing else None
 
 
+def train_run(v) -> str | None:
+    """A ``check=`` (``run_dir``): a ``scripts/train.py`` run directory (its config.yaml)."""
+    if v is None:
+        return "missing; allowed: a scripts/train.py run directory"
+    return None if (Path(v) / "config.yaml").is_file() else "no config.yaml in it (a train.py run)"
+
+
 def creatable(v) -> str | None:
     """A ``check=``: ``None`` or a path whose nearest existing ancestor is a directory (its
     directories can be made)."""

@@ -28,7 +28,7 @@ from omegaconf import OmegaConf
 
 from hybridrl.algos.common import eval_student, fit_student, selection_fn
 from hybridrl.cli import run_main
-from hybridrl.cli.args import creatable, key, parse, refuse_committed, seeds
+from hybridrl.cli.args import creatable, key, parse, refuse_committed, seeds, train_run
 from hybridrl.data import schema as S
 from hybridrl.eval.protocol import pooled
 from hybridrl.pipeline import build_context
@@ -41,15 +41,9 @@ PAPER_N3 = {2: "within the seed spread", 3: "94.2 % (final)", 4: "within the see
             5: "seed-sensitive"}
 
 
-def _run_dir(v) -> str | None:
-    if v is None:
-        return "missing; allowed: a scripts/train.py algo=dagger run directory"
-    return None if (Path(v) / "config.yaml").is_file() else "no config.yaml in it (a train.py run)"
-
-
 @dataclass
 class Keys:
-    run_dir: Optional[str] = key(check=_run_dir, allowed="a scripts/train.py algo=dagger run",
+    run_dir: Optional[str] = key(check=train_run, allowed="a scripts/train.py algo=dagger run",
                                  default=None)
     depths: list[int] = key(length=(1, None), ge=1, default=[2, 3, 4, 5])
     width: int = key(ge=1, default=1024)

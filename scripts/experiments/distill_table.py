@@ -4,20 +4,26 @@ Evaluates every round's checkpoint of a ``scripts/train.py algo=dagger`` run dir
 is behavior cloning) with the protocol at the evaluation seeds, on the run's task, and the
 teacher on the same goals; prints a markdown table and one JSON object.
 
-    python scripts/experiments/distill_table.py --run-dir outputs/dagger/RUN --episodes 500
+    python scripts/experiments/distill_table.py run_dir=outputs/dagger/RUN episodes=500
+    python scripts/experiments/distill_table.py run_dir=RUN teacher=false summary=RUN/summary.json out=t.json
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Optional
 
 import torch
 import yaml
 from tqdm import tqdm
 
+from hybridrl.cli import run_main
+from hybridrl.cli.args import creatable, existing_file, key, parse, refuse_committed, seeds, train_run
+from hybridrl.config import ConfigError
 from hybridrl.envs.goals import GOAL_SAMPLERS
 from hybridrl.eval.protocol import PolicyAdapter, evaluate, pooled
 from hybridrl.plant import presets
@@ -35,18 +41,34 @@ def _eval(policy, p, task, episodes, seed, env_kwargs, desc):
                         env_kwargs=env_kwargs, progress=bar.update)
 
 
+@dataclass
+class Keys:
+    run_dir: Optional[str] = key(check=train_run, allowed="a scripts/train.py algo=dagger run",
+                                 default=None)
+    episodes: int = key(ge=1, default=500)
+    seeds: list[int] = seeds()
+    # false: take the teacher row from the run's final evaluation (summary)
+    teacher: bool = key(default=True)
+    summary: Optional[str] = key(check=existing_file, null="none", default=None,
+                                 allowed="the run's final JSON summary with its evaluation")
+    table: Optional[str] = key(check=creatable, null="no file", default=None)
+    out: Optional[str] = key(check=creatable, null="no file", default=None)  # the JSON result
+    overwrite: bool = key(default=False)
+
+
+def _check(a: dict) -> None:
+    if not (Path(a["run_dir"]) / "dagger_state.json").is_file():
+        raise ConfigError(f"run_dir={a['run_dir']!r}: no dagger_state.json (an algo=dagger run)")
+    refuse_committed(a, "out", a["out"])
+    refuse_committed(a, "table", a["table"])
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--run-dir", required=True)
-    ap.add_argument("--episodes", type=int, default=500)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[1000, 2000])
-    ap.add_argument("--no-teacher", action="store_true",
-                    help="take the teacher row from the run's final evaluation (--summary)")
-    ap.add_argument("--summary", default=None,
-                    help="the run's final JSON summary (train.py's last line) with its evaluation")
-    ap.add_argument("--table", default=None)
-    ap.add_argument("--json", default=None, help="also write the JSON result to this file")
-    a = ap.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    cfg = parse("distill_table.py", Keys, argv, __doc__, _check)
+    if cfg is None:
+        return None
+    a = SimpleNamespace(**cfg, no_teacher=not cfg["teacher"])
     torch.set_num_threads(1)
     run = Path(a.run_dir)
     cfg = yaml.safe_load((run / "config.yaml").read_text())
@@ -109,13 +131,12 @@ def main(argv=None):
     print(table, file=sys.stderr)
     if a.table:
         Path(a.table).write_text(table + "\n")
-    out["command"] = "python scripts/experiments/distill_table.py " + " ".join(
-        sys.argv[1:] if argv is None else argv)
-    if a.json:
-        Path(a.json).write_text(json.dumps(out, indent=1, default=float))
+    out["command"] = "python scripts/experiments/distill_table.py " + " ".join(argv)
+    if a.out:
+        Path(a.out).write_text(json.dumps(out, indent=1, default=float))
     print(json.dumps(out, default=float))
     return out
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

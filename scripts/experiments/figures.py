@@ -520,7 +520,7 @@ def _cmd_distill(a):
             paper = dict(PAPER_N2)
     else:
         raw = json.loads(Path(a.stages).read_text())
-        if isinstance(raw, dict) and "rows" in raw:  # a distill_table.py --json result
+        if isinstance(raw, dict) and "rows" in raw:  # a distill_table.py out= result
             stages, teacher = stages_from_distill_table(raw)
         else:
             stages, teacher = (raw, None) if isinstance(raw, list) else (raw["stages"],
@@ -547,7 +547,7 @@ def _cmd_distill(a):
 
 
 def stages_from_distill_table(res: dict):
-    """Stages (pooled counts per round) and teacher of a ``distill_table.py --json`` result."""
+    """Stages (pooled counts per round) and teacher of a ``distill_table.py out=...`` result."""
     names = {"bc": "BC"}
     stages, teacher = [], None
     for name, row in res["rows"].items():

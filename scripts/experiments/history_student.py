@@ -1,37 +1,47 @@
 """The paper's future work, run: the estimator teacher distilled into a student that sees a
 short history, and whether that carries mass and payload robustness.
 
-    python scripts/experiments/history_student.py --n 2 --out runs/history_n2 --scale small \\
-        --teacher-from docs/robustness_n2.json --json docs/history_student_n2.json --plot
+    python scripts/experiments/history_student.py arm=n2 run_dir=runs/history_n2 scale=small \\
+        teacher_from=docs/robustness_n2.json out=outputs/history_student_n2.json plot=true \\
+        figure=outputs/figures/history_student_n2
 
-For each student variant (``--variants``, default ``h1:1:1`` and ``h5:5:4``: name, history H,
+For each student variant (``variants=[...]``, default ``h1:1:1`` and ``h5:5:4``: name, history H,
 stride s; a fourth field ``states`` drops the past actions from the frames) one
 ``scripts/train.py algo=dagger`` run with
 
 * the gated estimator teacher (``teacher.estimator=true``; its labels are fresh solves with
   the estimate it would hold at each visited state, ``goal_teacher.estimator_trace``),
-* training rollouts cycled over perturbed plants (``--train-plants``, default nominal,
+* training rollouts cycled over perturbed plants (``train_plants``, default nominal,
   mass1.3, payload0.15 and payload0.30: *none* of the evaluation plants), the teacher's model
   nominal,
 * ``env.history=H env.history_stride=s`` (H = 1: the same data and teacher without a history,
   the control),
 
 then ``robustness.py`` on its export at the paper's conditions (mass x1.2 / x1.4, payload
-0.10 / 0.25 kg) on the goals of ``--teacher-from`` (an earlier robustness JSON whose teacher,
+0.10 / 0.25 kg) on the goals of ``teacher_from`` (an earlier robustness JSON whose teacher,
 estimator-teacher and frozen-student rows are reused, so every row shares the goals).  Each step
-is skipped when its output exists (an interrupted run continues).  Writes ``--json`` (every
+is skipped when its output exists (an interrupted run continues).  Writes ``out`` (every
 variant's pooled success per condition beside the reused rows), prints a markdown table and one
-JSON line last; ``--plot`` draws ``docs/figures/history_student_n<N>.{png,pdf}``.
+JSON line last; ``plot=true`` draws ``figure`` (default
+``docs/figures/history_student_n<N>``).{png,pdf}; ``train=[key=value,...]`` goes to every
+train.py call; ``dry_run=true`` prints the commands.  A committed file is replaced only with
+``overwrite=true``.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import shlex
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Optional
+
+from hybridrl.cli import run_main
+from hybridrl.cli.args import arm, arm_n, creatable, existing_file, key, parse, refuse_committed
+from hybridrl.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
@@ -85,10 +95,11 @@ def train_cmd(run: Path, n: int, task: str, scale: dict, h: int, stride: int, ac
 
 
 def robust_cmd(policy: Path, n: int, task: str, ref: dict, ref_path: str, out: Path) -> list:
-    return [PY, str(ROOT / "scripts" / "experiments" / "robustness.py"), "--policy", str(policy),
-            "--n", str(n), "--task", task, "--episodes", str(ref["episodes_per_seed"]),
-            "--seeds", *map(str, ref["seeds"]), "--conditions", ",".join(ref["conditions"]),
-            "--teacher-from", ref_path, "--out", str(out)]
+    return [PY, str(ROOT / "scripts" / "experiments" / "robustness.py"), f"policy={policy}",
+            f"arm=n{n}", f"task={task}", f"episodes={ref['episodes_per_seed']}",
+            f"seeds=[{','.join(map(str, ref['seeds']))}]",
+            f"conditions=[{','.join(ref['conditions'])}]", f"teacher_from={ref_path}",
+            f"out={out}"]
 
 
 def collect(ref: dict, variants: dict) -> dict:
@@ -163,36 +174,84 @@ def plot(rows: dict, conditions: list, stem: str) -> list:
     return out
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, choices=(2, 3), default=2)
-    ap.add_argument("--task", default=None, help="goal task (default: raw at N=2, widened at 3)")
-    ap.add_argument("--out", required=True, help="run directory (one train.py run per variant)")
-    ap.add_argument("--scale", choices=sorted(SCALES), default="small")
-    ap.add_argument("--variants", nargs="+", default=["h1:1:1", "h5:5:4"])
-    ap.add_argument("--train-plants", default="nominal,mass1.3,payload0.15,payload0.30")
-    ap.add_argument("--teacher-from", required=True, metavar="JSON",
-                    help="robustness.py result whose goals, teacher rows and frozen student to reuse")
-    ap.add_argument("--json", default=None)
-    ap.add_argument("--plot", action="store_true")
-    ap.add_argument("--dry-run", action="store_true")
-    ap.add_argument("overrides", nargs="*", metavar="-- KEY=VALUE",
-                    help="after --: overrides for every train.py call (e.g. labeller.backend=ray)")
-    a = ap.parse_args(argv)
-    extra = list(a.overrides)
-    variants = [parse_variant(v) for v in a.variants]
-    plants = [c.strip() for c in a.train_plants.split(",") if c.strip()]
+def _variants(v) -> str | None:
+    for x in v:
+        try:
+            parse_variant(str(x))
+        except ValueError as err:
+            return str(err)
+    return None
+
+
+def _plants(v) -> str | None:
     from hybridrl.teachers.perturb import parse_condition
 
-    for c in plants:
-        parse_condition(c)
+    for c in v:
+        try:
+            parse_condition(c)
+        except ValueError as err:
+            return str(err)
+    return None
+
+
+@dataclass
+class Keys:
+    arm: str = arm("n2", ("n2", "n3"))
+    task: Optional[str] = key(choices=("raw", "narrow", "widened"),
+                              null="the reference's task, else raw at N=2, widened at 3",
+                              default=None)
+    run_dir: Optional[str] = key(check=creatable, default=None,
+                                 allowed="the run directory (one train.py run per variant)")
+    scale: str = key(choices=tuple(sorted(SCALES)), default="small")
+    variants: list[str] = key(length=(1, None), check=_variants, default=["h1:1:1", "h5:5:4"],
+                              allowed="a non-empty list of name:H:stride[:states]")
+    train_plants: list[str] = key(length=(1, None), check=_plants,
+                                  default=["nominal", "mass1.3", "payload0.15", "payload0.30"])
+    # a robustness.py result whose goals, teacher rows and frozen student are reused
+    teacher_from: Optional[str] = key(check=existing_file, default=None,
+                                      allowed="a robustness.py result JSON")
+    out: Optional[str] = key(check=creatable, null="no file", default=None)  # the result JSON
+    plot: bool = key(default=False)
+    figure: Optional[str] = key(check=creatable, null="docs/figures/history_student_n<N>",
+                                default=None)
+    dry_run: bool = key(default=False)
+    train: list[str] = key(default=[], allowed="a list of train.py overrides key=value")
+    overwrite: bool = key(default=False)
+
+
+def _check(a: dict) -> None:
+    if a["run_dir"] is None:
+        raise ConfigError("run_dir: missing; allowed: the run directory (one train.py run per "
+                          "variant)")
+    if a["teacher_from"] is None:
+        raise ConfigError("teacher_from: missing; allowed: a robustness.py result JSON")
+    ref = json.loads(Path(a["teacher_from"]).read_text())
+    if int(ref.get("n", 0)) != arm_n(a["arm"]):
+        raise ConfigError(f"teacher_from={a['teacher_from']!r} is for N={ref.get('n')}, "
+                          f"not arm={a['arm']}")
+    refuse_committed(a, "out", a["out"])
+    if a["plot"]:
+        stem = figure_stem(a)
+        refuse_committed({**a, "figure": stem}, "figure", stem + ".png", stem + ".pdf")
+
+
+def figure_stem(a: dict) -> str:
+    return a["figure"] or str(ROOT / "docs" / "figures" / f"history_student_{a['arm']}")
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    cfg = parse("history_student.py", Keys, argv, __doc__, _check)
+    if cfg is None:
+        return None
+    a = SimpleNamespace(**cfg, n=arm_n(cfg["arm"]))
+    extra = [str(e) for e in a.train]
+    variants = [parse_variant(v) for v in a.variants]
+    plants = list(a.train_plants)
     ref = json.loads(Path(a.teacher_from).read_text())
-    if int(ref["n"]) != a.n:
-        raise SystemExit(f"--teacher-from {a.teacher_from} is for N={ref['n']}, not --n {a.n}")
     task = a.task or ref.get("task") or ("widened" if a.n == 3 else "raw")
     scale = SCALES[a.scale][a.n]
-    out = Path(a.out)
+    out = Path(a.run_dir)
     results = {}
     for name, h, stride, actions in variants:
         run = out / name
@@ -221,16 +280,15 @@ def main(argv=None):
     res = {"n": a.n, "task": task, "scale": a.scale, "train_plants": plants,
            "variants": [list(v) for v in variants], "teacher_from": a.teacher_from,
            "episodes_per_seed": ref["episodes_per_seed"], "seeds": ref["seeds"],
-           "command": shlex.join(["python", *sys.argv]),
+           "command": shlex.join(["python", "scripts/experiments/history_student.py", *argv]),
            "rows": rows}
-    if a.json:
-        Path(a.json).write_text(json.dumps(res, indent=1))
+    if a.out:
+        Path(a.out).write_text(json.dumps(res, indent=1))
     print(table(rows, conds))
     if a.plot:
-        res["figures"] = plot(rows, conds, str(ROOT / "docs" / "figures" /
-                                                f"history_student_n{a.n}"))
-    print(json.dumps({"json": a.json, "figures": res.get("figures"), "rows": len(rows)}))
+        res["figures"] = plot(rows, conds, figure_stem(cfg))
+    print(json.dumps({"json": a.out, "figures": res.get("figures"), "rows": len(rows)}))
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -1,9 +1,9 @@
 """Why the paper's MPC lets a tip payload sag the pitch joint, measured (issue 14, item 1).
 
-    python scripts/experiments/payload_stiffness.py --n 2 --goals 200 --episodes 32 \
-        --json docs/payload_stiffness_n2.json
+    python scripts/experiments/payload_stiffness.py arm=n2 goals=200 episodes=32 \\
+        out=docs/payload_stiffness_n2.json overwrite=true
 
-Part 1, linear (at every canonical goal of ``--goals`` raw draws, seed ``--seed``): the MPC's
+Part 1, linear (at every canonical goal of ``goals`` raw draws, seed ``seed``): the MPC's
 unconstrained first move is the DARE gain of its own (Ad, Bd, Q, R) (``teachers.qp``:
 Q_f = DARE, so the receding-horizon law is the infinite-horizon LQ law where no box binds), and
 
@@ -16,27 +16,31 @@ Q_f = DARE, so the receding-horizon law is the infinite-horizon LQ law where no 
   payload) under the nominal gain and feedforward, i.e. x_ss = (A_pl - B_pl K)^-1 B_pl du with
   du the missing holding input: the sag a controller without integral action keeps.
 
-Part 2, closed loop (``--episodes`` goals of the protocol, seed ``--seed``, the loaded plant):
+Part 2, closed loop (``episodes`` goals of the protocol, seed ``seed``, the loaded plant):
 the teacher with and without the disturbance observer (``teachers.observer``): final pitch error
 (median), the final pitch torque against tau_max, the largest |tau| along the episode, success.
-Part 3 (``--sweep-T 0.1,0.02,0.01,0.005``): the observer's filter time constant T_o against
-settled success and collisions on the protocol (``--sweep-episodes`` goals, seed ``--seed``,
+Part 3 (``sweep_T=[0.1,0.02,0.01,0.005]``): the observer's filter time constant T_o against
+settled success and collisions on the protocol (``sweep_episodes`` goals, seed ``seed``,
 the loaded plant), as ``scripts/evaluate.py policy=teacher payload=...`` scores it.
 Prints one JSON object last.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Optional
 
 import numpy as np
 import scipy.linalg as sla
 import torch
 
+from hybridrl.cli import run_main
+from hybridrl.cli.args import arm, arm_n, creatable, key, parse, refuse_committed
 from hybridrl.envs.goals import GOAL_SAMPLERS
 from hybridrl.envs.goal_env import HybridArmEnv
 from hybridrl.eval.protocol import evaluate
@@ -131,22 +135,28 @@ def sweep_part(n: int, payload: float, T_list, episodes: int, seed: int) -> list
     return rows
 
 
+@dataclass
+class Keys:
+    arm: str = arm("n2", ("n2", "n3"))
+    payload: float = key(gt=0, default=0.25)  # kg at the end effector
+    goals: int = key(ge=1, default=200)  # raw goal draws for the linear part
+    episodes: int = key(ge=0, default=32)  # closed-loop episodes (0: skip)
+    steps: int = key(ge=1, default=500)
+    seed: int = key(ge=0, default=1000)
+    threads: int = key(ge=1, default=1)
+    # observer time constants T_o (s) to score (part 3; [] skips it)
+    sweep_T: list[float] = key(gt=0, default=[])
+    sweep_episodes: int = key(ge=1, default=200)
+    out: Optional[str] = key(check=creatable, null="no file", default=None)
+    overwrite: bool = key(default=False)
+
+
 def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--n", type=int, default=2, choices=(2, 3))
-    ap.add_argument("--payload", type=float, default=0.25, help="kg at the end effector")
-    ap.add_argument("--goals", type=int, default=200, help="raw goal draws for the linear part")
-    ap.add_argument("--episodes", type=int, default=32, help="closed-loop episodes (0: skip)")
-    ap.add_argument("--steps", type=int, default=500)
-    ap.add_argument("--seed", type=int, default=1000)
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--sweep-T", type=str, default="",
-                    help="comma-separated observer time constants T_o (s) to score (part 3)")
-    ap.add_argument("--sweep-episodes", type=int, default=200)
-    ap.add_argument("--json", type=Path, default=None)
-    a = ap.parse_args(argv)
-    if not a.payload > 0:
-        ap.error(f"--payload={a.payload} must be > 0 kg")
+    argv = sys.argv[1:] if argv is None else list(argv)
+    cfg = parse("payload_stiffness.py", Keys, argv, __doc__, lambda c: refuse_committed(c, "out"))
+    if cfg is None:
+        return None
+    a = SimpleNamespace(**cfg, n=arm_n(cfg["arm"]))
     torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
     res = {"n": a.n, "payload_kg": a.payload, "seed": a.seed,
@@ -154,16 +164,15 @@ def main(argv=None) -> dict:
     if a.episodes > 0:
         res["closed_loop"] = closed_loop_part(a.n, a.payload, a.episodes, a.seed, a.steps)
     if a.sweep_T:
-        Ts = [float(v) for v in a.sweep_T.split(",") if v.strip()]
+        Ts = [float(v) for v in a.sweep_T]
         res["sweep_T"] = sweep_part(a.n, a.payload, Ts, a.sweep_episodes, a.seed)
     res["wall_s"] = time.perf_counter() - t0
-    res["command"] = "python scripts/experiments/payload_stiffness.py " + " ".join(
-        sys.argv[1:] if argv is None else argv)
-    if a.json is not None:
-        a.json.write_text(json.dumps(res, indent=1) + "\n")
+    res["command"] = "python scripts/experiments/payload_stiffness.py " + " ".join(argv)
+    if a.out is not None:
+        Path(a.out).write_text(json.dumps(res, indent=1) + "\n")
     print(json.dumps(res))
     return res
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

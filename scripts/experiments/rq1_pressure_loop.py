@@ -3,23 +3,27 @@
 The outer controller is the two-timescale MPC when ``hybridrl.teachers.mpc`` imports, else the
 LQR (noted in the table).  Inner loops (``hybridrl.teachers.pressure``): modeled
 (feedback-linearizing, lambda_P = 50 1/s), naive PI, ideal (P := P_cmd at every step).
-Single-target benchmark (and the five-leg one unless ``--quick``), nominal plant: RMS bellows
+Single-target benchmark (and the five-leg one unless ``quick=true``), nominal plant: RMS bellows
 error (mm) and RMS pressure error P - P_cmd (kPa, after each step), per bellows and averaged.
-Writes section "rq1" of ``--out`` and prints one JSON object last.
+Writes section "rq1" of ``out`` (the committed docs/results_tracking.md only with
+``overwrite=true``) and prints one JSON object last.
 
-    python scripts/experiments/rq1_pressure_loop.py
-    python scripts/experiments/rq1_pressure_loop.py --quick --out /tmp/rq1.md
+    python scripts/experiments/rq1_pressure_loop.py overwrite=true
+    python scripts/experiments/rq1_pressure_loop.py quick=true out=/tmp/rq1.md
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
+from dataclasses import dataclass
+from types import SimpleNamespace
 
 import torch
 from tqdm import tqdm
 
+from hybridrl.cli import run_main
+from hybridrl.cli.args import creatable, key, parse, refuse_committed
 from hybridrl.plant import presets
 from hybridrl.teachers.closedloop import (CONTROLLER_LABELS, make_controller, mpc_available,
                                           run_benchmark, write_markdown_section)
@@ -29,13 +33,20 @@ LOOPS = ("modeled", "naive_pi", "ideal")
 LABELS = {"modeled": "modeled (feedback-linearizing)", "naive_pi": "naive PI", "ideal": "ideal"}
 
 
+@dataclass
+class Keys:
+    quick: bool = key(default=False)  # tiny budget (tests)
+    out: str = key(check=creatable, allowed="a markdown file (its section is rewritten)",
+                   default="docs/results_tracking.md")
+    overwrite: bool = key(default=False)
+    # outer controller (auto: MPC when available, else LQR)
+    outer: str = key(choices=("auto", "mpc", "lqr"), default="auto")
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="tiny budget (tests)")
-    ap.add_argument("--out", default="docs/results_tracking.md")
-    ap.add_argument("--outer", choices=["auto", "mpc", "lqr"], default="auto",
-                    help="outer controller (auto: MPC when available, else LQR)")
-    a = ap.parse_args(argv)
+    cfg = parse("rq1_pressure_loop.py", Keys, argv, __doc__, lambda c: refuse_committed(c, "out"))
+    if cfg is None:
+        return None
+    a = SimpleNamespace(**cfg)
     torch.set_num_threads(1)
     p = presets(3)
     outer = a.outer if a.outer != "auto" else ("mpc" if mpc_available() else "lqr")
@@ -50,7 +61,7 @@ def main(argv=None):
                 ctrl = make_controller(outer, p, pressure_loop=loop)
                 res[f"{b}|{loop}"] = run_benchmark(ctrl, p, b, steps, lambda: bar.update(1))
     wall = time.perf_counter() - t0
-    cmd = "python scripts/experiments/rq1_pressure_loop.py" + (" --quick" if a.quick else "")
+    cmd = "python scripts/experiments/rq1_pressure_loop.py" + (" quick=true" if a.quick else "")
     lines = ["## RQ1: inner pressure loop under the identical outer controller", "",
              f"Command: `{cmd}` (wall {wall:.0f} s).  Outer controller: {CONTROLLER_LABELS[outer]}"
              + ("" if outer == "mpc" else " (the MPC was not available; LQR used instead)")
@@ -80,4 +91,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

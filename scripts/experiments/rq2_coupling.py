@@ -1,6 +1,6 @@
 """RQ2: normalized inertial coupling of M(q) and the Coriolis share of control authority.
 
-For each arm (``--n``, default N = 3 and N = 2) draws ``--configs`` collision-free
+For each arm (``arms``, default ``[n3,n2]``) draws ``configs`` collision-free
 configurations uniformly in the joint box of ``joint_limits`` (margin 0) and the length box
 [L_min, L_max] (``calibration.sample_configurations``, the draw ``scripts/model_report.py``
 uses), and computes on M(q) of eq. (5):
@@ -19,20 +19,19 @@ uses), and computes on M(q) of eq. (5):
   configuration -- the headline, median over configurations of the worst DOF's share;
   (b) the five-leg benchmark's fastest ramp leg, likewise; (c) along the two reference
   trajectories themselves, q_d(t) with its backward-difference velocity, over the ramp samples.
-  With ``--closed-loop``, (d) on the plant's own (q, q') while LQR tracks each benchmark.
+  With ``closed_loop=true``, (d) on the plant's own (q, q') while LQR tracks each benchmark.
   C q' is quadratic in q', so the speed multiple at which the share would reach 1 % and 10 %
   of authority is sqrt(target / share).
 
-Writes ``--json`` (docs/rq2_coupling.json) and ``--fig`` (.png and .pdf); prints one JSON
-object last.
+Writes ``out`` (docs/rq2_coupling.json) and ``figure`` (.png and .pdf; the committed ones only
+with ``overwrite=true``); prints one JSON object last.
 
-    python scripts/experiments/rq2_coupling.py                    # N = 3 and 2, 4,000 each (~5 s)
-    python scripts/experiments/rq2_coupling.py --n 3 --configs 200 --json /tmp/r.json --fig /tmp/r
+    python scripts/experiments/rq2_coupling.py overwrite=true     # N = 3 and 2, 4,000 each (~5 s)
+    python scripts/experiments/rq2_coupling.py arms=[n3] configs=200 out=/tmp/r.json figure=/tmp/r
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import pathlib
@@ -40,12 +39,16 @@ import platform
 import shlex
 import sys
 import time
+from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from hybridrl.algos.runfiles import json_safe
+from hybridrl.cli import run_main
+from hybridrl.cli.args import ARMS_ANY, arm_n, creatable, key, parse, refuse_committed
 from hybridrl.plant import calibration as C
 from hybridrl.plant import coupling as K
 from hybridrl.plant import presets
@@ -308,34 +311,49 @@ def plot(results: dict, arrays: dict, path: pathlib.Path):
     plt.close(fig)
 
 
+def _arms(v) -> str | None:
+    bad = [x for x in v if x not in ARMS_ANY[1:]]
+    return (f"{bad[0]!r}: coupling needs at least 2 segments; allowed: "
+            f"{', '.join(ARMS_ANY[1:])}") if bad else None
+
+
+@dataclass
+class Keys:
+    arms: list[str] = key(length=(1, None), check=_arms, default=["n3", "n2"],
+                          allowed=f"a non-empty list of {', '.join(ARMS_ANY[1:])}")
+    configs: int = key(ge=2, default=4000)  # collision-free configurations per arm
+    seed: int = key(ge=0, default=0)  # seed of the configuration draw
+    chunk: int = key(ge=1, default=500)  # configurations per mass-matrix batch
+    # also the share on the plant's own velocities while LQR tracks each benchmark (about
+    # 1.5 min per arm)
+    closed_loop: bool = key(default=False)
+    out: str = key(check=creatable, default="docs/rq2_coupling.json")  # the JSON
+    figure: str = key(check=creatable, allowed="a figure stem (.png and .pdf are written)",
+                      default="docs/figures/rq2_coupling")
+    overwrite: bool = key(default=False)
+
+
+def _check(a: dict) -> None:
+    refuse_committed(a, "out")
+    refuse_committed(a, "figure", *(a["figure"] + s for s in (".png", ".pdf")))
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, nargs="+", default=[3, 2], help="segment counts (presets)")
-    ap.add_argument("--configs", type=int, default=4000, help="collision-free configurations per arm")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the configuration draw")
-    ap.add_argument("--chunk", type=int, default=500, help="configurations per mass-matrix batch")
-    ap.add_argument("--closed-loop", action="store_true",
-                    help="also the share on the plant's own velocities while LQR tracks each "
-                         "benchmark (about 1.5 min per arm)")
-    ap.add_argument("--json", default="docs/rq2_coupling.json", help="output JSON file")
-    ap.add_argument("--fig", default="docs/figures/rq2_coupling",
-                    help="figure path without suffix (.png and .pdf are written)")
-    a = ap.parse_args(argv)
-    if a.configs < 2:
-        raise SystemExit(f"--configs={a.configs} must be >= 2")
-    for n in a.n:
-        if n < 2:
-            raise SystemExit(f"--n {n}: coupling needs at least 2 segments (allowed 2..5)")
+    argv = sys.argv[1:] if argv is None else list(argv)
+    cfg = parse("rq2_coupling.py", Keys, argv, __doc__, _check)
+    if cfg is None:
+        return None
+    a = SimpleNamespace(**cfg, n=[arm_n(x) for x in cfg["arms"]])
     torch.set_num_threads(1)
     t0 = time.time()
     results, arrays = {}, {}
     with tqdm(total=3 * len(a.n), desc="rq2 coupling", unit="stage") as bar:
         for n in a.n:
             results[n], arrays[n] = run_arm(n, a.configs, a.seed, a.chunk, bar, a.closed_loop)
-    plot(results, arrays, pathlib.Path(a.fig))
+    plot(results, arrays, pathlib.Path(a.figure))
     out = {
         "command": "python scripts/experiments/rq2_coupling.py"
-                   + "".join(" " + shlex.quote(x) for x in (sys.argv[1:] if argv is None else argv)),
+                   + "".join(" " + shlex.quote(x) for x in argv),
         "seed": a.seed, "configs": a.configs, "n": a.n,
         "paper": PAPER, "paper_n": 3,
         "reading": "blocks: min/median/max over off-diagonal entries (each pair once) and "
@@ -346,13 +364,13 @@ def main(argv=None):
                    "Coriolis share: |C q'|_i / (tau_max | A P_max), headline = median over "
                    "configurations of the worst DOF at the single-target ramp velocity",
         "arms": {str(n): results[n] for n in a.n},
-        "figure": [str(pathlib.Path(a.fig).with_suffix(s)) for s in (".png", ".pdf")],
+        "figure": [str(pathlib.Path(a.figure).with_suffix(s)) for s in (".png", ".pdf")],
         "machine": _cpu_name() + ", 1 torch thread",
         "torch": torch.__version__,
         "wall_s": time.time() - t0,
     }
-    pathlib.Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-    pathlib.Path(a.json).write_text(json.dumps(json_safe(out), indent=1) + "\n")
+    pathlib.Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    pathlib.Path(a.out).write_text(json.dumps(json_safe(out), indent=1) + "\n")
     print(json.dumps(json_safe(out)))
     return out
 
@@ -368,4 +386,4 @@ def _cpu_name() -> str:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

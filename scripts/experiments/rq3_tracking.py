@@ -1,28 +1,31 @@
 """RQ3: tracking of PID, LQR, LQR (decoupled gain) and MPC on the two benchmarks at N = 3.
 
-Tables (markdown, to ``--out``, section "rq3"):
+Tables (markdown, to ``out``, section "rq3"):
   1. single-target benchmark, nominal plant, no estimator: per-joint RMS error, worst joint's
      RMS torque, RMS bellows error, colliding steps (the paper's Table "Tracking");
   2. the same on the five-leg benchmark;
   3. end-effector payload 0.10 and 0.25 kg (plant only), estimator off/on, single target;
   4. +40 % mass and inertia (plant only), single target.
 The MPC is included when ``hybridrl.teachers.mpc`` imports; otherwise its rows are skipped with
-a note.  ``--tune-pid`` re-runs the PID gain search (``hybridrl.teachers.pid.tune_pid``) first
+a note.  ``tune_pid=true`` re-runs the PID gain search (``hybridrl.teachers.pid.tune_pid``) first
 and uses its gains.  Prints one JSON object last.
 
-    python scripts/experiments/rq3_tracking.py                 # full size, ~10 min on 1 core
-    python scripts/experiments/rq3_tracking.py --quick --out /tmp/rq3.md
+    python scripts/experiments/rq3_tracking.py overwrite=true  # full size, ~10 min on 1 core
+    python scripts/experiments/rq3_tracking.py quick=true mpc=false out=/tmp/rq3.md
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
+from dataclasses import dataclass
+from types import SimpleNamespace
 
 import torch
 from tqdm import tqdm
 
+from hybridrl.cli import run_main
+from hybridrl.cli.args import creatable, key, parse, refuse_committed
 from hybridrl.plant import presets
 from hybridrl.plant.linearize import equilibrium_state
 from hybridrl.teachers import pid as pid_mod
@@ -64,18 +67,25 @@ def fmt(v, d=3):
     return "—" if v is None else f"{v:.{d}f}"
 
 
+@dataclass
+class Keys:
+    quick: bool = key(default=False)  # tiny budget (tests): 15 steps, fewer cases
+    out: str = key(check=creatable, allowed="a markdown file (its section is rewritten)",
+                   default="docs/results_tracking.md")
+    overwrite: bool = key(default=False)
+    tune_pid: bool = key(default=False)  # re-run the PID gain search first
+    mpc: bool = key(default=True)  # false: skip the MPC even if it is available
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="tiny budget (tests): 15 steps, fewer cases")
-    ap.add_argument("--out", default="docs/results_tracking.md", help="markdown file for the tables")
-    ap.add_argument("--tune-pid", action="store_true", help="re-run the PID gain search first")
-    ap.add_argument("--no-mpc", action="store_true", help="skip the MPC even if it is available")
-    a = ap.parse_args(argv)
+    cfg = parse("rq3_tracking.py", Keys, argv, __doc__, lambda c: refuse_committed(c, "out"))
+    if cfg is None:
+        return None
+    a = SimpleNamespace(**cfg)
     torch.set_num_threads(1)
     p = presets(3)
     steps = 15 if a.quick else None
     names = ["pid", "lqr", "lqr_decoupled"]
-    have_mpc = mpc_available() and not a.no_mpc
+    have_mpc = mpc_available() and a.mpc
     if have_mpc:
         names.append("mpc")
     T1 = reference(p, "single_target").shape[0] if steps is None else steps
@@ -105,7 +115,7 @@ def main(argv=None):
     wall = time.perf_counter() - t_start
 
     lines = ["## RQ3: tracking at N = 3", ""]
-    cmd = "python scripts/experiments/rq3_tracking.py" + (" --quick" if a.quick else "")
+    cmd = "python scripts/experiments/rq3_tracking.py" + (" quick=true" if a.quick else "")
     lines += [f"Command: `{cmd}` (wall {wall:.0f} s).  Ours / paper; RMS over every 5 ms step of "
               "the benchmark; torque is the worst joint's RMS applied torque; colliding steps from "
               "`collision_report`." + ("" if have_mpc else "  MPC not available: rows skipped."), ""]
@@ -149,7 +159,7 @@ def main(argv=None):
         lines.append(f"| {CONTROLLER_LABELS[nm]} | " + " | ".join(fmt(v) for v in r["rms_theta"])
                      + f" | {r['worst_theta']:.3f} | {r['rms_tau_worst']:.2f} | {fmt(PAPER_MASS.get(nm))} |")
     if tuned is not None:
-        lines += ["", f"PID gains from `--tune-pid`: `{json.dumps(tuned)}`"]
+        lines += ["", f"PID gains from `tune_pid=true`: `{json.dumps(tuned)}`"]
     write_markdown_section(a.out, "rq3", "\n".join(lines), title="Tracking results (issue 3)")
     summary = {"experiment": "rq3_tracking", "quick": a.quick, "mpc": have_mpc, "wall_s": round(wall, 1),
                "pid_gains": {k: list(v) if isinstance(v, (list, tuple)) else v
@@ -162,4 +172,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

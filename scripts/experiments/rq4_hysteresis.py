@@ -6,21 +6,25 @@ with z = 0) and compensated (adds (1 - alpha) K_phi z dphi/dL / A to the pressur
 ``hybridrl.teachers.feedforward``).  Controllers: LQR, and the MPC when available.  Tracking
 error: the mean RMS bellows error (mm; hysteresis acts on the bellows) and the worst joint's RMS
 error; growth is relative to alpha = 0.985.  Paper: +61 % naive, +7.5 % compensated.
-Writes section "rq4" of ``--out`` and prints one JSON object last.
+Writes section "rq4" of ``out`` (the committed docs/results_tracking.md only with
+``overwrite=true``) and prints one JSON object last.
 
-    python scripts/experiments/rq4_hysteresis.py
-    python scripts/experiments/rq4_hysteresis.py --quick --out /tmp/rq4.md
+    python scripts/experiments/rq4_hysteresis.py overwrite=true
+    python scripts/experiments/rq4_hysteresis.py quick=true mpc=false out=/tmp/rq4.md
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
+from dataclasses import dataclass
+from types import SimpleNamespace
 
 import torch
 from tqdm import tqdm
 
+from hybridrl.cli import run_main
+from hybridrl.cli.args import creatable, key, parse, refuse_committed
 from hybridrl.plant import presets
 from hybridrl.teachers.closedloop import (CONTROLLER_LABELS, make_controller, mpc_available,
                                           run_benchmark, write_markdown_section)
@@ -30,18 +34,25 @@ from hybridrl.teachers.references import reference
 ALPHAS = (0.985, 0.95, 0.90, 0.85, 0.80)
 
 
+@dataclass
+class Keys:
+    quick: bool = key(default=False)  # tiny budget (tests)
+    out: str = key(check=creatable, allowed="a markdown file (its section is rewritten)",
+                   default="docs/results_tracking.md")
+    overwrite: bool = key(default=False)
+    benchmark: str = key(choices=("single_target", "five_leg"), default="single_target")
+    mpc: bool = key(default=True)  # false: skip the MPC even if it is available
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="tiny budget (tests)")
-    ap.add_argument("--out", default="docs/results_tracking.md")
-    ap.add_argument("--benchmark", default="single_target", choices=["single_target", "five_leg"])
-    ap.add_argument("--no-mpc", action="store_true")
-    a = ap.parse_args(argv)
+    cfg = parse("rq4_hysteresis.py", Keys, argv, __doc__, lambda c: refuse_committed(c, "out"))
+    if cfg is None:
+        return None
+    a = SimpleNamespace(**cfg)
     torch.set_num_threads(1)
     p0 = presets(3)
     alphas = (0.985, 0.80) if a.quick else ALPHAS
     steps = 15 if a.quick else None
-    names = ["lqr"] + (["mpc"] if mpc_available() and not a.no_mpc and not a.quick else [])
+    names = ["lqr"] + (["mpc"] if mpc_available() and a.mpc and not a.quick else [])
     T = steps or reference(p0, a.benchmark).shape[0]
     res = {}
     t0 = time.perf_counter()
@@ -55,7 +66,7 @@ def main(argv=None):
                     r["mean_L_mm"] = sum(r["rms_L_mm"]) / len(r["rms_L_mm"])
                     res[f"{nm}|{al}|{comp}"] = r
     wall = time.perf_counter() - t0
-    cmd = "python scripts/experiments/rq4_hysteresis.py" + (" --quick" if a.quick else "")
+    cmd = "python scripts/experiments/rq4_hysteresis.py" + (" quick=true" if a.quick else "")
     lines = ["## RQ4: hysteresis compensation against alpha", "",
              f"Command: `{cmd}` (wall {wall:.0f} s), benchmark {a.benchmark}.  alpha set in plant "
              "and model.  Growth is relative to alpha = 0.985; paper: +61 % naive, +7.5 % "
@@ -90,4 +101,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)
