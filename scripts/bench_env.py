@@ -2,15 +2,15 @@
 MuJoCo on the same chain's rigid part.
 
 One env step = ``hybridrl.plant.step`` over dt = 5 ms with the validated substeps
-(``p.substeps``, ``p.rigid_every``), batched.  Measured at batch 1, 64, 1024 and ``--batch``
+(``p.substeps``, ``p.rigid_every``), batched.  Measured at batch 1, 64, 1024 and ``batch``
 (float32 by default), from a spread of states around the home posture under the holding
-inputs plus noise, best of ``--repeats`` timed blocks.  If ``hybridrl.envs`` is importable,
+inputs plus noise, best of ``repeats`` timed blocks.  If ``hybridrl.envs`` is importable,
 the TorchRL env's ``step`` (action map, inner pressure loop, plant, reward, termination) is
 timed on the same batches as a second set of keys.
 
-Reference (with the optional ``bench`` extra, ``pip install -e '.[bench]'``): at ``--batch``
+Reference (with the optional ``bench`` extra, ``pip install -e '.[bench]'``): at ``batch``
 the plant is timed in blocks interleaved with blocks of ``mujoco.rollout`` (one ``MjData`` per
-thread, ``--threads`` threads) on a MuJoCo model of the rigid chain only (``mujoco_mjcf``: the
+thread, ``threads`` threads) on a MuJoCo model of the rigid chain only (``mujoco_mjcf``: the
 bodies of ``kinematics.bodies(p)``, slide joints for the bellows, hinges for the revolute
 joints, gravity on, no contacts, no joint limits, no damping, Euler integrator, 1 ms timestep,
 5 substeps per 5 ms env step; a motor on every joint holds the same inputs as the plant's
@@ -20,25 +20,29 @@ of env steps per block from the same initial q, q'; MuJoCo runs float64.  Keys: 
 medians, for each the process CPU time per env step (``time.process_time``, all threads: median
 block, in us) and CPU/wall over its blocks, and ``ratio_plant_over_mujoco_cpu``, the ratio of
 env steps per CPU second.  ``load_avg_start``/``load_avg_end``: ``os.getloadavg()``.
-At ``--batch`` the plant's ``steps_per_s_b<batch>`` is this comparison's ``plant_steps_per_s``.
+At ``batch`` the plant's ``steps_per_s_b<batch>`` is this comparison's ``plant_steps_per_s``.
 Without MuJoCo those keys are absent and ``"mujoco": "not installed"`` says so.
 
-    python scripts/bench_env.py --n 3 --batch 4096        # prints one JSON line
+    python scripts/bench_env.py arm=n3 batch=4096          # prints one JSON line
+    python scripts/bench_env.py arm=n3 batch=4096 threads=1 env=false   # the plant only
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
 import sys
 import time
+from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from hybridrl.cli import run_main
+from hybridrl.cli.args import ARMS_ANY, arm, arm_n, key, parse
 from hybridrl.plant import bodies, gravity, presets, split_state, step
 from hybridrl.plant.integrate import compiled_step
 from hybridrl.plant.linearize import equilibrium_state
@@ -259,8 +263,8 @@ def compare(p, B, dtype, repeats, g, threads, mujoco=None, plants=("compiled", "
         for name in names if r % 2 == 0 else names[::-1]:
             blocks[name].append(_block(fns[name], steps))
     for name, bl in blocks.items():
-        for key, v in _summary(bl, B, steps).items():
-            out[f"{name}_{key}"] = round(v, 3 if "per_wall" in key else 1)
+        for stat, v in _summary(bl, B, steps).items():
+            out[f"{name}_{stat}"] = round(v, 3 if "per_wall" in stat else 1)
     if mujoco is not None:
         from mujoco import rollout
         rollout.shutdown_persistent_pool()
@@ -281,33 +285,34 @@ def compare(p, B, dtype, repeats, g, threads, mujoco=None, plants=("compiled", "
     return out
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, default=3)
-    ap.add_argument("--batch", type=int, default=4096)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--dtype", choices=("float32", "float64"), default="float32")
-    ap.add_argument("--repeats", type=int, default=15)  # best-of: the machine is shared
-    ap.add_argument("--no-env", action="store_true", help="time the plant only")
-    ap.add_argument("--plant", choices=("both", "compiled", "eager"), default="both",
-                    help="which plant step to time (compiled: plant.integrate.compiled_step, "
-                         "the first call per batch size compiles, outside the timed blocks)")
-    ap.add_argument("--batches", default="1,64,1024",
-                    help="comma-separated extra batch sizes timed without the reference")
-    args = ap.parse_args()
-    try:
-        extra = {int(b) for b in args.batches.split(",") if b.strip()}
-    except ValueError:
-        ap.error(f"--batches={args.batches!r} must be comma-separated positive integers")
-    if any(b < 1 for b in extra) or args.batch < 1 or args.threads < 1 or args.repeats < 1:
-        ap.error("--batch, --batches, --threads and --repeats must be positive")
+@dataclass
+class Keys:
+    arm: str = arm("n3", ARMS_ANY)
+    batch: int = key(ge=1, default=4096)
+    threads: int = key(ge=1, default=2)
+    dtype: str = key(choices=("float32", "float64"), default="float32")
+    repeats: int = key(ge=1, default=15)  # best-of: the machine is shared
+    env: bool = key(default=True)  # false: time the plant only
+    # which plant step to time (compiled: plant.integrate.compiled_step, the first call per
+    # batch size compiles, outside the timed blocks)
+    plant: str = key(choices=("both", "compiled", "eager"), default="both")
+    batches: list[int] = key(ge=1, default=[1, 64, 1024])  # extra batch sizes, no reference
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    cfg = parse("bench_env.py", Keys, argv, __doc__)
+    if cfg is None:
+        return None
+    args = SimpleNamespace(**cfg, n=arm_n(cfg["arm"]))
+    extra = set(args.batches)
     plants = ("compiled", "eager") if args.plant == "both" else (args.plant,)
     torch.set_num_threads(args.threads)
     dtype = getattr(torch, args.dtype)
     p = presets(args.n)
     g = torch.Generator().manual_seed(0)
     batches = sorted(extra | {args.batch})
-    out = {"command": "python scripts/bench_env.py " + " ".join(sys.argv[1:]),
+    out = {"command": "python scripts/bench_env.py " + " ".join(argv),
            "n": p.n, "threads": torch.get_num_threads(), "dtype": args.dtype, "dt_s": p.dt,
            "substeps": p.substeps, "rigid_every": p.rigid_every, "batch": args.batch,
            "cpus": os.cpu_count(), "cpu": cpu_info(),
@@ -315,7 +320,7 @@ def main():
            "load_avg_start": [round(v, 2) for v in os.getloadavg()]}
     try:
         import hybridrl.envs  # noqa: F401
-        have_env = not args.no_env
+        have_env = args.env
     except ImportError:
         have_env = False
     mujoco, why_not = load_mujoco()
@@ -356,4 +361,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -1,11 +1,12 @@
 """Fit throughput of the student (samples/s) for each precision and thread count, in one run.
 
     python scripts/bench_fit.py                        # N = 3 student, [1024] x 3, batch 4096
-    python scripts/bench_fit.py --n 2 --widths 512 512 --batch 2048
+    python scripts/bench_fit.py arm=n2 widths=[512,512] batch=2048
+    python scripts/bench_fit.py threads=[2] precisions=[fp32]
 
 Times ``hybridrl.algos.fitting.train_step`` (the fit's own Adam step on the weighted MSE of
 tanh(mu)) on random observations and targets of the env's widths (the cost of a step does not
-depend on the values).  Every (precision, threads) cell is timed in ``--repeats`` interleaved
+depend on the values).  Every (precision, threads) cell is timed in ``repeats`` interleaved
 rounds (ABAB..., so that a change of load on this shared machine hits every cell alike) and the
 median round is reported, with the process CPU time per sample (CPU time / wall time tells how
 many cores really worked).  Prints one JSON line: ``<precision>_<threads>t_samples_per_s`` for
@@ -15,31 +16,44 @@ ratio ``bf16_over_fp32`` between them.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
-import sys
 import time
+from dataclasses import dataclass
+from types import SimpleNamespace
+from typing import Optional
+
+from hybridrl.cli import run_main
+from hybridrl.cli.args import ARMS_ANY, arm, arm_n, key, parse
+
+
+def _precisions(v) -> str | None:
+    bad = [x for x in v or () if x not in ("fp32", "bf16")]
+    return f"{bad[0]!r}; allowed: fp32, bf16" if bad else None
+
+
+@dataclass
+class Keys:
+    arm: str = arm("n3", ARMS_ANY)  # segments N (obs 4N + 6, action 2N)
+    widths: list[int] = key(length=(1, None), ge=1, default=[1024, 1024, 1024])
+    encode: str = key(choices=("none", "sincos"), default="sincos")
+    batch: int = key(ge=1, default=4096)
+    steps: int = key(ge=1, default=20)  # timed Adam steps per cell and round
+    repeats: int = key(ge=1, default=3)  # interleaved rounds per cell
+    # the thread counts timed (a list: one cell each)
+    threads: Optional[list[int]] = key(length=(1, None), ge=1, null="1 and every core",
+                                       default=None)
+    precisions: Optional[list[str]] = key(length=(1, None), check=_precisions,
+                                          null="fp32, and bf16 where the CPU has it natively",
+                                          allowed="a non-empty list of fp32, bf16", default=None)
+
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=3, help="segments N (obs 4N + 6, action 2N)")
-    ap.add_argument("--widths", type=int, nargs="+", default=[1024, 1024, 1024])
-    ap.add_argument("--encode", default="sincos", choices=["none", "sincos"])
-    ap.add_argument("--batch", type=int, default=4096)
-    ap.add_argument("--steps", type=int, default=20, help="timed Adam steps per cell and round")
-    ap.add_argument("--repeats", type=int, default=3, help="interleaved rounds per cell")
-    ap.add_argument("--threads", type=int, nargs="+", default=None,
-                    help="thread counts (default: 1 and every core)")
-    ap.add_argument("--precisions", nargs="+", default=None, choices=["fp32", "bf16"],
-                    help="default: fp32, and bf16 where the CPU has it natively")
-    a = ap.parse_args(argv)
-    for k in ("n", "batch", "steps", "repeats"):
-        if getattr(a, k) < 1:
-            ap.error(f"--{k}={getattr(a, k)} must be >= 1")
-    if any(w < 1 for w in a.widths):
-        ap.error(f"--widths={a.widths} must be positive")
+    cfg = parse("bench_fit.py", Keys, argv, __doc__)
+    if cfg is None:
+        return 0
+    a = SimpleNamespace(**cfg, n=arm_n(cfg["arm"]))
 
     import torch
 
@@ -49,8 +63,6 @@ def main(argv=None) -> int:
 
     cores = os.cpu_count() or 1
     threads = sorted(set(a.threads or [1, cores]))
-    if any(t < 1 for t in threads):
-        ap.error(f"--threads={threads} must be >= 1")
     precs = a.precisions or (["fp32", "bf16"] if cpu_has_bf16() else ["fp32"])
     dev = torch.device("cpu")
     obs_dim, act = 4 * a.n + 6, 2 * a.n
@@ -98,4 +110,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

@@ -10,19 +10,23 @@ Reported per backend: labels/s (wall), labels per CPU-second of the workers' own
 (what one core gives when the worker has it to itself), and the 1-minute load average before
 and after.  One JSON line.
 
-    OMP_NUM_THREADS=1 python scripts/bench_labeller.py --n 3 --states 2000
+    OMP_NUM_THREADS=1 python scripts/bench_labeller.py arm=n3 states=2000
+    python scripts/bench_labeller.py backends=[serial,local2] pin=false
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
+from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 import torch
 
+from hybridrl.cli import run_main
+from hybridrl.cli.args import ARMS_ANY, arm, arm_n, key, parse
 from hybridrl.envs import HybridArmEnv
 from hybridrl.plant import presets
 from hybridrl.sysinfo import cpu_info
@@ -50,14 +54,30 @@ def states(p, n_states: int, seed: int):
     return np.concatenate(xs)[:n_states], np.concatenate(qs)[:n_states]
 
 
+def _backends(v) -> str | None:
+    for spec in v:
+        if not (spec in ("serial", "ray") or (spec.startswith("local") and spec[5:].isdigit()
+                                               and int(spec[5:]) >= 1)):
+            return f"{spec!r}; allowed: serial, ray, localK (K workers, e.g. local2)"
+    return None
+
+
+@dataclass
+class Keys:
+    arm: str = arm("n2", ARMS_ANY)
+    states: int = key(ge=1, default=2000)
+    seed: int = key(ge=0, default=0)
+    backends: list[str] = key(length=(1, None), check=_backends,
+                              default=["serial", "local1", "local2"],
+                              allowed="a non-empty list of serial, ray, localK")
+    pin: bool = key(default=True)  # false: local workers not pinned to CPUs
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--n", type=int, default=2)
-    ap.add_argument("--states", type=int, default=2000)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--backends", default="serial,local1,local2")
-    ap.add_argument("--no-pin", action="store_true", help="local workers not pinned to CPUs")
-    a = ap.parse_args(argv)
+    cfg = parse("bench_labeller.py", Keys, argv, __doc__)
+    if cfg is None:
+        return None
+    a = SimpleNamespace(**cfg, n=arm_n(cfg["arm"]), no_pin=not cfg["pin"])
     torch.set_num_threads(1)
     p = presets(a.n)
     x, qg = states(p, a.states, a.seed)
@@ -68,7 +88,7 @@ def main(argv=None):
     out["goals"] = len(first)
     out["pinned"] = not a.no_pin
     ref = None
-    for spec in a.backends.split(","):
+    for spec in a.backends:
         backend = "local" if spec.startswith("local") else spec
         workers = int(spec[5:]) if spec.startswith("local") else (2 if spec == "ray" else 1)
         with Labeller(fac, backend=backend, workers=workers, chunk_size=250,
@@ -94,4 +114,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

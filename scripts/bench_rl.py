@@ -1,11 +1,11 @@
 """SAC + HER training throughput: frames/s and gradient updates/s of the real training loop.
 
     python scripts/bench_rl.py                                  # N = 2, the defaults below
-    python scripts/bench_rl.py --envs 2048 --updates-per-step 2 --threads 2
+    python scripts/bench_rl.py envs=2048 updates_per_step=2 threads=2
 
 Runs ``hybridrl.algos.sac_her.train_stream`` (``algo.collect=stream``: lock-step auto-resetting
 envs on the compiled plant, whole episodes into TorchRL's ``HERReplayBuffer``, large-batch
-updates) for ``--frames`` frames in a temporary run directory, and reads its log windows
+updates) for ``frames`` frames in a temporary run directory, and reads its log windows
 (``algo.log_every`` frames each).  The steady-state figures are the medians of the windows after
 updates started (the first windows hold the plant's compilation and the buffer's filling: with
 B envs the first episodes end after up to ``env.max_steps`` steps); the whole run's totals
@@ -16,32 +16,37 @@ the settings, the process CPU time per wall second and the load average.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
 import tempfile
 import time
-from pathlib import Path
+from dataclasses import dataclass
+from types import SimpleNamespace
+
+from hybridrl.cli import run_main
+from hybridrl.cli.args import arm, arm_n, key, parse
+
+
+@dataclass
+class Keys:
+    arm: str = arm("n2")
+    envs: int = key(ge=1, default=1024)  # envs stepped in lock-step
+    batch: int = key(ge=1, default=4096)  # transitions per gradient update
+    # gradient updates per batched env step (utd = this / envs)
+    updates_per_step: float = key(gt=0, default=1.0)
+    precision: str = key(choices=("auto", "bf16", "fp32"), default="auto")
+    frames: int = key(ge=1, default=1_000_000)  # frames of the timed run
+    threads: int = key(ge=1, default=1)  # torch threads
+    max_steps: int = key(ge=1, default=500)  # episode budget (protocol: 500)
+    log_every: int = key(ge=1, default=50_000)  # frames per log window
+
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=2, choices=[1, 2, 3], help="segments N")
-    ap.add_argument("--envs", type=int, default=1024, help="envs stepped in lock-step")
-    ap.add_argument("--batch", type=int, default=4096, help="transitions per gradient update")
-    ap.add_argument("--updates-per-step", type=float, default=1.0,
-                    help="gradient updates per batched env step (utd = this / envs)")
-    ap.add_argument("--precision", default="auto", choices=["auto", "bf16", "fp32"])
-    ap.add_argument("--frames", type=int, default=1_000_000, help="frames of the timed run")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads")
-    ap.add_argument("--max-steps", type=int, default=500, help="episode budget (protocol: 500)")
-    ap.add_argument("--log-every", type=int, default=50_000, help="frames per log window")
-    a = ap.parse_args(argv)
-    for k in ("envs", "batch", "frames", "threads", "max_steps", "log_every"):
-        if getattr(a, k) < 1:
-            ap.error(f"--{k.replace('_', '-')}={getattr(a, k)} must be >= 1")
-    if not a.updates_per_step > 0:
-        ap.error(f"--updates-per-step={a.updates_per_step} must be > 0")
+    cfg = parse("bench_rl.py", Keys, argv, __doc__)
+    if cfg is None:
+        return 0
+    a = SimpleNamespace(**cfg, n=arm_n(cfg["arm"]))
 
     from hybridrl.config import compose
     from hybridrl.sysinfo import cpu_info
@@ -82,4 +87,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)

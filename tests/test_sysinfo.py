@@ -93,8 +93,8 @@ def test_parse_two_sockets_and_arm(tmp_path):
 
 def test_bench_fit_json_says_its_cpu(capsys):
     bench_fit = load_script("scripts/bench_fit.py", "bench_fit_under_test")
-    rc = bench_fit.main(["--n", "1", "--widths", "8", "--batch", "16", "--steps", "1",
-                         "--repeats", "1", "--threads", "1", "--precisions", "fp32"])
+    rc = bench_fit.main(["arm=n1", "widths=[8]", "batch=16", "steps=1", "repeats=1", "threads=[1]",
+                         "precisions=[fp32]"])
     assert rc == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["cpu"] == cpu_info()
