@@ -41,12 +41,12 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -n auto --dist loadfile
 
 bench: $(STAMP)
-	$(BIN)/python scripts/bench_env.py --n 3 --batch 4096
+	$(BIN)/python scripts/bench_env.py arm=n3 batch=4096
 
 # every generated table of README.md, models/README.md and docs/results.md from its JSON, and
 # every registered figure redrawn and stamped (tests/test_report.py checks both)
 report: $(STAMP)
-	$(BIN)/python scripts/report.py --figures
+	$(BIN)/python scripts/report.py figures=true
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -270,8 +270,8 @@ def pipeline_bound(root: Path) -> str:
     out = _table(["pipeline", "wall time (Intel, bf16 fits)", "fit share", f"fp32 fit, samples/s "
                   f"on {cpu}, 2 threads", "its fits there", "bound there", "goal", ""], rows)
     out += ["", f"An estimate from measurements, not a run: each pipeline's fits (train samples x "
-            f"epochs, from its summary) at the fp32 throughput `scripts/bench_fit.py --threads 2 "
-            f"--precisions fp32` measured on {cpu} (`{FIT_BENCH_AVX2[2]}`, `{FIT_BENCH_AVX2[3]}`), "
+            f"epochs, from its summary) at the fp32 throughput `scripts/bench_fit.py threads=[2] "
+            f"precisions=[fp32]` measured on {cpu} (`{FIT_BENCH_AVX2[2]}`, `{FIT_BENCH_AVX2[3]}`), "
             f"plus the rest of its wall time (demonstrations, labels, rollouts, evaluation) times "
             f"{factor:.2f}, the ratio of the two `make run`s' non-fit time above (the same profile "
             "on both CPUs; the Intel run predates the teacher's observer, so the ratio also "
@@ -353,7 +353,7 @@ def robust_table(data: dict) -> str:
                  "collisions, the median final distance to the goal (the mean of the seeds' "
                  "medians), the misses' count and final distance (min-max)"
                  + ("; **missed:** a robust policy below issue 21's goal" if goals else "")
-                 + f". From `{data.get('path', '')}` (`robust_students.py --table`), run on "
+                 + f". From `{data.get('path', '')}` (`robust_students.py table=JSON`), run on "
                  f"{cpu_label(data.get('cpu'))}.")
     return "\n".join(lines)
 
@@ -416,7 +416,7 @@ def teacher_bar_table(data: dict) -> str:
                 + (f" ({', '.join(parts)})" if parts else "")
                 + f" | {b.get('collisions', '-')} | {bar.get(cond, '>= 95 %')} |")
     lines.append("")
-    lines.append(f"From `{data.get('path', '')}` (`robust_students.py --teacher-bar`), run on "
+    lines.append(f"From `{data.get('path', '')}` (`robust_students.py teacher_bar=JSON`), run on "
                  f"{cpu_label(data.get('cpu'))}; bar met: **{data.get('bar_met')}**.")
     return "\n".join(lines)
 
@@ -457,7 +457,7 @@ def plant_speed(root: Path) -> str:
     out = _table(["CPU", "threads", "path", "timed blocks", "env steps/s (N = 3, B = 4096)",
                   "CPU us per step",
                   "vs MuJoCo, same run", "MuJoCo rigid chain, steps/s", "source"], rows)
-    out += ["", "`python scripts/bench_env.py --n 3 --batch 4096 --threads T --no-env`; MuJoCo "
+    out += ["", "`python scripts/bench_env.py arm=n3 batch=4096 threads=T env=false`; MuJoCo "
             "steps the rigid chain alone (5 x 1 ms Euler per env step), the plant the whole "
             "coupled model (20 substeps per 5 ms).  Goal: >= 2x MuJoCo and >= 200k env steps/s.  "
             "*Timed blocks*: env steps per timed block and whether each plant step had its own "
@@ -486,7 +486,7 @@ def mpc_latency(root: Path) -> str:
                      f"`{src}`"])
     out = _table(["CPU", "cached solve median (ms)", "p95 (ms)", "of which PIQP solve",
                   "Python", "iterations", "goal 0.6 / 1.0 ms", "source"], rows)
-    out += ["", "`python scripts/bench_mpc.py --n 3` (one thread, 12 episodes of 200 steps, the "
+    out += ["", "`python scripts/bench_mpc.py arm=n3` (one thread, 12 episodes of 200 steps, the "
             "outer QP every 20 ms; wall clock; the paper's CVXPY solve takes 34-118 ms at N = 2)."]
     return "\n".join(out)
 
@@ -494,8 +494,8 @@ def mpc_latency(root: Path) -> str:
 def teacher_n3(root: Path) -> str:
     d = _load(root, "docs/teacher_eval.json")
     return "\n".join(d["table"] + ["", "From `docs/teacher_eval.json` "
-                                   "(`scripts/experiments/teacher_eval.py --cases n3:widened "
-                                   "n3:narrow --episodes 500 --seeds 1000 2000`)."])
+                                   "(`scripts/experiments/teacher_eval.py cases=[n3:widened,"
+                                   "n3:narrow] episodes=500 seeds=[1000,2000]`)."])
 
 
 def _table_md(rel: str, caption: str):
@@ -606,7 +606,7 @@ def calibration(root: Path) -> str:
         rows.append([what, "-" if p is None else f"{scale * p:{fmt}} {unit}".strip(),
                      "-" if ours is None else f"{scale * ours:{fmt}} {unit}".strip()])
     out = _table(["figure (N = 3)", "paper", "ours"], rows)
-    out += ["", f"From `docs/model_report_n3.json` (`{d.get('command', 'python scripts/model_report.py --n 3')}`, "
+    out += ["", f"From `docs/model_report_n3.json` (`{d.get('command', 'python scripts/model_report.py arm=n3')}`, "
             f"{d.get('configs', 4000)} configurations for the coupling figures)."]
     return "\n".join(out)
 
@@ -784,9 +784,9 @@ BLOCKS = {
     "teacher_n3": teacher_n3,
     "teacher_n2_conditions": _robust_block("docs/teacher_n2_conditions.json", teacher_bar_table),
     "hold_test": _table_md("docs/hold_test_n3.json",
-                           " (`scripts/experiments/hold_test.py --n 3 --per-bin 3`)"),
+                           " (`scripts/experiments/hold_test.py arm=n3 per_bin=3`)"),
     "hold_test_dampL0": _table_md("docs/hold_test_n3_dampL0.json",
-                                  " (the same with `--damp-L 0`)"),
+                                  " (the same with `damp_L=0`)"),
     "robustness_n2": _table_md("docs/robustness_n2.json",
                                " (`scripts/experiments/robustness.py`, the plain students)"),
     "robustness_n3": _table_md("docs/robustness_n3.json",
@@ -840,61 +840,64 @@ def render(root: Path) -> dict:
 # figures: drawn by their scripts from these sources, stamped with the sources' digest
 # ---------------------------------------------------------------------------------------------
 _FIG = "python scripts/experiments/figures.py"
+_OVER = "overwrite=true"  # the committed figure is replaced: only when told
 FIGURES = {
     "latency": (["docs/latency.json"],
-                f"{_FIG} latency --json docs/latency.json --out docs/figures/latency"),
+                f"{_FIG} figure=latency json=docs/latency.json out=docs/figures/latency {_OVER}"),
     "hold_test": (["docs/hold_test_n3.json"],
-                  f"{_FIG} hold --json docs/hold_test_n3.json --out docs/figures/hold_test"),
+                  f"{_FIG} figure=hold json=docs/hold_test_n3.json out=docs/figures/hold_test {_OVER}"),
     "distill_n2": (["models/n2_dagger_student.run.json"],
-                   f"{_FIG} distill --summary models/n2_dagger_student.run.json --round-episodes 500 "
-                   "--paper-n2 --title 'N = 2: the committed student' --out docs/figures/distill_n2"),
+                   f"{_FIG} figure=distill summary=models/n2_dagger_student.run.json round_episodes=500 "
+                   "paper_n2=true \"title='N = 2: the committed student'\" "
+                   f"out=docs/figures/distill_n2 {_OVER}"),
     "distill_n3": (["models/n3_widened_student.run.json"],
-                   f"{_FIG} distill --summary models/n3_widened_student.run.json --round-episodes 500 "
-                   "--teacher-k 1000 --teacher-n 1000 --title 'N = 3 widened: the committed student' "
-                   "--out docs/figures/distill_n3"),
+                   f"{_FIG} figure=distill summary=models/n3_widened_student.run.json round_episodes=500 "
+                   "teacher_k=1000 teacher_n=1000 \"title='N = 3 widened: the committed student'\" "
+                   f"out=docs/figures/distill_n3 {_OVER}"),
     "labels_n2": (["docs/run_summaries/n2_relabel_run.json",
                    "docs/run_summaries/n2_dart_dagger_state.json",
                    "docs/run_summaries/make_run_default_dagger_state.json"],
-                  f"{_FIG} labels --run 'closed-loop demos relabelled, paper profile (before)="
-                  "docs/run_summaries/n2_relabel_run.json:500' --run 'fresh-solve DART demos, paper "
-                  "profile (now)=docs/run_summaries/n2_dart_dagger_state.json:500' --run "
+                  f"{_FIG} figure=labels \"runs=['closed-loop demos relabelled, paper profile (before)="
+                  "docs/run_summaries/n2_relabel_run.json:500','fresh-solve DART demos, paper "
+                  "profile (now)=docs/run_summaries/n2_dart_dagger_state.json:500',"
                   "'fresh-solve DART demos, make run ([256,256], 1,500 demos)=docs/run_summaries/"
-                  "make_run_default_dagger_state.json:200' --out docs/figures/labels_n2"),
+                  f"make_run_default_dagger_state.json:200']\" out=docs/figures/labels_n2 {_OVER}"),
     "rq6_curves": ([src for _, src, _ in RQ6],
-                   f"{_FIG} rq6 " + " ".join(f"--run '{lab}={src}'" for lab, src, _ in RQ6)
-                   + " --out docs/figures/rq6_curves"),
+                   f"{_FIG} figure=rq6 \"runs=[" + ",".join(f"'{lab}={src}'" for lab, src, _ in RQ6)
+                   + f"]\" out=docs/figures/rq6_curves {_OVER}"),
     "robustness": (["docs/robustness_n2.json", "docs/robustness_n3.json"],
-                   "python scripts/experiments/robustness.py --plot-only docs/robustness_n2.json "
-                   "docs/robustness_n3.json --plot-stem docs/figures/robustness"),
+                   "python scripts/experiments/robustness.py plot_only=[docs/robustness_n2.json,"
+                   "docs/robustness_n3.json] plot_stem=docs/figures/robustness " + _OVER),
     "distill_n3_narrow": (["docs/run_summaries/n3_narrow_256_table.json",
                            "docs/run_summaries/n3_narrow_1024_wh0.json",
                            "docs/run_summaries/n3_narrow_1024.json",
                            "docs/run_summaries/n3_narrow_256.json"],
-                          f"{_FIG} distill --stages docs/run_summaries/n3_narrow_256_table.json "
-                          "--append-summary '[1024,1024] refit=docs/run_summaries/n3_narrow_1024_wh0.json' "
-                          "--append-summary '[1024,1024] + w_h 6=docs/run_summaries/n3_narrow_1024.json' "
-                          "--teacher-summary docs/run_summaries/n3_narrow_256.json "
-                          "--title 'N = 3 narrow task: the stages of the paper at a reduced scale' "
-                          "--out docs/figures/distill_n3_narrow"),
+                          f"{_FIG} figure=distill stages=docs/run_summaries/n3_narrow_256_table.json "
+                          "\"append_summary=['[1024,1024] refit=docs/run_summaries/n3_narrow_1024_wh0.json',"
+                          "'[1024,1024] + w_h 6=docs/run_summaries/n3_narrow_1024.json']\" "
+                          "teacher_summary=docs/run_summaries/n3_narrow_256.json "
+                          "\"title='N = 3 narrow task: the stages of the paper at a reduced scale'\" "
+                          f"out=docs/figures/distill_n3_narrow {_OVER}"),
     "rollout3d_n3": (["models/n3_widened_student.onnx"],
-                     f"{_FIG} rollout3d --policy models/n3_widened_student.onnx --seed 1000 "
-                     "--out docs/figures/rollout3d_n3"),
+                     f"{_FIG} figure=rollout3d policy=models/n3_widened_student.onnx seed=1000 "
+                     f"out=docs/figures/rollout3d_n3 {_OVER}"),
     "robust_students": (["docs/robust_students_n2.json", "docs/robust_students_n3.json"],
-                        "python scripts/experiments/robust_students.py --plot "
-                        "docs/robust_students_n2.json docs/robust_students_n3.json "
-                        "--figure docs/figures/robust_students"),
+                        "python scripts/experiments/robust_students.py plot=[docs/robust_students_n2.json,"
+                        "docs/robust_students_n3.json] figure=docs/figures/robust_students "
+                        + _OVER),
 }
 
 
 # drawn by the experiment that computes them (their data is more than the committed JSON holds):
 # listed so that every committed figure has a known command; not redrawn by scripts/report.py
 EXPERIMENT_FIGURES = {
-    "rq2_coupling": "python scripts/experiments/rq2_coupling.py --closed-loop",
-    "history_student_n2": "python scripts/experiments/history_student.py --n 2 ... --plot "
-                          "(docs/results.md section 5)",
-    "history_student_n3": "python scripts/experiments/history_student.py --n 3 ... --plot",
+    "rq2_coupling": "python scripts/experiments/rq2_coupling.py closed_loop=true overwrite=true",
+    "history_student_n2": "python scripts/experiments/history_student.py arm=n2 ... plot=true "
+                          "overwrite=true (docs/results.md section 5)",
+    "history_student_n3": "python scripts/experiments/history_student.py arm=n3 ... plot=true "
+                          "overwrite=true",
     "rollout_n3": "python scripts/rollout_demo.py policy=models/n3_widened_student.onnx "
-                  "out=docs/figures/rollout_n3.gif",
+                  "out=docs/figures/rollout_n3.gif overwrite=true",
 }
 
 

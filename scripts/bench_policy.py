@@ -1,7 +1,7 @@
 """Single-decision latency of the student on one thread: torch eager, torch.export, ONNX Runtime.
 
     python scripts/bench_policy.py                       # N=2 [256, 256] and N=3 [1024]*3
-    python scripts/bench_policy.py n=3 widths=1024,1024,1024 encode=sincos repeats=5000
+    python scripts/bench_policy.py arm=n3 widths=[1024,1024,1024] encode=sincos repeats=5000
     python scripts/bench_policy.py policy=models/n2_student.onnx  # an export: its .pt2, .onnx
                                                                   # and every <stem>_*.onnx variant
 
@@ -20,7 +20,8 @@ file's arithmetic in numpy and, with ``aoti=true``, the ``.pt2`` compiled by AOT
 reference only: ``load_policy`` does not load compiled code).  Targets (issue 13): N = 2
 <= 10 us, N = 3 [1024]*3 <= 0.1 ms (paper, i7-12700K: 0.18 and 0.32 ms).  A variant counts only
 with its closed-loop success (``scripts/quantize.py``).  Prints a table (stderr, for an export)
-and JSON: one line per configuration, the last line a JSON object with all of them.
+and JSON: one line per configuration, the last line a JSON object with all of them.  ``out``
+(with ``policy``): a JSON file as well (a committed one only with ``overwrite=true``).
 """
 
 from __future__ import annotations
@@ -30,11 +31,17 @@ import os
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import torch
 
+from hybridrl.cli import run_main
+from hybridrl.cli.args import (ARMS_ANY, arm, arm_n, creatable, existing_file, key, parse,
+                               refuse_committed)
+from hybridrl.config import ConfigError
 from hybridrl.sysinfo import cpu_info
 from hybridrl.timing import median_p95
 
@@ -431,15 +438,44 @@ def _print_files(r: dict) -> None:
           f"{r['target_us']} us: {'met' if r['meets_target'] else 'not met'}", file=sys.stderr)
 
 
-def main(argv):
-    args = dict(a.split("=", 1) for a in argv)
+@dataclass
+class Keys:
+    policy: Optional[str] = key(check=existing_file, null="fresh networks of the shapes below",
+                                default=None, allowed="an export (its files are timed) or a "
+                                "training checkpoint under checkpoints/")
+    arm: Optional[str] = arm(None, ARMS_ANY, null="N=2 [256,256] and N=3 [1024]*3")
+    widths: Optional[list[int]] = key(length=(1, None), ge=1, null="with arm: needed",
+                                      default=None)
+    encode: str = key(choices=("none", "sincos"), default="none")
+    repeats: int = key(ge=1, default=3000)
+    warmup: int = key(ge=0, default=300)
+    rounds: int = key(ge=1, default=30)  # interleaved rounds over an export's files
+    aoti: bool = key(default=False)  # an export's .pt2 compiled by AOTInductor (reference)
+    out: Optional[str] = key(check=creatable, null="no file", default=None)
+    overwrite: bool = key(default=False)
+
+
+def _check(a: dict) -> None:
+    if (a["arm"] is None) != (a["widths"] is None):
+        raise ConfigError("arm, widths: give both or neither (a network of that shape; "
+                          "neither: N=2 [256,256] and N=3 [1024]*3)")
+    if a["out"] is not None and a["policy"] is None:
+        raise ConfigError(f"out={a['out']!r}: only with policy=<an export>")
+    refuse_committed(a, "out", a["out"])
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parse("bench_policy.py", Keys, argv, __doc__, _check)
+    if args is None:
+        return
     torch.set_num_threads(1)
-    repeats, warmup = int(args.get("repeats", 3000)), int(args.get("warmup", 300))
+    repeats, warmup = args["repeats"], args["warmup"]
     from hybridrl.plant.params import presets
     from hybridrl.policy import StudentActor, load_checkpoint
 
     configs = []
-    if "policy" in args:
+    if args["policy"] is not None:
         p = Path(args["policy"])
         if "checkpoints" in p.parts:  # a training checkpoint: export it and bench all three
             actor, _ = load_checkpoint(p)
@@ -447,8 +483,7 @@ def main(argv):
         else:  # an exported file: bench the files themselves (no eager module)
             from tqdm import tqdm
 
-            rounds = int(args.get("rounds", 30))
-            aoti = args.get("aoti", "false").lower() == "true"
+            rounds, aoti = args["rounds"], args["aoti"]
             from hybridrl.policy import load_policy
 
             stateful = load_policy(p).stateful
@@ -467,13 +502,12 @@ def main(argv):
                 _print_files(r)
             out = {"bench_policy": [r], "command": "python scripts/bench_policy.py "
                    + " ".join(argv), "cpu": cpu_info()}
-            if "out" in args:
+            if args["out"]:
                 Path(args["out"]).write_text(json.dumps(out, indent=1) + "\n")
             print(json.dumps(out))
             return
     else:
-        specs = [(int(args["n"]), [int(w) for w in args["widths"].split(",")],
-                  args.get("encode", "none"))] if "n" in args else \
+        specs = [(arm_n(args["arm"]), args["widths"], args["encode"])] if args["arm"] else \
             [(2, [256, 256], "none"), (3, [1024, 1024, 1024], "sincos")]
         for n, widths, enc in specs:
             D = 4 * n + 6
@@ -496,4 +530,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_main(main)

@@ -1,17 +1,17 @@
 """Convergence study of the plant integrator (``hybridrl.plant.step``): substeps x rigid_every.
 
-Against a fine reference (``--ref-substeps`` substeps, rigid terms every substep, float64) it
+Against a fine reference (``ref_substeps`` substeps, rigid terms every substep, float64) it
 measures, on representative trajectories,
 
 * closed loop: random targets q* held by a gravity-feedforward PD on the torques and a length
   PD feeding the feedback-linearizing pressure loop (``feedback_linearizing_flow``), from rest
-  at the home posture (``--t-end`` seconds);
+  at the home posture (``t_end`` seconds);
 * free motion: random postures at rest with their holding pressures, kicked (theta' ~ 0.3 rad/s,
   L' ~ 1 cm/s), the joints held by the same PD, the valves shut (same duration): the bellows
   modes ring freely;
 * energy: the conservative model (alpha = 1, no damping, valves shut, no torque, g = 0 so that
   the chain neither falls onto the stops nor diverges like an inverted pendulum) kicked the same
-  way, for ``--t-energy`` seconds: drift of energy(p, x) relative to the largest kinetic energy
+  way, for ``t_energy`` seconds: drift of energy(p, x) relative to the largest kinetic energy
   of the run;
 
 the error of theta (rad), L (mm), P (kPa) and z at the end of the run (``final``, the figure the
@@ -20,21 +20,24 @@ cost: torch ops dispatched per step (deterministic) and the CPU time of one step
 in float32 on one thread (noisy on a shared machine).  The cheapest setting by ops whose final
 errors are all below the tolerances is reported as ``choice``.
 
-    python scripts/convergence_study.py --n 3          # prints one JSON object last
-    python scripts/convergence_study.py --table out.json   # that object as a markdown table
+    python scripts/convergence_study.py arm=n3          # prints one JSON object last
+    python scripts/convergence_study.py table=out.json  # that object as a markdown table
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
-import sys
 import time
+from dataclasses import dataclass
+from types import SimpleNamespace
+from typing import Optional
 
 import torch
 from tqdm import tqdm
 
+from hybridrl.cli import run_main
+from hybridrl.cli.args import ARMS_ANY, arm, arm_n, existing_file, key, parse
 from hybridrl.plant import energy, mass_matrix, presets, step
 from hybridrl.plant.chamber import feedback_linearizing_flow
 from hybridrl.plant.dynamics import split_state
@@ -151,21 +154,29 @@ def markdown_table(out: dict) -> str:
     return "\n".join(lines)
 
 
-def main():
-    if len(sys.argv) == 3 and sys.argv[1] == "--table":  # format a saved run: --table out.json
-        with open(sys.argv[2]) as fh:
+@dataclass
+class Keys:
+    arm: str = arm("n3", ARMS_ANY)
+    batch: int = key(ge=1, default=16)  # trajectories per scenario
+    t_end: float = key(gt=0, default=1.0)  # s, closed-loop and free-motion runs
+    t_energy: float = key(gt=0, default=2.0)  # s, conservative-model run
+    ref_substeps: int = key(ge=1, default=200)
+    seed: int = key(ge=0, default=0)
+    threads: int = key(ge=1, default=1)
+    timing: bool = key(default=True)  # false: no CPU time per step
+    # a saved run (its last line, the JSON object) printed as a markdown table; nothing runs
+    table: Optional[str] = key(check=existing_file, null="run the study", default=None)
+
+
+def main(argv=None):
+    cfg = parse("convergence_study.py", Keys, argv, __doc__)
+    if cfg is None:
+        return
+    if cfg["table"]:  # format a saved run
+        with open(cfg["table"]) as fh:
             print(markdown_table(json.loads(fh.read().strip().splitlines()[-1])))
         return
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, default=3)
-    ap.add_argument("--batch", type=int, default=16, help="trajectories per scenario")
-    ap.add_argument("--t-end", type=float, default=1.0, help="s, closed-loop and free-motion runs")
-    ap.add_argument("--t-energy", type=float, default=2.0, help="s, conservative-model run")
-    ap.add_argument("--ref-substeps", type=int, default=200)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--no-timing", action="store_true")
-    args = ap.parse_args()
+    args = SimpleNamespace(**cfg, n=arm_n(cfg["arm"]), no_timing=not cfg["timing"])
     torch.set_num_threads(args.threads)
     p = presets(args.n)
     g = torch.Generator().manual_seed(args.seed)
@@ -260,4 +271,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

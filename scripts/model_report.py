@@ -7,45 +7,56 @@ normalized inertial coupling over collision-free configurations, the worst-case 
 holding pressures and the longest extension holdable within 0.8 P_max.  The paper's figure
 for each key is printed under ``paper``.
 
-    python scripts/model_report.py --n 3               # the figures (about a minute)
-    python scripts/model_report.py --n 3 --calibrate   # also re-solve the free parameters
+    python scripts/model_report.py arm=n3                  # the figures (about a minute)
+    python scripts/model_report.py arm=n3 calibrate=true   # also re-solve the free parameters
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
+from dataclasses import dataclass
+from types import SimpleNamespace
 
 import torch
 from tqdm import tqdm
 
 from hybridrl.algos.runfiles import json_safe
+from hybridrl.cli import run_main
+from hybridrl.cli.args import ARMS_ANY, arm, arm_n, key, parse
+from hybridrl.config import ConfigError
 from hybridrl.plant import presets
 from hybridrl.plant import calibration as C
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--n", type=int, default=3, help="number of segments (preset, 1..5)")
-    ap.add_argument("--configs", type=int, default=4000,
-                    help="collision-free configurations for the coupling/holding statistics")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the configuration draw")
-    ap.add_argument("--chunk", type=int, default=250, help="configurations per progress step")
-    ap.add_argument("--calibrate", action="store_true",
-                    help="re-solve K_phi, masses, b_crease, V_dead (N=3) and report the values "
-                         "next to the figures they give (does not edit params.py)")
-    a = ap.parse_args()
-    if a.configs < 1:
-        raise SystemExit(f"--configs={a.configs} must be >= 1")
+@dataclass
+class Keys:
+    arm: str = arm("n3", ARMS_ANY)
+    configs: int = key(ge=1, default=4000)  # collision-free configurations (coupling, holding)
+    seed: int = key(ge=0, default=0)  # seed of the configuration draw
+    chunk: int = key(ge=1, default=250)  # configurations per progress step
+    # re-solve K_phi, masses, b_crease, V_dead (N=3) and report the values next to the figures
+    # they give (does not edit params.py)
+    calibrate: bool = key(default=False)
+
+
+def _check(a: dict) -> None:
+    if a["calibrate"] and a["arm"] != "n3":
+        raise ConfigError(f"calibrate=true solves the paper's N = 3 arm, got arm={a['arm']}; "
+                          "allowed: arm=n3")
+
+
+def main(argv=None):
+    cfg = parse("model_report.py", Keys, argv, __doc__, _check)
+    if cfg is None:
+        return
+    a = SimpleNamespace(**cfg, n=arm_n(cfg["arm"]))
     torch.set_num_threads(1)
     t0 = time.time()
     p = presets(a.n)
     out = {"n": a.n, "configs": a.configs, "seed": a.seed}
 
     if a.calibrate:
-        if a.n != 3:
-            raise SystemExit(f"--calibrate solves the paper's N = 3 arm, got --n {a.n}")
         pc, res = C.calibrate(p)
         pr = C.round_calibrated(pc)
         out["calibrated"] = {k: pr.to_dict()[k] for k in
@@ -74,4 +85,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -1,43 +1,63 @@
 """Regenerate the docs' tables and figures from the committed JSON run summaries.
 
-    python scripts/report.py            # rewrite every <!-- report:NAME --> block (README.md,
-                                        # models/README.md, docs/results.md)
-    python scripts/report.py --figures  # also redraw the registered figures and stamp them
-    python scripts/report.py --check    # change nothing; exit 1 naming each stale block/figure
+    python scripts/report.py               # rewrite every <!-- report:NAME --> block (README.md,
+                                           # models/README.md, docs/results.md)
+    python scripts/report.py figures=true  # also redraw the registered figures and stamp them
+    python scripts/report.py figures=true only=[latency,hold_test]   # only those figures
+    python scripts/report.py check=true    # change nothing; exit 1 naming each stale block/figure
 
 The blocks and figures are registered in ``hybridrl/report.py`` (``BLOCKS``, ``FIGURES``).
+Rewriting the generated blocks and figures of the committed docs is this script's job: it is
+the one script that replaces committed files without ``overwrite=true`` (the figures' own
+commands carry it).
 """
 
 from __future__ import annotations
 
-import argparse
 import difflib
 import os
 import shlex
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Optional
 
 from hybridrl import report
+from hybridrl.cli import run_main
+from hybridrl.cli.args import key, parse
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _checkout(v) -> str | None:
+    return None if (Path(v) / "docs" / "paper.json").is_file() else \
+        "not a hybridrl checkout (no docs/paper.json)"
+
+
+def _figures(v) -> str | None:
+    unknown = sorted(set(v or ()) - set(report.FIGURES))
+    return (f"unknown figure {', '.join(unknown)}; allowed: {', '.join(report.FIGURES)}"
+            if unknown else None)
+
+
+@dataclass
+class Keys:
+    check: bool = key(default=False)  # write nothing; exit 1 if stale
+    figures: bool = key(default=False)  # redraw and stamp the figures too
+    # the repository whose docs to check or write
+    root: str = key(check=_checkout, default=str(ROOT))
+    only: Optional[list[str]] = key(check=_figures, null="every figure", default=None,
+                                    allowed="with figures=true: a list of registered figures")
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--check", action="store_true", help="write nothing; exit 1 if stale")
-    ap.add_argument("--figures", action="store_true", help="redraw and stamp the figures too")
-    ap.add_argument("--root", type=Path, default=ROOT,
-                    help="the repository whose docs to check or write (default: this one)")
-    ap.add_argument("--only", nargs="+", default=None, metavar="STEM",
-                    help=f"with --figures: only these ({', '.join(report.FIGURES)})")
-    a = ap.parse_args(argv)
-    unknown = sorted(set(a.only or ()) - set(report.FIGURES))
-    if unknown:
-        ap.error(f"--only {' '.join(unknown)}: unknown figure (known: {', '.join(report.FIGURES)})")
-    root = a.root.resolve()
-    if not (root / "docs" / "paper.json").is_file():
-        ap.error(f"--root {a.root}: not a hybridrl checkout (no docs/paper.json)")
+    cfg = parse("report.py", Keys, argv, __doc__)
+    if cfg is None:
+        return 0
+    a = SimpleNamespace(**cfg)
+    root = Path(a.root).resolve()
     os.chdir(root)  # captions name files relative to the repository
     try:
         docs = report.render(root)
@@ -68,14 +88,14 @@ def main(argv=None) -> int:
                              report.sources_digest(root, sources), cmd)
     bad = report.stale_figures(root)
     for stem, why in bad:
-        print(f"figure docs/figures/{stem}.png: {why} (python scripts/report.py --figures "
-              f"--only {stem})")
+        print(f"figure docs/figures/{stem}.png: {why} (python scripts/report.py figures=true "
+              f"only=[{stem}])")
     if a.check and (stale or bad):
         print(f"report.py: {stale} doc(s) and {len(bad)} figure(s) differ from their data; "
-              "run python scripts/report.py --figures", file=sys.stderr)
+              "run python scripts/report.py figures=true", file=sys.stderr)
         return 1
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(lambda: sys.exit(main()))

@@ -1,5 +1,6 @@
 # docs/figures/rollout_n3.gif was made with this command (from the repository root, one core):
 #   OMP_NUM_THREADS=1 taskset -c 0 python scripts/rollout_demo.py policy=models/n3_widened_student.onnx out=docs/figures/rollout_n3.gif
+#   (to redraw it now add overwrite=true: a committed file is replaced only when told)
 """See the arm: an exported policy reaching goals in closed loop on the plant, as a 3-D GIF.
 
     python scripts/rollout_demo.py                      # the committed N = 3 student, 3 goals
@@ -34,6 +35,7 @@ Keys (Hydra-style ``key=value``):
           speed / (fps dt) ~ 4 steps of 5 ms; the last step of an episode is always drawn)
   hold    seconds the last frame of each episode is held (default 1.0)
   size    GIF width and height in pixels (default 480)
+  overwrite  true: replace a committed file at out (default: refuse)
 Bad input (a key, a value, the policy file) is refused before any work, in one line, exit
 status 2.  Progress goes to stderr; the last stdout line is one JSON object (the file, its
 frames, per goal the outcome, steps and final distance).
@@ -46,7 +48,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
-from hybridrl.config import BadInput, ConfigError, key, parse_keys, refuse_bad_input
+from hybridrl.cli import args as cli_args
+from hybridrl.cli import run_main
+from hybridrl.config import ConfigError, key, refuse_bad_input
 
 ROOT = Path(__file__).resolve().parents[1]
 PROG = "rollout_demo.py"
@@ -77,15 +81,20 @@ class RolloutDemoConfig:
     speed: float = key(gt=0, le=10, default=0.25)
     hold: float = key(ge=0, le=10, default=1.0)
     size: int = key(ge=100, le=1200, default=480)
+    overwrite: bool = key(default=False)
 
 
-def parse(argv) -> dict:
-    """``key=value`` arguments -> the checked config (``ConfigError`` naming the key)."""
-    cfg = parse_keys(argv, RolloutDemoConfig)
+def _check(cfg: dict) -> None:
     if cfg["policy"] == "teacher":
         raise ConfigError("policy='teacher': this demo draws an exported policy (a .onnx / .pt2 "
                           "/ .json file); score the teacher with scripts/evaluate.py")
-    return cfg
+    cli_args.refuse_committed(cfg, "out", cfg["out"])
+
+
+def parse(argv) -> dict | None:
+    """``key=value`` arguments -> the checked config (``BadInput`` naming the key; None after
+    ``--help``)."""
+    return cli_args.parse(PROG, RolloutDemoConfig, argv, __doc__, _check)
 
 
 def build(cfg: dict):
@@ -366,8 +375,10 @@ def main(argv=None):
     import time
 
     t0 = time.perf_counter()
+    cfg = parse(argv)  # before torch is imported
+    if cfg is None:
+        return None
     with refuse_bad_input(PROG):
-        cfg = parse(sys.argv[1:] if argv is None else argv)  # before torch is imported
         import torch
         from tqdm import tqdm
 
@@ -399,8 +410,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except BadInput as err:
-        print(err, file=sys.stderr)
-        raise SystemExit(err.code) from None
+    run_main(main)

@@ -249,15 +249,13 @@ def test_folded_export_acts_as_the_module_with_three_linear_nodes(tmp_path, enco
 
 
 def test_bench_files_times_every_file_of_an_export_and_the_floors(tmp_path):
-    import importlib.util
     from pathlib import Path
+
+    from scriptload import load_script
 
     from hybridrl.policy import export_folded
 
-    spec = importlib.util.spec_from_file_location(
-        "bench_policy", Path(__file__).resolve().parents[1] / "scripts" / "bench_policy.py")
-    bp = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bp)
+    bp = load_script("scripts/bench_policy.py", "bench_policy")
     a = _actor(widths=(16, 16))
     paths = export(a, tmp_path / "s", {"N": 2})
     export_folded(a, tmp_path / "s_folded.onnx", {"N": 2})

@@ -101,11 +101,11 @@ def test_report_check_exits_1_on_a_stale_doc(tmp_path, capsys):
     generated block is edited by hand; without --check it writes the block back."""
     rp = load_script("scripts/report.py", "report_script")
     root = _tree(tmp_path)
-    assert rp.main(["--check", "--root", str(root)]) == 0
+    assert rp.main(["check=true", f"root={root}"]) == 0
     doc = root / "models" / "README.md"
     text = doc.read_text()
     doc.write_text(text.replace("| `n2_dagger_student` |", "| `n2_dagger_student` (edited) |", 1))
-    assert rp.main(["--check", "--root", str(root)]) == 1
+    assert rp.main(["check=true", f"root={root}"]) == 1
     assert "models/README.md" in capsys.readouterr().out
-    assert rp.main(["--root", str(root)]) == 0
+    assert rp.main([f"root={root}"]) == 0
     assert doc.read_text() == text
