@@ -3,7 +3,10 @@ that can still be known, marked as such: the commit that committed the ONNX file
 log), and the versions the ONNX file itself records (its producer: the torch that exported it;
 its IR version and opset).  Files whose sidecar already has ``provenance`` are left alone.
 
-    python scripts/backfill_provenance.py            # models/*.json
+    python scripts/backfill_provenance.py overwrite=true   # models/*.json
+
+The sidecars are committed files: they are rewritten only with ``overwrite=true`` (without it,
+the script names the sidecars it would change and exits 2).
 """
 
 from __future__ import annotations
@@ -11,7 +14,12 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+
+from hybridrl.cli import run_main
+from hybridrl.cli.args import key, parse
+from hybridrl.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,15 +43,37 @@ def known_provenance(onnx_path: Path) -> dict:
                     "torch); Python, numpy, ONNX Runtime and the CPU were not recorded"}
 
 
-def main() -> int:
-    done = 0
+def todo() -> list:
+    """The sidecars without ``provenance`` whose .onnx file is there."""
+    out = []
     for side in sorted((ROOT / "models").glob("*.json")):
         if side.name.endswith(".run.json"):
             continue
+        if "provenance" not in json.loads(side.read_text()) and side.with_suffix(".onnx").is_file():
+            out.append(side)
+    return out
+
+
+@dataclass
+class Keys:
+    overwrite: bool = key(default=False)  # true: rewrite the (committed) sidecars
+
+
+def _check(cfg: dict) -> None:
+    sides = todo()
+    if sides and not cfg["overwrite"]:
+        raise ConfigError(f"overwrite=false: would rewrite the committed "
+                          f"{', '.join(str(s.relative_to(ROOT)) for s in sides)}; allowed: "
+                          "overwrite=true")
+
+
+def main(argv=None) -> int:
+    if parse("backfill_provenance.py", Keys, argv, __doc__, _check) is None:
+        return 0
+    done = 0
+    for side in todo():
         meta = json.loads(side.read_text())
         onnx_path = side.with_suffix(".onnx")
-        if "provenance" in meta or not onnx_path.is_file():
-            continue
         meta["provenance"] = known_provenance(onnx_path)
         side.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
         print(f"{side.relative_to(ROOT)}: provenance from {meta['provenance']['git_commit'][:10]}")
@@ -53,4 +83,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(lambda: sys.exit(main()))

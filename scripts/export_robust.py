@@ -26,25 +26,31 @@ import time
 from pathlib import Path
 
 
-from hybridrl.config import BadInput, ConfigError, ExportRobustConfig, parse_keys, refuse_bad_input
+from hybridrl.cli import run_main
+from hybridrl.cli.args import parse as parse_args
+from hybridrl.config import ConfigError, ExportRobustConfig
 
 PROG = "export_robust.py"
 
 
-def parse(argv) -> dict:
-    cfg = parse_keys(argv, ExportRobustConfig)
+def _check(cfg: dict) -> None:
     stem = Path(cfg["out"])
     existing = [str(stem.with_suffix(s)) for s in (".pt2", ".onnx", ".json")
                 if stem.with_suffix(s).exists()]
     if existing and not cfg["overwrite"]:
         raise ConfigError(f"out={cfg['out']!r}: {', '.join(existing)} exist; allowed: a new stem "
                           "or overwrite=true")
-    return cfg
+
+
+def parse(argv) -> dict | None:
+    """The checked keys (``BadInput`` naming the key; None after ``--help``)."""
+    return parse_args(PROG, ExportRobustConfig, argv, __doc__, _check)
 
 
 def main(argv=None):
-    with refuse_bad_input(PROG):
-        cfg = parse(sys.argv[1:] if argv is None else argv)
+    cfg = parse(argv)
+    if cfg is None:
+        return None
     from hybridrl.robust import export_robust
 
     t0 = time.perf_counter()
@@ -61,8 +67,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except BadInput as err:
-        print(err, file=sys.stderr)
-        raise SystemExit(err.code) from None
+    run_main(main)

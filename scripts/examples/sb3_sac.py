@@ -2,12 +2,12 @@
 
     pip install -e '.[gym]'                 # stable-baselines3
     OMP_NUM_THREADS=1 taskset -c 1 python scripts/examples/sb3_sac.py               # 1000 steps
-    OMP_NUM_THREADS=1 taskset -c 1 python scripts/examples/sb3_sac.py --steps 3000
+    OMP_NUM_THREADS=1 taskset -c 1 python scripts/examples/sb3_sac.py steps=3000
 
 Trains SAC (SB3's defaults: MLP [256, 256], batch 256, one update per env step after
-``--learning-starts`` random steps) on ``gymnasium.make("hybridrl/HybridArm-v0", n=2,
-task="raw")`` for ``--steps`` env steps (5 ms of plant time each; an episode is up to 500), then
-runs the deterministic policy for ``--eval-episodes`` episodes on fixed seeds and prints, per
+``learning_starts`` random steps) on ``gymnasium.make("hybridrl/HybridArm-v0", n=2,
+task="raw")`` (``arm=n2``) for ``steps`` env steps (5 ms of plant time each; an episode is up to 500), then
+runs the deterministic policy for ``eval_episodes`` episodes on fixed seeds and prints, per
 episode, the start and final distance to the goal and how it ended.  A few thousand steps are a
 test that the pieces fit, not a training budget: the project's policies come from DAgger on a
 teacher (``scripts/train.py``); SAC + HER on the batched env took 2M frames at N = 1 and 10M
@@ -15,37 +15,39 @@ at N = 2 (``docs/results.md`` section 6).  One env step at batch 1 costs ~40 ms 
 Zen 1 core (torch's per-op dispatch in the plant step) and one SAC update ~35 ms, so 3000 steps
 are ~5 min of CPU (``docs/gymnasium.md`` has the measured runs).
 
-Progress goes to stdout every ``--print-every`` steps; the last line is one JSON summary.
+Progress goes to stdout every ``print_every`` steps; the last line is one JSON summary.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import time
+from dataclasses import dataclass
+from types import SimpleNamespace
+
+from hybridrl.cli import run_main
+from hybridrl.cli.args import ARMS_ANY, arm, arm_n, key, parse
+from hybridrl.config import ConfigError, refuse_bad_input
 
 
-def parse(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--n", type=int, default=2, help="segments N (1..5)")
-    ap.add_argument("--task", default="raw", help="goal distribution: raw | narrow | widened")
-    ap.add_argument("--steps", type=int, default=1000, help="training env steps")
-    ap.add_argument("--learning-starts", type=int, default=500,
-                    help="random-action steps before the first update")
-    ap.add_argument("--eval-episodes", type=int, default=2, help="500-step episodes at most")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=1, help="torch threads")
-    ap.add_argument("--print-every", type=int, default=500)
-    args = ap.parse_args(argv)
-    for name in ("steps", "eval_episodes", "threads", "print_every"):
-        if getattr(args, name) < (0 if name == "eval_episodes" else 1):
-            ap.error(f"--{name.replace('_', '-')}={getattr(args, name)} is too small")
-    return args, ap
+@dataclass
+class Keys:
+    arm: str = arm("n2", ARMS_ANY)
+    task: str = key(choices=("raw", "narrow", "widened"), default="raw")  # goal distribution
+    steps: int = key(ge=1, default=1000)  # training env steps
+    learning_starts: int = key(ge=0, default=500)  # random-action steps before the first update
+    eval_episodes: int = key(ge=0, default=2)  # 500-step episodes at most
+    seed: int = key(ge=0, default=0)
+    threads: int = key(ge=1, default=1)  # torch threads
+    print_every: int = key(ge=1, default=500)
 
 
 def main(argv=None):
-    args, ap = parse(argv)
+    cfg = parse("sb3_sac.py", Keys, argv, __doc__)
+    if cfg is None:
+        return
+    args = SimpleNamespace(**cfg, n=arm_n(cfg["arm"]))
     import gymnasium
     import torch
     from stable_baselines3 import SAC
@@ -60,8 +62,9 @@ def main(argv=None):
           f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}", flush=True)
     try:
         env = gymnasium.make("hybridrl/HybridArm-v0", n=args.n, task=args.task)
-    except ValueError as err:  # the env's one-line message, as an argparse error (exit 2)
-        ap.error(str(err))
+    except ValueError as err:  # the env's one-line message: bad input (exit 2)
+        with refuse_bad_input("sb3_sac.py"):
+            raise ConfigError(str(err)) from None
     print(f"obs {env.observation_space}, action {env.action_space}", flush=True)
 
     class Progress(BaseCallback):
@@ -119,4 +122,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)
