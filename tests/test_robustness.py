@@ -120,7 +120,7 @@ def test_tiny_sweep_well_formed(tmp_path):
     assert sup["teacher_estimator_cfg"]["estimator"] is True
     assert sup["results"]["teacher_estimator"]["payload0.25"]["pooled"]["episodes"] == 2
     assert "gate 0.06 m" in saved2["table_md"]
-    # --teacher-from: only the student is re-run, the teacher rows are carried over verbatim
+    # teacher_from: only the student is re-run, the teacher rows are carried over verbatim
     out3 = tmp_path / "rob3.json"
     rob.main([f"policy={STUDENT}", "arm=n2", "episodes=4", "seeds=[1000]",
               "conditions=[nominal,payload0.25]", "max_steps=40", f"teacher_from={out}",

@@ -8,7 +8,7 @@ teacher built on the *nominal* ``presets(n)`` (its model, feedforward, canonical
 estimator stay nominal: only the plant changes).  By default the teacher carries the
 model-based disturbance observer (``teachers.observer``, not in the paper: it estimates the
 force its nominal model does not explain, and is never told the perturbation);
-``--teacher-cfg observer=false`` gives the paper's MPC.  Goals are the nominal task's (the goal sampler
+``teacher_cfg=[observer=false]`` gives the paper's MPC.  Goals are the nominal task's (the goal sampler
 is built on the nominal model) and identical for every policy at a seed: the protocol's goal
 draw depends only on the seed and the batch, and both are shared.
 
@@ -102,7 +102,7 @@ def teacher_config(overrides, name: str = "mpc") -> dict:
     over = {}
     for kv in overrides or []:
         if "=" not in kv:
-            raise ValueError(f"--teacher-cfg entries must be key=value, got {kv!r}")
+            raise ValueError(f"teacher_cfg entries must be key=value, got {kv!r}")
         k, v = kv.split("=", 1)
         over[k.strip()] = _value(v)
     name = over.get("name", name)
@@ -192,7 +192,7 @@ def run(policy_path, n: int, episodes: int, seeds, task: str = "raw", teacher_ov
                 "max_steps": max_steps, "batch": batch}
         have = {k: teacher_from.get(k) for k in want}
         if have != want:
-            raise ValueError(f"--teacher-from does not match this run's goals: {have} vs {want}")
+            raise ValueError(f"teacher_from does not match this run's goals: {have} vs {want}")
         policies = [("student", None, conditions)]
     sampler = GOAL_SAMPLERS[task](p)  # the nominal task's goals for every condition
     out = {"n": n, "task": task, "policy_file": str(policy_path),
