@@ -34,6 +34,7 @@ import math
 import os
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Optional
 
 
@@ -316,6 +317,10 @@ class MPCTeacherConfig(TeacherConfig):
     name: str = key(choices=("mpc",))
     horizon: int = key(ge=1, le=1000)
     inertia_scaling: bool = key()
+    observer: bool = key()
+    observer_T: float = key(ge=0.005)
+    observer_T_bellows: float = key(ge=0.005)
+    observer_channels: str = key(choices=("all", "joints"))
 
 
 @dataclass
@@ -437,10 +442,12 @@ class TrainConfig:
     env: EnvConfig = key()
     labeller: LabellerConfig = key()
     eval: EvalConfig = key()
-    algo: dict = key(choices=ALGO_SCHEMAS)
+    # checked by the schema of their name (ALGO_SCHEMAS, TEACHER_SCHEMAS); typed: that dataclass
+    algo: typing.Union[DemoConfig, DaggerConfig, SACHERConfig, SACFinetuneConfig,
+                       TD3BCConfig] = key(choices=ALGO_SCHEMAS)
     arm: ArmConfig = key()
     task: TaskConfig = key()
-    teacher: dict = key(choices=TEACHER_SCHEMAS)
+    teacher: typing.Union[TeacherConfig, MPCTeacherConfig] = key(choices=TEACHER_SCHEMAS)
     budget: BudgetConfig = key()
 
 
@@ -452,6 +459,13 @@ def _out_dir(v) -> str | None:
         return None
     d = os.path.dirname(os.path.abspath(v))
     return None if os.path.isdir(d) else f"its directory {d!r} does not exist"
+
+
+AS_TEACHER_YAML = "as conf/teacher/<teacher_name>.yaml"
+
+
+def _eval_ik_starts():  # evaluate.py: "paper" is the teacher's null (home at N <= 2, yaw above)
+    return _ik_starts() + ("paper",)
 
 
 @dataclass
@@ -468,12 +482,13 @@ class EvaluateConfig:
     payload: float = key(ge=0, default=0.0)
     payload_step: int = key(ge=0, default=0)
     sensor_noise: float = key(ge=0, default=0.0)
+    # the teacher's keys: null takes conf/teacher/<teacher_name>.yaml's value (its defaults)
     teacher_name: str = key(choices=("mpc", "lqr"), default="mpc")
-    estimator: bool = key(default=False)
-    gate_radius: float = key(gt=0, default=0.03)
-    ik_starts: Optional[str] = key(choices=_ik_starts, null="the paper's starts", default="yaw")
-    ik_accept_tol: float = key(ge=0, lt=0.01, default=0.005)
-    inertia_scaling: bool = key(default=True)
+    estimator: Optional[bool] = key(null=AS_TEACHER_YAML, default=None)
+    gate_radius: Optional[float] = key(gt=0, null=AS_TEACHER_YAML, default=None)
+    ik_starts: Optional[str] = key(choices=_eval_ik_starts, null=AS_TEACHER_YAML, default=None)
+    ik_accept_tol: Optional[float] = key(ge=0, lt=0.01, null=AS_TEACHER_YAML, default=None)
+    inertia_scaling: Optional[bool] = key(null=AS_TEACHER_YAML, default=None)
     diagnose: bool = key(default=False)
     action_gap: bool = key(default=False)
     out: Optional[str] = key(check=_out_dir, null="no file", default=None)
@@ -518,6 +533,63 @@ def check_train(cfg: dict) -> None:
     """Check a resolved train config (every key, its type and its range); raises
     :class:`ConfigError` naming the first bad key."""
     check(TrainConfig, cfg)
+
+
+# the config groups (conf/ at the repository root links here); the YAML files hold every
+# default of the train schema
+CONF = Path(__file__).resolve().parent / "conf"
+
+
+def typed(schema, cfg: dict):
+    """The checked mapping ``cfg`` as an instance of the dataclass ``schema``: every section
+    its own dataclass, ``algo`` and ``teacher`` the schema of their ``name``; leaf values as
+    they are (lists stay lists).  ``cfg`` must have passed :func:`check` against ``schema``."""
+    hints = typing.get_type_hints(schema)
+    kw = {}
+    for f in dataclasses.fields(schema):
+        tp, v = hints[f.name], cfg[f.name]
+        if dataclasses.is_dataclass(tp):
+            v = typed(tp, v)
+        elif isinstance(f.metadata.get("choices"), dict):
+            v = typed(f.metadata["choices"][v["name"]], v)
+        kw[f.name] = v
+    return schema(**kw)
+
+
+def as_dict(obj) -> dict:
+    """A typed config back to the plain mapping it came from (``run_dir/config.yaml``, the
+    config hash)."""
+    return dataclasses.asdict(obj)
+
+
+def train_config(cfg) -> "TrainConfig":
+    """The typed train config the algorithms read (``cfg.fit.lr``, ``cfg.algo.rounds``): a
+    :class:`TrainConfig` as it is, or a resolved mapping (``hybridrl.pipeline.config``), checked
+    (:class:`ConfigError` naming the first bad key) and instantiated."""
+    if isinstance(cfg, TrainConfig):
+        return cfg
+    check_train(cfg)
+    return typed(TrainConfig, cfg)
+
+
+def teacher_config(cfg=None):
+    """A teacher's typed config: a ``TeacherConfig`` / ``MPCTeacherConfig`` as it is, or a
+    mapping of overrides on ``conf/teacher/<name>.yaml`` (``name`` among them, else ``mpc``,
+    conf/config.yaml's default): the YAML holds every default.  Checked by the teacher's schema:
+    an unknown key or a bad value is a :class:`ConfigError` naming ``teacher.<key>``."""
+    import yaml
+
+    if isinstance(cfg, TeacherConfig):
+        return cfg
+    over = dict(cfg or {})
+    name = over["name"] if "name" in over else "mpc"
+    if name not in TEACHER_SCHEMAS:
+        raise ConfigError(f"teacher.name={_show(name)}: expected one of "
+                          f"{_choices_text(tuple(TEACHER_SCHEMAS))}")
+    with open(CONF / "teacher" / f"{name}.yaml") as fh:
+        full = {**yaml.safe_load(fh), **over}
+    check(TEACHER_SCHEMAS[name], full, "teacher.")
+    return typed(TEACHER_SCHEMAS[name], full)
 
 
 def check(schema, cfg: dict, prefix: str = "") -> None:
@@ -626,6 +698,23 @@ def _valid(tp, meta, v) -> bool:
         return False
     choices = _choices(meta)
     return choices is None or v in choices
+
+
+def train_keys_help(cfg: dict) -> str:
+    """``train.py --help``: the config groups with their options, then one line per key of
+    the composed config ``cfg`` (``algo`` and ``teacher`` by their name): ``key=VALUE`` (the
+    default that conf/ gives for these groups) and what it allows."""
+    groups = sorted(p.name for p in CONF.iterdir() if p.is_dir())
+    rows = ["groups (group=option; the defaults are conf/config.yaml's):"]
+    rows += [f"  {g}=" + " | ".join(sorted(y.stem for y in (CONF / g).glob("*.yaml")))
+             for g in groups]
+    rows.append("keys (key=default for the groups given, allowed values):")
+    for path, tp, meta in keys(cfg):
+        v = cfg
+        for part in path.split("."):
+            v = v[part]
+        rows.append(f"  {path}={_show(v)}".ljust(36) + f"  {describe(tp, meta)}")
+    return "\n".join(rows)
 
 
 def keys_help(schema) -> str:

@@ -14,11 +14,12 @@ naming the key, before any work.  The result is the script's JSON object: ``conf
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import torch
 
-from hybridrl.config import ConfigError, EvaluateConfig, parse_keys
+from hybridrl.config import ConfigError, EvaluateConfig, parse_keys, teacher_config
 from hybridrl.envs.goals import GOAL_SAMPLERS
 from hybridrl.eval.diagnostic import diagnose
 from hybridrl.eval.protocol import PolicyAdapter, evaluate as run_protocol
@@ -66,11 +67,16 @@ def load(cfg: dict):
                           f"({first})") from None
 
 
-def _teacher_cfg(cfg: dict) -> dict:
-    """The teacher's keys of ``cfg`` (``hybridrl.teachers.goal_teacher``'s config)."""
-    return {"name": cfg["teacher_name"], "estimator": cfg["estimator"],
-            "gate_radius": cfg["gate_radius"], "ik_starts": cfg["ik_starts"],
-            "ik_accept_tol": cfg["ik_accept_tol"], "inertia_scaling": cfg["inertia_scaling"]}
+TEACHER_KEYS = ("estimator", "gate_radius", "ik_starts", "ik_accept_tol", "inertia_scaling")
+
+
+def _teacher_cfg(cfg: dict):
+    """The typed teacher config of ``cfg``: ``conf/teacher/<teacher_name>.yaml`` with the
+    teacher's keys that ``cfg`` sets (not null; ``ik_starts=paper`` is the teacher's null)."""
+    over = {k: cfg[k] for k in TEACHER_KEYS if cfg[k] is not None}
+    if over.get("ik_starts") == "paper":
+        over["ik_starts"] = None
+    return teacher_config({"name": cfg["teacher_name"], **over})
 
 
 def build(cfg: dict):
@@ -134,16 +140,16 @@ def score(cfg: dict, progress=None, built=None) -> dict:
     p, plant, task, pol, sampler, env_kwargs, meta = built or build(cfg)
     label_fn = None
     if cfg["action_gap"]:
-        t = _teacher_cfg(cfg)
-        label_fn = FreshLabels(p, {k: t[k] for k in ("name", "ik_starts", "ik_accept_tol",
-                                                     "inertia_scaling")}, task)
+        # the teacher's fresh solves: its config without the estimator (labels of one state)
+        label_fn = FreshLabels(p, dataclasses.replace(_teacher_cfg(cfg), estimator=False), task)
     r = run_protocol(pol, plant, episodes=int(cfg["episodes"]), seed=int(cfg["seed"]),
                      goal_sampler=sampler, batch=cfg["batch"], env_kwargs=env_kwargs,
                      progress=progress, label_fn=label_fn)
     out = {"config": cfg, "meta": meta, "arm": f"n{p.n}", "task": task, **r.summary()}
     if cfg["diagnose"]:
+        t = _teacher_cfg(cfg)
         q, _ = canonicalize(p, torch.as_tensor(r.records["p_goal"]), default_canon(task),
-                            ik_config(_teacher_cfg(cfg)), starts=cfg["ik_starts"])
+                            ik_config(t), starts=t.ik_starts)
         out["diagnostic"] = diagnose(p, r.records, q.numpy())
     return out
 

@@ -28,13 +28,12 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from hybridrl.config import ConfigError, check_train, compose
+from hybridrl.config import CONF, ConfigError, check_train, compose, train_config
 
 # the checkout (portable_config's paths are relative to it); for an installed (non-editable)
 # package, whose parent is site-packages, the working directory instead
 _HERE = Path(__file__).resolve().parent.parent
 ROOT = _HERE if (_HERE / "pyproject.toml").is_file() else Path.cwd()
-CONF = Path(__file__).resolve().parent / "conf"  # the config groups (``conf/`` links here)
 
 
 def validate(cfg: dict) -> None:
@@ -51,10 +50,14 @@ def validate(cfg: dict) -> None:
     if s["goal_error"] and e["obs_sincos"]:
         raise ConfigError("student.goal_error=true needs the [x_slow, p_ee, p_goal] layout; "
                           "env.obs_sincos=true changes it (use student.encode=sincos)")
-    if f["tube_radius"] and not a.get("label_jacobian", False):
+    jac = a.get("label_jacobian", False)  # a key of BC's and DAgger's schema only
+    if f["tube_radius"] and not jac:
         raise ConfigError(f"fit.tube_radius={f['tube_radius']} needs algo.label_jacobian=true "
                           "(labels with their Jacobians)")
     dl, dn = a.get("demo_labels"), a.get("demo_noise") or 0.0
+    if jac and dl == "executed":
+        raise ConfigError("algo.label_jacobian=true needs fresh labels (algo.demo_labels=fresh "
+                          "or relabel), not the executed commands")
     if dn > 0 and dl != "fresh":
         raise ConfigError(f"algo.demo_noise={dn} needs algo.demo_labels=fresh")
     if dl == "fresh" and t["estimator"] and a["name"] in ("bc", "dagger") \
@@ -100,48 +103,47 @@ def _progress(enabled: bool):
     return make
 
 
-def build_context(cfg: dict, run_dir: Path, teacher_api=None):
-    """The algorithm's ``Context``.  teacher_api: a module-like object with
+def build_context(cfg, run_dir: Path, teacher_api=None):
+    """The algorithm's ``Context`` of the config ``cfg`` (typed, or a resolved mapping: see
+    ``hybridrl.config.train_config``).  teacher_api: a module-like object with
     ``make_teacher_policy`` and ``TeacherFactory`` (default ``hybridrl.teachers.goal_teacher``)."""
+    import dataclasses
+
     from torch.utils.tensorboard import SummaryWriter
 
     from hybridrl.algos.common import Context
     from hybridrl.envs.goals import GOAL_SAMPLERS
     from hybridrl.plant.params import presets
     from hybridrl.teachers.labeller import Labeller
+    from hybridrl.teachers.goal_teacher import default_canon
     from hybridrl.teachers.perturb import plant_for
 
     if teacher_api is None:
         from hybridrl.teachers import goal_teacher as teacher_api
-    params = presets(int(cfg["arm"]["n"]))
-    task = cfg["task"]["name"]
-    tcfg = {k: v for k, v in cfg["teacher"].items() if k != "supported_n" and v is not None}
-    if not tcfg.get("canon"):
-        tcfg["canon"] = "pressure_aware" if task == "widened" else "first"
+    cfg = train_config(cfg)
+    params = presets(int(cfg.arm.n))
+    task = cfg.task.name
+    # canon null: chosen by task, here, so that the labeller's workers canonicalize alike
+    tcfg = dataclasses.replace(cfg.teacher, canon=cfg.teacher.canon or default_canon(task))
     factory = teacher_api.TeacherFactory(params.to_dict(), tcfg)
-    lab = cfg["labeller"]
-    labeller = Labeller(factory, backend=lab["backend"], workers=lab.get("workers"),
-                        chunk_size=int(lab.get("chunk_size", 256)))
+    lab = cfg.labeller
+    labeller = Labeller(factory, backend=lab.backend, workers=lab.workers,
+                        chunk_size=int(lab.chunk_size))
+    e = cfg.env
     ctx = Context(
         run_dir=run_dir, params=params,
         make_teacher=lambda: teacher_api.make_teacher_policy(params, tcfg, task),
         factory=factory, labeller=labeller,
-        goal_sampler=GOAL_SAMPLERS[cfg["task"]["sampler"]](params),
+        goal_sampler=GOAL_SAMPLERS[cfg.task.sampler](params),
         writer=SummaryWriter(str(run_dir / "tb")),
-        env_kwargs={"obs_pressure": bool(cfg["env"]["obs_pressure"]),
-                    "obs_sincos": bool(cfg["env"]["obs_sincos"]),
-                    "pressure_model": cfg["env"].get("pressure_model", "dynamic"),
-                    "history": int(cfg["env"].get("history", 1)),
-                    "history_stride": int(cfg["env"].get("history_stride", 1)),
-                    "history_actions": bool(cfg["env"].get("history_actions", True)),
-                    "compile_plant": bool(cfg["env"].get("compile_plant", False))},
-        plants=[(c, plant_for(params, c)) for c in (cfg["env"].get("train_plants")
-                                                    or ["nominal"])],
-        estimator=({"gate_radius": float(tcfg.get("gate_radius", 0.03))}
-                   if tcfg.get("estimator") else None),
-        max_steps=int(cfg["env"].get("max_steps", 500)),
-        resume=bool(cfg.get("resume", False)), progress=_progress(bool(cfg.get("progress", True))),
-        seed=int(cfg["seed"]))
+        env_kwargs={"obs_pressure": e.obs_pressure, "obs_sincos": e.obs_sincos,
+                    "pressure_model": e.pressure_model, "history": int(e.history),
+                    "history_stride": int(e.history_stride),
+                    "history_actions": e.history_actions, "compile_plant": e.compile_plant},
+        plants=[(c, plant_for(params, c)) for c in (e.train_plants or ["nominal"])],
+        estimator=({"gate_radius": float(tcfg.gate_radius)} if tcfg.estimator else None),
+        max_steps=int(e.max_steps), resume=cfg.resume, progress=_progress(cfg.progress),
+        seed=int(cfg.seed))
     return ctx
 
 
@@ -196,22 +198,22 @@ def run_pipeline(cfg: dict, run_dir: str | Path, teacher_api=None) -> dict:
     t0 = time.perf_counter()
     ctx = build_context(cfg, run_dir, teacher_api)
     try:
-        out = ALGOS[cfg["algo"]["name"]](cfg, ctx)
+        out = ALGOS[cfg["algo"]["name"]](train_config(cfg), ctx)
         actor = out.pop("actor")
         t_train = time.perf_counter() - t0
         summary = {"algo": cfg["algo"]["name"], "arm": cfg["arm"]["n"], "task": cfg["task"]["name"],
-                   "teacher": cfg["teacher"]["name"], "profile": cfg["budget"].get("name"),
+                   "teacher": cfg["teacher"]["name"], "profile": cfg["budget"]["name"],
                    "seed": cfg["seed"], "config_hash": config_hash(kept), "run_dir": str(run_dir),
                    "train_seconds": t_train, "cpu": cpu_info(), **out}
         if out.get("policy_wrapper") == "joint":
             summary["evaluation_note"] = ("joint-space goals: the student's input is not the "
                                           "env observation; see joint_goal_eval")
-        elif cfg["eval"].get("final", True):
+        elif cfg["eval"]["final"]:
             summary["evaluation"] = final_evaluation(ctx, cfg, actor)
             for k, v in summary["evaluation"].items():
                 ctx.log(f"final/{k}_success", v["success"]["rate"], 0)
                 ctx.log(f"final/{k}_collision", v["collision"]["rate"], 0)
-        if cfg["eval"].get("export", True):
+        if cfg["eval"]["export"]:
             extra = {"summary_success": _headline(summary)}
             if out.get("policy_wrapper") == "joint":
                 extra.update(obs_dim=actor.obs_dim, goal_space="joint",
@@ -312,11 +314,12 @@ def human_summary(summary: dict) -> str:
                      + "episodes=500 seed=1000   # score the export")
     lines.append(f"  tensorboard --logdir {rd}/tb   # the fits' losses, held-out success per round")
     if summary.get("rounds"):
-        lines.append(f"  python scripts/experiments/figures.py distill --summary {rd}/summary.json "
-                     f"--out {rd}/figures/distill   # plot the run")
+        lines.append(f"  python scripts/experiments/figures.py figure=distill "
+                     f"summary={rd}/summary.json out={rd}/figures/distill   # plot the run")
     elif (summary.get("training") or {}).get("curve"):
-        lines.append(f"  python scripts/experiments/figures.py rq6 --run 'this run={rd}/summary.json' "
-                     f"--out {rd}/figures/curve   # plot the learning curve")
+        lines.append(f"  python scripts/experiments/figures.py figure=rq6 "
+                     f"\"runs=['this run={rd}/summary.json']\" out={rd}/figures/curve"
+                     "   # plot the learning curve")
     return "\n".join(lines)
 
 

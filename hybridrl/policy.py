@@ -31,19 +31,20 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import uuid
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
+from .files import atomic_write, torch_save_atomic
+from .layouts import ObsLayout, SlowLayout
 from .sysinfo import provenance
 
 ENCODINGS = ("none", "sincos")
 LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
 GOAL_ERROR_SCALE = 0.02  # m, saturation scale of the goal-error feature (2x the 10 mm tolerance)
+GOAL_ERROR_DIM = 6  # the goal-error features: e = p_goal - p_ee [3] and tanh(e / scale) [3]
 
 
 def config_hash(cfg) -> str:
@@ -84,7 +85,9 @@ class StudentActor(nn.Module):
         self.obs_dim, self.n, self.act_dim = int(obs_dim), int(n), 2 * int(n)
         self.widths, self.encode, self.activation = widths, encode, activation
         self.goal_error = bool(goal_error)
-        self.enc_dim = obs_dim + (n if encode == "sincos" else 0) + (6 if goal_error else 0)
+        self.layout = ObsLayout(n)  # the default layout's x_slow, p_ee, p_goal blocks
+        self.enc_dim = (obs_dim + (n if encode == "sincos" else 0)
+                        + (GOAL_ERROR_DIM if goal_error else 0))
         layers, d = [], self.enc_dim
         for w in widths:
             layers += [nn.Linear(d, w), acts[activation]()]
@@ -93,7 +96,7 @@ class StudentActor(nn.Module):
         self.head = nn.Linear(d, 2 * self.act_dim)
         self.register_buffer("obs_mean", torch.zeros(self.enc_dim))
         self.register_buffer("obs_std", torch.ones(self.enc_dim))
-        th = torch.arange(n) * 4
+        th = torch.tensor([self.layout.x_slow.start + k for k in SlowLayout(n).theta])
         self.register_buffer("theta_idx", th)
         rest = torch.tensor([i for i in range(obs_dim) if not (encode == "sincos" and i in
                                                                set(th.tolist()))])
@@ -108,8 +111,7 @@ class StudentActor(nn.Module):
             th = obs.index_select(-1, self.theta_idx)
             out = torch.cat([th.sin(), th.cos(), obs.index_select(-1, self.rest_idx)], -1)
         if self.goal_error:
-            k = 4 * self.n
-            e = obs[..., k + 3:k + 6] - obs[..., k:k + 3]
+            e = obs[..., self.layout.p_goal] - obs[..., self.layout.p_ee]
             out = torch.cat([out, e, torch.tanh(e / GOAL_ERROR_SCALE)], -1)
         return out
 
@@ -164,12 +166,8 @@ class _Deterministic(nn.Module):
 
 def save_checkpoint(actor: StudentActor, path, extra: dict | None = None) -> Path:
     """Atomically write ``{"config", "state_dict", **extra}`` to ``path`` (torch.save)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-    torch.save({"config": actor.config(), "state_dict": actor.state_dict(), **(extra or {})}, tmp)
-    os.replace(tmp, path)
-    return path
+    return torch_save_atomic({"config": actor.config(), "state_dict": actor.state_dict(),
+                              **(extra or {})}, path)
 
 
 def load_checkpoint(path) -> tuple[StudentActor, dict]:
@@ -178,20 +176,6 @@ def load_checkpoint(path) -> tuple[StudentActor, dict]:
     actor = StudentActor.from_config(ck["config"])
     actor.load_state_dict(ck["state_dict"])
     return actor.eval(), ck
-
-
-def _atomic_file(path: Path, write):
-    """write(tmp) then rename tmp -> path.  tmp keeps path's name (in a private folder beside
-    it): torch.export.save names the archive's root folder after the file."""
-    import shutil
-
-    tmp_dir = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-    tmp_dir.mkdir()
-    try:
-        write(tmp_dir / path.name)
-        os.replace(tmp_dir / path.name, path)
-    finally:
-        shutil.rmtree(tmp_dir, ignore_errors=True)
 
 
 _MAX_BATCH = 1 << 20
@@ -270,7 +254,7 @@ def export(actor: StudentActor, path_stem, metadata: dict | None = None,
     actor.eval()
     ep = exported_program(actor)
     pt2, ox, js = (stem.with_suffix(s) for s in (".pt2", ".onnx", ".json"))
-    _atomic_file(pt2, lambda p: torch.export.save(ep, str(p),
+    atomic_write(pt2, lambda p: torch.export.save(ep, str(p),
                                                   extra_files={"metadata.json": meta_s}))
 
     def write_onnx(p):
@@ -280,8 +264,8 @@ def export(actor: StudentActor, path_stem, metadata: dict | None = None,
                               external_data=False, verbose=False)
         _write_onnx_metadata(p, meta_s)
 
-    _atomic_file(ox, write_onnx)
-    _atomic_file(js, lambda p: p.write_text(json.dumps(meta, indent=2, sort_keys=True, default=str)))
+    atomic_write(ox, write_onnx)
+    atomic_write(js, lambda p: p.write_text(json.dumps(meta, indent=2, sort_keys=True, default=str)))
     actor.train(was_training)
     out = {"pt2": str(pt2), "onnx": str(ox), "json": str(js)}
     if int8:
@@ -302,7 +286,7 @@ def export(actor: StudentActor, path_stem, metadata: dict | None = None,
                 logging.getLogger().setLevel(level)
             _write_onnx_metadata(p, q_meta)
 
-        _atomic_file(q, write_q)
+        atomic_write(q, write_q)
         out["onnx_int8"] = str(q)
     return out
 
@@ -368,7 +352,7 @@ def export_folded(actor: StudentActor, path, metadata: dict | None = None,
                               verbose=False)
         _write_onnx_metadata(p, json.dumps(meta, sort_keys=True, default=str))
 
-    _atomic_file(path, write)
+    atomic_write(path, write)
     return record
 
 

@@ -98,7 +98,8 @@ def quantize(onnx_in, onnx_out, variant: str, calib_obs: np.ndarray | None = Non
     from onnxruntime.quantization import (CalibrationMethod, QuantFormat, QuantType,
                                           quantize_static)
 
-    from .policy import _atomic_file, _write_onnx_metadata
+    from .files import atomic_write
+    from .policy import _write_onnx_metadata
 
     if variant not in VARIANTS:
         raise ValueError(f"variant={variant!r}; allowed: {VARIANTS}")
@@ -171,7 +172,7 @@ def quantize(onnx_in, onnx_out, variant: str, calib_obs: np.ndarray | None = Non
                                                default=str))
 
         onnx_out.parent.mkdir(parents=True, exist_ok=True)
-        _atomic_file(onnx_out, write_all)
+        atomic_write(onnx_out, write_all)
     finally:
         logging.getLogger().setLevel(level)
     return record

@@ -246,8 +246,8 @@ def export_robust(student_path, path_stem, T_o: float = T_O_STUDENT,
 
     from .envs.goal_env import HybridArmEnv
     from .plant import presets
-    from .policy import (_MAX_BATCH, _atomic_file, _quiet_export, _write_onnx_metadata,
-                         actor_from_onnx)
+    from .files import atomic_write
+    from .policy import _MAX_BATCH, _quiet_export, _write_onnx_metadata, actor_from_onnx
 
     if lambda_P is None:  # the env's own default: one source
         lambda_P = inspect.signature(HybridArmEnv.__init__).parameters["lambda_P"].default
@@ -267,7 +267,7 @@ def export_robust(student_path, path_stem, T_o: float = T_O_STUDENT,
     with torch.no_grad(), _quiet_export():
         ep = torch.export.export(rp, (torch.zeros(2, D), torch.zeros(2, C)),
                                  dynamic_shapes=({0: B}, {0: B}))
-    _atomic_file(pt2, lambda f: torch.export.save(ep, str(f), extra_files={"metadata.json": meta_s}))
+    atomic_write(pt2, lambda f: torch.export.save(ep, str(f), extra_files={"metadata.json": meta_s}))
     out = {"pt2": str(pt2), "json": str(js)}
     if onnx:
         def write_onnx(f):
@@ -277,9 +277,9 @@ def export_robust(student_path, path_stem, T_o: float = T_O_STUDENT,
                                   external_data=False, verbose=False)
             _write_onnx_metadata(f, meta_s)
 
-        _atomic_file(ox, write_onnx)
+        atomic_write(ox, write_onnx)
         out["onnx"] = str(ox)
-    _atomic_file(js, lambda f: f.write_text(json.dumps(meta, indent=2, sort_keys=True,
+    atomic_write(js, lambda f: f.write_text(json.dumps(meta, indent=2, sort_keys=True,
                                                        default=str)))
     return out
 

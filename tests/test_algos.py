@@ -408,8 +408,8 @@ def test_her_buffer_relabels_goal_and_reward():
 
     env = HybridArmEnv(2, batch_size=3, seed=0, max_steps=12)
     ro = rollout(env, PolicyAdapter(lambda o: torch.zeros(o.shape[0], 4)))
-    cfg = {"algo": {"buffer_size": 1000, "her_ratio": 1.0, "her_strategy": "final",
-                    "her_settle": "none"}}
+    cfg = config(["algo=sac_her", "algo.buffer_size=1000", "algo.her_ratio=1.0",
+                  "algo.her_strategy=final", "algo.her_settle=none"])
     gi = GoalInput(env, "task")
     rb = make_her_buffer(cfg, env, gi)
     rb.extend(ro.data)
@@ -447,7 +447,8 @@ def test_her_settle_exact_relabels_bonus_and_termination():
                 assert torch.equal(w[i, k], ach[i - k])
             else:
                 assert torch.isnan(w[i, k]).all()
-    cfg = {"algo": {"buffer_size": 1000, "her_ratio": 1.0, "her_strategy": "final"}}
+    cfg = config(["algo=sac_her", "algo.buffer_size=1000", "algo.her_ratio=1.0",
+                  "algo.her_strategy=final", "algo.her_settle=exact"])
     rb = make_her_buffer(cfg, env, GoalInput(env, "task"))
     assert isinstance(rb.reward_fn, SettleRelabel)
     rb.extend(data)

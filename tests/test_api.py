@@ -123,3 +123,19 @@ def test_evaluate_help_lists_every_key():
     for f in dataclasses.fields(EvaluateConfig):
         assert re.search(rf"^  {f.name}=", r.stdout, re.M), f.name
     assert "episodes=500" in r.stdout and "an integer >= 1" in r.stdout
+
+
+def test_train_help_lists_every_key_with_its_default_and_type(capsys):
+    """``train.py --help`` (ours, not Hydra's): every key of the composed config for the
+    groups given, its default as conf/ sets it and what it allows; nothing created."""
+    from hybridrl.cli import train as cli_train
+    from hybridrl.config import compose, keys
+    from hybridrl.pipeline import CONF
+
+    cli_train.main(["algo=sac_her", "--help"])
+    out = capsys.readouterr().out
+    cfg = compose(CONF, ["algo=sac_her"])
+    for path, _, _ in keys(cfg):
+        assert re.search(rf"^  {re.escape(path)}=", out, re.M), path
+    assert re.search(r"^  algo.her_ratio=0.8 +a number in \[0, 1\]$", out, re.M), out
+    assert "  algo=bc | dagger | sac_finetune | sac_her | td3bc" in out

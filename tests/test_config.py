@@ -46,6 +46,44 @@ def test_every_combination_of_the_groups_validates(train):
             C.check_train(cfg)  # every key of the YAML in the schema, every schema key given
             train.validate(cfg)  # and the cross-field rules
             assert cfg == before  # validation never alters a config
+            typed = C.train_config(cfg)  # the typed objects the algorithms read
+            assert isinstance(typed.algo, C.ALGO_SCHEMAS[cfg["algo"]["name"]])
+            assert isinstance(typed.teacher, C.TEACHER_SCHEMAS[cfg["teacher"]["name"]])
+            assert isinstance(typed.fit, C.FitConfig) and typed.fit.lr == cfg["fit"]["lr"]
+            assert C.as_dict(typed) == cfg  # every value carried, none added
+            assert C.train_config(typed) is typed
+
+
+def test_typed_config_is_read_as_attributes_and_has_no_defaults_of_its_own(default_cfg):
+    typed = C.train_config(default_cfg)
+    assert typed.budget.eval_seeds == default_cfg["budget"]["eval_seeds"]
+    assert not hasattr(typed.fit, "get")  # a dataclass: no .get(key, default) fallback
+    with pytest.raises(TypeError):  # every field required: the YAML holds the defaults
+        C.FitConfig()
+    bad = copy.deepcopy(default_cfg)
+    bad["fit"]["lr"] = -1
+    with pytest.raises(C.ConfigError, match="fit.lr=-1"):
+        C.train_config(bad)
+
+
+def test_teacher_config_takes_its_defaults_from_the_yaml():
+    import yaml
+
+    for name in GROUPS["teacher"]:
+        yml = yaml.safe_load((CONF / "teacher" / f"{name}.yaml").read_text())
+        t = C.teacher_config({"name": name})
+        assert isinstance(t, C.TEACHER_SCHEMAS[name]) and C.as_dict(t) == yml
+    t = C.teacher_config({"observer": False, "horizon": 10})
+    assert (t.name, t.observer, t.horizon, t.observer_T) == ("mpc", False, 10, 0.01)
+    assert C.teacher_config(t) is t
+    with pytest.raises(C.ConfigError, match="teacher.observer_tau: unknown key"):
+        C.teacher_config({"observer_tau": 0.02})
+    with pytest.raises(C.ConfigError, match="teacher.horizon: unknown key"):
+        C.teacher_config({"name": "lqr", "horizon": 25})  # the MPC's only
+    with pytest.raises(C.ConfigError, match="teacher.ik_accept_tol=0.5"):
+        C.teacher_config({"ik_accept_tol": 0.5})
+    with pytest.raises(C.ConfigError, match="teacher.name='pid'"):
+        C.teacher_config({"name": "pid"})
 
 
 def test_registries_match_the_code_and_conf():

@@ -4,6 +4,7 @@ precision switch and the thread context."""
 
 from __future__ import annotations
 
+import dataclasses
 from types import SimpleNamespace
 
 import pytest
@@ -11,7 +12,9 @@ import torch
 
 from hybridrl.algos import fitting as F
 from hybridrl.algos.common import _NullBar
+from hybridrl.config import train_config
 from hybridrl.data import schema as S
+from hybridrl.pipeline import config
 from hybridrl.plant.params import presets
 
 torch.set_num_threads(1)
@@ -40,10 +43,12 @@ def _dataset(n=2, episodes=60, T=40, seed=0):
 
 
 def _cfg(precision, epochs=30, widths=(64, 64)):
-    return {"student": {"widths": list(widths), "encode": "none"},
-            "fit": {"epochs": epochs, "batch_size": 256, "lr": 3e-3, "lr_schedule": "cosine",
-                    "lr_min": 1e-5, "target_clip": 0.999, "w_h": 6.0, "val_frac": 0.2,
-                    "select": "last", "device": "cpu", "precision": precision, "threads": 1}}
+    """The typed config of these overrides (every other key as conf/ gives it)."""
+    return train_config(config([
+        f"student.widths=[{','.join(map(str, widths))}]", "student.encode=none",
+        f"fit.epochs={epochs}", "fit.batch_size=256", "fit.lr=3e-3", "fit.lr_schedule=cosine",
+        "fit.lr_min=1e-5", "fit.target_clip=0.999", "fit.w_h=6.0", "fit.val_frac=0.2",
+        "fit.select=last", "fit.device=cpu", f"fit.precision={precision}", "fit.threads=1"]))
 
 
 def _ctx(tmp_path, n=2):
@@ -110,7 +115,7 @@ def test_precision_switch_and_threads():
 
 
 def test_tube_needs_jacobian_labels(tmp_path):
-    cfg = _cfg("fp32", epochs=1)
-    cfg["fit"]["tube_radius"] = 0.5
+    cfg = _cfg("fp32", epochs=1)  # past pipeline.validate (which refuses it): the fit's check
+    cfg = dataclasses.replace(cfg, fit=dataclasses.replace(cfg.fit, tube_radius=0.5))
     with pytest.raises(ValueError, match="label_jac"):
         F.fit_student(_ctx(tmp_path), cfg, _dataset(), "t", seed=0)

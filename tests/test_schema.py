@@ -79,7 +79,7 @@ def test_save_load_roundtrip_is_atomic(tmp_path):
         raise Boom
 
     with pytest.raises(Boom):
-        S._atomic_dir_write(path, fail)
+        S.atomic_write(path, fail)
     assert S.load_dataset(path).batch_size == (7,)
     with pytest.raises(FileNotFoundError):
         S.load_dataset(tmp_path / "nothing")

@@ -40,7 +40,9 @@ def _states(n, task, B, seed, steps=(2, 10, 25, 40), r=0.5):
     # the paper's MPC (no inertia scaling) drives the rollouts: its approach swings saturate the
     # torques more often, so that states with active input boxes are among those compared; the
     # labeller's Jacobian (the goal teacher's default, inertia scaling on) is checked there
-    pol = make_teacher_policy(p, {"name": "mpc", "inertia_scaling": False}, task)
+    # (the paper's IK starts, ik_starts=null: the states these bounds were set on)
+    pol = make_teacher_policy(p, {"name": "mpc", "inertia_scaling": False, "ik_starts": None},
+                              task)
     td = env.reset()
     pol.reset(td)
     xs, qs = [], []

@@ -146,7 +146,7 @@ def test_human_summary_plots_a_distillation_run(tmp_path):
     (rd / "config.yaml").write_text((ROOT / "models" / "n2_dagger_student.config.yaml").read_text())
     summary["run_dir"] = str(rd)
     text = train.human_summary(summary)
-    cmd = next(line.split("#")[0] for line in text.splitlines() if "figures.py distill" in line)
+    cmd = next(line.split("#")[0] for line in text.splitlines() if "figures.py figure=distill" in line)
     argv = shlex.split(cmd)
     argv[0] = sys.executable
     subprocess.run(argv, cwd=ROOT, check=True, capture_output=True)

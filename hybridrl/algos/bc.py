@@ -23,17 +23,18 @@ from ..data import schema as S
 from ..policy import load_checkpoint, save_checkpoint
 from . import common as C
 from . import demos as D
+from ..config import train_config
 
 
-DEMO_LABELS = ("relabel", "executed", "fresh")
-
-
-def demonstrations(cfg: dict, ctx: C.Context) -> tuple:
+def demonstrations(cfg, ctx: C.Context) -> tuple:
     """The round-0 dataset: ``algo.dataset_in`` if given, the run's saved demos on resume,
-    else fresh teacher rollouts (saved atomically to ``data/round_0``).  -> (data, stats)."""
+    else fresh teacher rollouts (saved atomically to ``data/round_0``).  ``cfg.algo``: the
+    demonstration keys of ``DemoConfig`` (BC, DAgger).  -> (data, stats)."""
+    cfg = train_config(cfg)
+    a, b = cfg.algo, cfg.budget
     path = Path(ctx.run_dir) / "data" / "round_0"
     stats_path = Path(ctx.run_dir) / "data" / "round_0.json"
-    src = cfg["algo"].get("dataset_in")
+    src = a.dataset_in
     if src:
         obs_dim = ctx.make_env(1, 0).obs_dim
         data = S.conform(S.load_dataset(src, required=S.SUPERVISED_KEYS), obs_dim, ctx.params.n)
@@ -41,21 +42,13 @@ def demonstrations(cfg: dict, ctx: C.Context) -> tuple:
     elif ctx.resume and path.exists() and stats_path.exists():
         data, stats = S.load_dataset(path), C.read_json(stats_path)
         return data, stats
-    mode = cfg["algo"].get("demo_labels", "relabel")
-    jac = bool(cfg["algo"].get("label_jacobian", False))
-    if jac and mode == "executed":
-        raise ValueError("algo.label_jacobian=true needs fresh labels (demo_labels=fresh or "
-                         "relabel), not the executed commands")
-    if mode not in DEMO_LABELS:
-        raise ValueError(f"algo.demo_labels={mode!r}; allowed: {DEMO_LABELS}")
+    mode, jac = a.demo_labels, a.label_jacobian  # pipeline.validate: jac needs fresh labels
     if not src:
-        b = cfg["budget"]
-        data, stats = D.teacher_demos(ctx, int(b["demo_episodes"]), int(cfg["seed"]),
-                                      int(b.get("rollout_batch", 256)),
-                                      keep=cfg["algo"].get("demo_keep", "settled"),
+        data, stats = D.teacher_demos(ctx, int(b.demo_episodes), int(cfg.seed),
+                                      int(b.rollout_batch), keep=a.demo_keep,
                                       fresh=mode == "fresh",
-                                      noise=float(cfg["algo"].get("demo_noise", 0.0) or 0.0),
-                                      max_steps=b.get("demo_max_steps"),
+                                      noise=float(a.demo_noise or 0.0),  # null: no noise
+                                      max_steps=b.demo_max_steps,
                                       jacobian=mode == "fresh" and jac)
         if mode == "fresh":
             stats.update(demo_labels="fresh", fresh_labels=True)
@@ -115,8 +108,9 @@ def relabel(ctx: C.Context, data, jacobian: bool = False) -> tuple:
     return data, stats
 
 
-def run(cfg: dict, ctx: C.Context) -> dict:
+def run(cfg, ctx: C.Context) -> dict:
     """BC: demonstrations, one fit, held-out figures.  Returns the summary (with ``actor``)."""
+    cfg = train_config(cfg)
     run_dir = Path(ctx.run_dir)
     data, stats = demonstrations(cfg, ctx)
     ck = run_dir / "checkpoints" / "bc.pt"
@@ -125,9 +119,9 @@ def run(cfg: dict, ctx: C.Context) -> dict:
         actor, saved = load_checkpoint(ck)
         info = saved["info"]
     else:
-        sel = C.selection_fn(ctx, cfg, 90_000 + int(cfg["seed"])) \
-            if cfg["fit"]["select"] == "success" else None
-        actor, info = C.fit_student(ctx, cfg, data, "bc", int(cfg["seed"]), sel)
+        sel = C.selection_fn(ctx, cfg, 90_000 + int(cfg.seed)) \
+            if cfg.fit.select == "success" else None
+        actor, info = C.fit_student(ctx, cfg, data, "bc", int(cfg.seed), sel)
         save_checkpoint(actor, ck, {"info": info})
         C.write_json(run_dir / "bc_state.json", {"fit_done": True})
     ctx.log("bc/heldout_action_rms", info.get("action_rms"), 0)

@@ -2,8 +2,10 @@
 the supervised fit of the student
 (``fitting``), evaluation and export; the atomic run-state files are in ``runfiles``.
 
-Every algorithm is ``run(cfg, ctx) -> dict`` with ``cfg`` the resolved config (a plain dict) and
-``ctx`` a ``Context``.  Config sections the algorithms read (documented in ``conf/``):
+Every algorithm is ``run(cfg, ctx) -> dict`` with ``cfg`` the typed config
+(``hybridrl.config.TrainConfig``, read as attributes: ``cfg.fit.lr``; a resolved mapping is
+checked and typed by ``hybridrl.config.train_config`` on entry) and ``ctx`` a ``Context``.
+The defaults are conf/'s YAML files, nowhere else.  Config sections the algorithms read:
 ``algo`` (the algorithm's own options), ``student`` (network), ``fit`` (supervised fitting),
 ``budget`` (episodes, epochs, evaluation sizes), ``eval``, ``seed``.
 """
@@ -19,6 +21,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from ..config import train_config
 from ..data import schema as S
 from ..envs.goal_env import HybridArmEnv
 from ..envs.goals import AdmittedGoalSampler, RegionGoalSampler, goal_features  # noqa: F401
@@ -245,9 +248,9 @@ def eval_student(ctx: Context, actor, episodes: int, seed: int, batch: int | Non
     return r.summary()
 
 
-def selection_fn(ctx: Context, cfg: dict, seed: int):
+def selection_fn(ctx: Context, cfg, seed: int):
     """Held-out settled success (``fit.select_episodes`` rollouts on a training-side seed)."""
-    n = int(cfg["fit"].get("select_episodes", 100))
+    n = int(train_config(cfg).fit.select_episodes)
     sampler = AdmittedGoalSampler(ctx.goal_sampler, ctx.teacher().canonicalize)
 
     def fn(actor):
@@ -255,18 +258,18 @@ def selection_fn(ctx: Context, cfg: dict, seed: int):
     return fn
 
 
-def final_evaluation(ctx: Context, cfg: dict, actor, tag: str = "final") -> dict:
-    """Evaluate ``actor`` (and optionally the teacher on the same goals) at the evaluation seeds
-    of ``budget.eval_seeds`` with ``budget.eval_episodes`` each."""
-    out = {}
-    b = cfg["budget"]
-    for s in b["eval_seeds"]:
-        out[f"student_seed{s}"] = eval_student(ctx, actor, int(b["eval_episodes"]), int(s),
-                                               batch=b.get("eval_batch"))
-        if cfg.get("eval", {}).get("teacher", False) and ctx.make_teacher is not None:
+def final_evaluation(ctx: Context, cfg, actor, tag: str = "final") -> dict:
+    """Evaluate ``actor`` (and with ``eval.teacher`` the teacher on the same goals) at the
+    evaluation seeds of ``budget.eval_seeds`` with ``budget.eval_episodes`` each."""
+    cfg = train_config(cfg)
+    out, b = {}, cfg.budget
+    for s in b.eval_seeds:
+        out[f"student_seed{s}"] = eval_student(ctx, actor, int(b.eval_episodes), int(s),
+                                               batch=b.eval_batch)
+        if cfg.eval.teacher and ctx.make_teacher is not None:
             out[f"teacher_seed{s}"] = eval_student(ctx, ctx.make_teacher(),
-                                                   int(b["eval_episodes"]), int(s),
-                                                   batch=b.get("eval_batch"))
+                                                   int(b.eval_episodes), int(s),
+                                                   batch=b.eval_batch)
     return out
 
 
@@ -274,6 +277,8 @@ def final_evaluation(ctx: Context, cfg: dict, actor, tag: str = "final") -> dict
 # export
 # ----------------------------------------------------------------------------------------------
 def export_metadata(ctx: Context, cfg: dict, extra: dict | None = None) -> dict:
+    """The export's metadata; ``cfg``: the run's config as a mapping (``run_dir/config.yaml``,
+    whose hash it records)."""
     p = ctx.params
     env = ctx.make_env(1, 0)
     layout = {k: [s.start, s.stop] for k, s in env.obs_layout.items()}
@@ -283,13 +288,13 @@ def export_metadata(ctx: Context, cfg: dict, extra: dict | None = None) -> dict:
                         "pressure_model": env.pressure_model, "history": env.history,
                         "history_stride": env.history_stride,
                         "history_actions": env.history_actions},
-        "encoding": cfg["student"].get("encode", "none"),
+        "encoding": cfg["student"]["encode"],
         "action_map": "tau_i = a[2i] * tau_max; P_cmd_i = (a[2i+1] + 1) / 2 * P_max "
                       "(hybridrl.actions.action_to_commands); inner feedback-linearizing "
                       "pressure loop lambda_P = 50 1/s",
         "limits": {"tau_max": p.tau_max, "P_max": p.P_max, "mdot_max": p.mdot_max},
-        "dt": 0.005, "task": cfg.get("task", {}).get("name"),
-        "teacher": cfg.get("teacher", {}).get("name"), "algo": cfg["algo"]["name"],
+        "dt": 0.005, "task": cfg["task"]["name"],
+        "teacher": cfg["teacher"]["name"], "algo": cfg["algo"]["name"],
         "config_hash": config_hash(cfg), **(extra or {}),
     }
 

@@ -33,35 +33,40 @@ from pathlib import Path
 import torch
 
 from ..data import schema as S
+from ..config import train_config
 from ..policy import load_checkpoint, save_checkpoint
 from . import bc
 from . import common as C
 from . import demos as D
 
 
-def beta_for(cfg: dict, k: int) -> float:
-    b = cfg["algo"].get("beta", 0.0)
+def beta_for(cfg, k: int) -> float:
+    """Round ``k``'s teacher mixing ``algo.beta`` (a number, or one per round: the last
+    repeats)."""
+    b = train_config(cfg).algo.beta
     if isinstance(b, (list, tuple)):
-        return float(b[min(k - 1, len(b) - 1)]) if len(b) else 0.0
+        return float(b[min(k - 1, len(b) - 1)])
     return float(b)
 
 
-def round_sampler(cfg: dict, ctx: C.Context, k: int):
+def round_sampler(cfg, ctx: C.Context, k: int):
     base = C.AdmittedGoalSampler(ctx.goal_sampler, ctx.teacher().canonicalize)
-    region = cfg["algo"].get("hard_region")
-    rounds = cfg["algo"].get("hard_region_rounds")
+    a = train_config(cfg).algo
+    region, rounds = a.hard_region, a.hard_region_rounds
     if region and (rounds is None or k in list(rounds)):
         return C.RegionGoalSampler(base, ctx.params, region), True
     return base, False
 
 
-def collect_round(cfg: dict, ctx: C.Context, actor, k: int, episode_offset: int) -> tuple:
-    """Roll out ``actor`` and label every visited state.  -> (data, stats)."""
-    b = cfg["budget"]
-    episodes, batch = int(b["dagger_episodes"]), int(b.get("rollout_batch", 256))
+def collect_round(cfg, ctx: C.Context, actor, k: int, episode_offset: int) -> tuple:
+    """Roll out ``actor`` and label every ``algo.label_stride``-th visited state.
+    -> (data, stats)."""
+    cfg = train_config(cfg)
+    b = cfg.budget
+    episodes, batch = int(b.dagger_episodes), int(b.rollout_batch)
     sampler, hard = round_sampler(cfg, ctx, k)
     beta = beta_for(cfg, k)
-    rng = torch.Generator().manual_seed(int(cfg["seed"]) * 31 + k)
+    rng = torch.Generator().manual_seed(int(cfg.seed) * 31 + k)
     parts, done, j = [], 0, 0
     out = {"settled": 0, "collision": 0}
     bar = ctx.progress(f"round {k} rollouts", episodes)
@@ -69,7 +74,7 @@ def collect_round(cfg: dict, ctx: C.Context, actor, k: int, episode_offset: int)
     while done < episodes:
         B = min(batch, episodes - done)
         _, plant = ctx.plant(j)
-        env = ctx.make_env(B, int(cfg["seed"]) * 104_729 + 1000 * k + j, goal_sampler=sampler,
+        env = ctx.make_env(B, int(cfg.seed) * 104_729 + 1000 * k + j, goal_sampler=sampler,
                            plant=plant)
         teacher = ctx.make_teacher() if beta > 0 else None
         ro = C.rollout(env, C.student_policy(actor), episodes_offset=episode_offset + done,
@@ -84,13 +89,11 @@ def collect_round(cfg: dict, ctx: C.Context, actor, k: int, episode_offset: int)
     t_roll = time.perf_counter() - t0
     data = S.cat(parts)
     visited = int(data.batch_size[0])
-    stride = int(cfg["algo"].get("label_stride", 1))
-    if stride < 1:
-        raise ValueError(f"algo.label_stride={stride!r} must be >= 1")
+    stride = int(cfg.algo.label_stride)
     if stride > 1:  # label every stride-th visited state of each episode (budget option)
         data = data[(data.get(S.STEP).squeeze(-1) % stride) == 0]
     requested = int(data.batch_size[0])
-    jac_on = bool(cfg["algo"].get("label_jacobian", False))
+    jac_on = cfg.algo.label_jacobian
     action, ok, secs, restarts, jac = D.label_states(ctx, data, f"round {k} labels", jac_on)
     data.set(S.TEACHER_ACTION, action)
     if jac is not None:
@@ -105,11 +108,12 @@ def collect_round(cfg: dict, ctx: C.Context, actor, k: int, episode_offset: int)
     return data, stats
 
 
-def run(cfg: dict, ctx: C.Context) -> dict:
+def run(cfg, ctx: C.Context) -> dict:
+    cfg = train_config(cfg)
     run_dir = Path(ctx.run_dir)
-    a = cfg["algo"]
-    K = int(a["rounds"])
-    seed = int(cfg["seed"])
+    a = cfg.algo
+    K = int(a.rounds)
+    seed = int(cfg.seed)
     state_path = run_dir / "dagger_state.json"
     state = C.read_json(state_path) if ctx.resume else None
     state = state or {"completed": -1, "rounds": [], "best": None, "best_success": None,
@@ -155,12 +159,12 @@ def run(cfg: dict, ctx: C.Context) -> dict:
         S.save_dataset(agg, run_dir / "data" / "aggregate")
         rec["aggregate"] = int(agg.batch_size[0])
         tag = f"round_{k}"
-        select_fn = sel if cfg["fit"]["select"] == "success" else None
+        select_fn = sel if cfg.fit.select == "success" else None
         init = None
-        if k > 0 and cfg["fit"].get("warm_start", False):
+        if k > 0 and cfg.fit.warm_start:
             init, _ = load_checkpoint(run_dir / "checkpoints" / f"round_{state['best']}.pt")
         actor, info = C.fit_student(ctx, cfg, agg, tag, seed + k, select_fn, init=init)
-        ev = C.eval_student(ctx, actor, int(cfg["budget"]["round_eval_episodes"]), eval_seed,
+        ev = C.eval_student(ctx, actor, int(cfg.budget.round_eval_episodes), eval_seed,
                             goal_sampler=C.AdmittedGoalSampler(ctx.goal_sampler,
                                                                ctx.teacher().canonicalize))
         rec.update({"fit": info, "success": ev["success"]["rate"],
@@ -174,7 +178,7 @@ def run(cfg: dict, ctx: C.Context) -> dict:
         rec["improved"] = bool(improved)
         if improved:
             state["best"], state["best_success"] = k, rec["success"]
-        elif a.get("stop_on_plateau", True):
+        elif a.stop_on_plateau:
             state["stopped"] = True
         state["rounds"].append(rec)
         state["completed"] = k

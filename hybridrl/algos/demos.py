@@ -26,6 +26,7 @@ import torch
 from tensordict import TensorDict
 
 from ..data import schema as S
+from ..layouts import StateLayout
 from .common import AdmittedGoalSampler, Context, rollout
 
 
@@ -186,7 +187,7 @@ def attach_d_hat(ctx: Context, data: TensorDict) -> TensorDict:
 
     x = data.get(S.STATE).double()
     p = ctx.params
-    q = x.unflatten(-1, (p.n, 6))[..., [0, 2]].flatten(-2)
+    q = StateLayout(p.n).take(x, "q")
     near = (data.get(S.ACHIEVED) - data.get(S.DESIRED)).norm(dim=-1) < ctx.estimator["gate_radius"]
     start = data.get(S.STEP).squeeze(-1) == 0
     d = estimator_trace(p, q, data.get(S.GOAL_Q).double(), near, start)

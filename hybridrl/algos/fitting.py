@@ -42,7 +42,9 @@ from typing import Callable
 import torch
 from tensordict import TensorDict
 
+from ..config import train_config
 from ..data import schema as S
+from ..layouts import ObsLayout
 from ..policy import StudentActor
 from ..sysinfo import cpu_info
 from .runfiles import torch_save_atomic
@@ -129,6 +131,7 @@ class Tube:
             raise ValueError("fit.tube_radius needs the [x_slow, p_ee, p_goal] observation "
                              f"layout (obs width {obs.shape[-1]} < 4N + 6)")
         self.p, self.n, self.obs, self.target = params, n, obs, target
+        self.layout = ObsLayout(n)  # the default layout's x_slow and p_ee blocks
         self.jac = jac.view(-1, 2 * n, 4 * n)
         self.clip = float(clip)
         self.sigma = float(radius) * torch.tensor(TUBE_SIGMA * n, dtype=torch.float32,
@@ -138,12 +141,12 @@ class Tube:
         from ..plant.kinematics import forward_kinematics
 
         n = self.n
+        lay = self.layout
         o = self.obs[idx].clone()
         dx = torch.randn(len(idx), 4 * n, generator=generator).to(o.device) * self.sigma
-        o[:, :4 * n] += dx
-        xs = o[:, :4 * n].view(-1, n, 4)
-        q = torch.stack([xs[..., 0], xs[..., 2]], -1).flatten(-2)  # [theta_i, L_i] (q order)
-        o[:, 4 * n:4 * n + 3] = forward_kinematics(self.p, q.double()).to(o.dtype)
+        o[:, lay.x_slow] += dx
+        q = o[:, lay.x_slow][:, lay.x_slow_q]  # [theta_i, L_i] (q order)
+        o[:, lay.p_ee] = forward_kinematics(self.p, q.double()).to(o.dtype)
         t = self.target[idx] + torch.einsum("bij,bj->bi", self.jac[idx], dx)
         return o, t.clamp(-self.clip, self.clip)
 
@@ -171,10 +174,10 @@ def hold_weights(data: TensorDict, w_h: float, tol: float = 0.010) -> torch.Tens
     return w * (1.0 + float(w_h) * (d < tol).float())
 
 
-def new_student(cfg: dict, obs_dim: int, n: int) -> StudentActor:
-    s = cfg["student"]
-    return StudentActor(obs_dim, n, list(s["widths"]), s.get("encode", "none"),
-                        s.get("activation", "relu"), bool(s.get("goal_error", False)))
+def new_student(cfg, obs_dim: int, n: int) -> StudentActor:
+    """A fresh student of ``cfg.student``'s architecture."""
+    s = train_config(cfg).student
+    return StudentActor(obs_dim, n, list(s.widths), s.encode, s.activation, s.goal_error)
 
 
 @torch.no_grad()
@@ -200,7 +203,7 @@ def warm_start_from(actor: StudentActor, prev: StudentActor, obs: torch.Tensor) 
 # ----------------------------------------------------------------------------------------------
 # the fit
 # ----------------------------------------------------------------------------------------------
-def fit_student(ctx, cfg: dict, data: TensorDict, tag: str, seed: int,
+def fit_student(ctx, cfg, data: TensorDict, tag: str, seed: int,
                 select_fn: Callable | None = None,
                 init: StudentActor | None = None) -> tuple[StudentActor, dict]:
     """Fit the student to ``data``'s teacher actions (paper, "Distillation with DAgger").
@@ -222,25 +225,20 @@ def fit_student(ctx, cfg: dict, data: TensorDict, tag: str, seed: int,
     Returns (best actor, info with val_mse, action_rms, epochs, best_epoch, precision,
     samples_per_s).
     """
-    f = cfg["fit"]
-    epochs, bs, lr = int(f["epochs"]), int(f["batch_size"]), float(f["lr"])
-    clip, w_h, select = float(f["target_clip"]), float(f["w_h"]), f["select"]
-    if select not in ("val_mse", "success", "last"):
-        raise ValueError(f"fit.select={select!r}; allowed: 'val_mse', 'success', 'last'")
-    sched_kind = f.get("lr_schedule", "constant")
-    if sched_kind not in ("constant", "cosine"):
-        raise ValueError(f"fit.lr_schedule={sched_kind!r}; allowed: 'constant', 'cosine'")
+    cfg = train_config(cfg)  # the schema checked every value (and pipeline.validate the device)
+    f = cfg.fit
+    epochs, bs, lr = int(f.epochs), int(f.batch_size), float(f.lr)
+    clip, w_h, select = float(f.target_clip), float(f.w_h), f.select
+    sched_kind = f.lr_schedule
     if select == "success" and select_fn is None:
         raise ValueError("fit.select='success' needs held-out rollouts (select_fn)")
-    dev = f.get("device", "auto")
-    if dev not in ("auto", "cpu", "cuda"):
-        raise ValueError(f"fit.device={dev!r}; allowed: 'auto', 'cpu', 'cuda'")
+    dev = f.device
     if dev == "cuda" and not torch.cuda.is_available():
         raise ValueError("fit.device='cuda' but no CUDA device is available (use 'auto' or 'cpu')")
     device = torch.device("cuda" if dev == "cuda" or (dev == "auto" and torch.cuda.is_available())
                           else "cpu")
-    precision = resolve_precision(f.get("precision", "auto"), device)
-    with fit_threads(f.get("threads")) as threads:
+    precision = resolve_precision(f.precision, device)
+    with fit_threads(f.threads) as threads:
         actor, info = _fit(ctx, cfg, data, tag, seed, select_fn, init, device, precision,
                            epochs, bs, lr, clip, w_h, select, sched_kind)
     info["threads"] = threads
@@ -249,14 +247,14 @@ def fit_student(ctx, cfg: dict, data: TensorDict, tag: str, seed: int,
 
 def _fit(ctx, cfg, data, tag, seed, select_fn, init, device, precision, epochs, bs, lr, clip,
          w_h, select, sched_kind):
-    f = cfg["fit"]
+    f = cfg.fit
     obs = data.get(S.OBS).float().to(device)
     target = data.get(S.TEACHER_ACTION).float().clamp(-clip, clip).to(device)
     weight = hold_weights(data, w_h).to(device)
-    tr, va = split_by_episode(data, float(f["val_frac"]), seed)
+    tr, va = split_by_episode(data, float(f.val_frac), seed)
     if len(tr) == 0:
         raise ValueError(f"fit {tag}: no training samples (dataset of {len(obs)} transitions)")
-    radius = float(f.get("tube_radius", 0.0) or 0.0)
+    radius = float(f.tube_radius)
     tube = None
     if radius > 0:
         if S.LABEL_JAC not in data.keys():
@@ -264,7 +262,7 @@ def _fit(ctx, cfg, data, tag, seed, select_fn, init, device, precision, epochs, 
                              "(algo.label_jacobian=true; the dataset has no 'label_jac')")
         tube = Tube(ctx.params, obs, target, data.get(S.LABEL_JAC).float().to(device), radius,
                     clip)
-        w_tube = float(f.get("tube_weight", 1.0))
+        w_tube = float(f.tube_weight)
     state_path = Path(ctx.run_dir) / "fits" / f"{tag}.state"
     torch.manual_seed(int(seed))
     actor = new_student(cfg, obs.shape[-1], ctx.params.n)
@@ -279,7 +277,7 @@ def _fit(ctx, cfg, data, tag, seed, select_fn, init, device, precision, epochs, 
     sched = None
     if sched_kind == "cosine":
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(
-            opt, T_max=epochs * steps_per_epoch, eta_min=float(f.get("lr_min", 1e-5)))
+            opt, T_max=epochs * steps_per_epoch, eta_min=float(f.lr_min))
     st = {"epoch": 0, "best": None, "best_score": None, "history": []}
     if ctx.resume and state_path.exists():
         saved = torch.load(state_path, map_location="cpu", weights_only=True)
@@ -329,7 +327,7 @@ def _fit(ctx, cfg, data, tag, seed, select_fn, init, device, precision, epochs, 
         if select == "val_mse":
             score = -mse if math.isfinite(mse) else -rec["train_loss"]
         elif select == "success":
-            every = int(f.get("select_every", 1))
+            every = int(f.select_every)
             if (ep + 1) % every == 0 or ep + 1 == epochs:
                 rate = float(select_fn(actor.to("cpu")))
                 actor.to(device)

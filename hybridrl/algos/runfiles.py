@@ -1,25 +1,22 @@
-"""Run-state files written atomically (a temp file, then a rename), so that an interrupted run
-never leaves a half-written file behind and ``resume`` can trust what it finds."""
+"""Run-state files written atomically (``hybridrl.files``: a temp file, then a rename), so that
+an interrupted run never leaves a half-written file behind and ``resume`` can trust what it
+finds; and the JSON-safe copy of results."""
 
 from __future__ import annotations
 
 import json
-import os
-import uuid
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from .. import files
+
 
 # ----------------------------------------------------------------------------------------------
 def write_json(path, obj) -> None:
-    """Write JSON atomically (temp file, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=_json_default))
-    os.replace(tmp, path)
+    """Write JSON atomically (numpy numbers and arrays, paths written as JSON values)."""
+    files.write_json(path, obj, default=_json_default)
 
 
 def json_safe(o):
@@ -59,9 +56,4 @@ def _json_default(o):
     return str(o)
 
 
-def torch_save_atomic(obj, path) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+torch_save_atomic = files.torch_save_atomic

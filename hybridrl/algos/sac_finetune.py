@@ -16,10 +16,12 @@ the cloned actor), else the episode loop (``train_online``).
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import torch
 
+from ..config import DemoConfig, TrainConfig, train_config
 from ..data import schema as S
 from ..policy import actor_from_onnx, load_checkpoint, save_checkpoint
 from . import bc
@@ -27,16 +29,30 @@ from . import common as C
 from .sac_her import GoalInput, SACAgent, make_her_buffer, train_online, train_stream
 
 
-def cloned_actor(cfg: dict, ctx: C.Context):
+# the BC fit of a run without ``algo.actor_in``: on ``algo.dataset_in`` (null: fresh teacher
+# demonstrations kept by ``algo.demo_keep``), the demonstrations relabelled by fresh solves, no
+# label Jacobians, no noise: the fine-tuning runs of docs/results.md (RQ6)
+BC_PHASE = dict(name="bc", demo_labels="relabel", label_jacobian=False, demo_noise=None)
+
+
+def bc_config(cfg: TrainConfig) -> TrainConfig:
+    """The BC phase's config: ``cfg`` with ``algo`` the ``DemoConfig`` of ``BC_PHASE``."""
+    a = cfg.algo
+    return dataclasses.replace(cfg, algo=DemoConfig(**BC_PHASE, dataset_in=a.dataset_in,
+                                                    demo_keep=a.demo_keep))
+
+
+def cloned_actor(cfg, ctx: C.Context):
     """The actor to fine-tune: ``algo.actor_in`` or a BC fit.  -> (actor, source)."""
-    src = cfg["algo"].get("actor_in")
+    cfg = train_config(cfg)
+    src = cfg.algo.actor_in
     if src and Path(src).suffix == ".onnx":  # an exported student (its weights, no code)
         actor, _ = actor_from_onnx(src)
         return actor, str(src)
     if src:
         actor, _ = load_checkpoint(src)
         return actor, str(src)
-    out = bc.run(cfg, ctx)
+    out = bc.run(bc_config(cfg), ctx)
     return out["actor"], out["checkpoint"]
 
 
@@ -54,30 +70,30 @@ def set_log_std(actor, value: float) -> None:
         actor.head.bias[k:].fill_(float(value))
 
 
-def run(cfg: dict, ctx: C.Context) -> dict:
-    a = cfg["algo"]
+def run(cfg, ctx: C.Context) -> dict:
+    cfg = train_config(cfg)
+    a = cfg.algo
     env = ctx.make_env(1, 0)
     gi = GoalInput(env, "task")
     actor, source = cloned_actor(cfg, ctx)
-    if a.get("init_log_std") is not None:
-        set_log_std(actor, float(a["init_log_std"]))
+    if a.init_log_std is not None:
+        set_log_std(actor, float(a.init_log_std))
     if actor.obs_dim != env.obs_dim:
         raise ValueError(f"algo.actor_in: actor takes observations of width {actor.obs_dim}, "
                          f"the env gives {env.obs_dim}")
-    torch.manual_seed(int(cfg["seed"]))
+    torch.manual_seed(int(cfg.seed))
     agent = SACAgent(cfg, ctx, gi.dim, actor=actor.train())
     rb = make_her_buffer(cfg, env, gi, her=False)
     seeded = 0
-    if a.get("dataset_in") and not (ctx.resume and (Path(ctx.run_dir) / "data" /
+    if a.dataset_in and not (ctx.resume and (Path(ctx.run_dir) / "data" /
                                                     "sac_finetune_replay").exists()):
-        data = S.conform(S.load_dataset(a["dataset_in"], required=S.OFFPOLICY_KEYS),
+        data = S.conform(S.load_dataset(a.dataset_in, required=S.OFFPOLICY_KEYS),
                          env.obs_dim, ctx.params.n)
         rb.extend(data)
         seeded = int(data.batch_size[0])
-    train = train_stream if a.get("collect", "episodes") == "stream" else train_online
+    train = train_stream if a.collect == "stream" else train_online
     hist = train(cfg, ctx, agent, gi, rb, "sac_finetune",
-                 warmup_updates=int(a["warmup_updates"]),
-                 dwell_bonus=float(a.get("dwell_bonus", 0.0)))
+                 warmup_updates=int(a.warmup_updates), dwell_bonus=float(a.dwell_bonus))
     actor = agent.actor.eval()
     ck = Path(ctx.run_dir) / "checkpoints" / "sac_finetune.pt"
     save_checkpoint(actor, ck, {"source": source})

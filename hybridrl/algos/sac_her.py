@@ -44,8 +44,9 @@ from torchrl.data import Bounded
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
+from ..config import train_config
 from ..data import schema as S
-from ..policy import StudentActor, save_checkpoint
+from ..policy import GOAL_ERROR_DIM, StudentActor, save_checkpoint
 from . import common as C
 from .fitting import autocast, resolve_precision
 
@@ -120,18 +121,17 @@ def set_task_normalization(actor: StudentActor, data: TensorDict, env,
     g = data.get(S.DESIRED).to(mean.dtype)
     gm, gs = g.mean(0), g.std(0)
     q = data.get(S.GOAL_Q).to(mean.dtype)
-    n = env.params.n
-    if actor.encode == "none" and not env.obs_sincos:
-        for i in range(n):  # x_slow per segment [theta, theta_dot, L, L_dot]; q [theta, L]
-            mean[4 * i], std[4 * i] = q[:, 2 * i].mean(), q[:, 2 * i].std()
-            mean[4 * i + 2], std[4 * i + 2] = q[:, 2 * i + 1].mean(), q[:, 2 * i + 1].std()
     lay = env.obs_layout
-    off = actor.enc_dim - actor.obs_dim - (6 if actor.goal_error else 0)  # sincos adds n dims
+    if actor.encode == "none" and not env.obs_sincos:  # q [theta_i, L_i] inside x_slow
+        for j, k in enumerate(lay.x_slow_q):
+            mean[lay.x_slow.start + k], std[lay.x_slow.start + k] = q[:, j].mean(), q[:, j].std()
+    # the encoded input's offset of the blocks after x_slow: sincos adds N dims
+    off = actor.enc_dim - actor.obs_dim - (GOAL_ERROR_DIM if actor.goal_error else 0)
     for blk in ("p_ee", "p_goal"):
         sl = slice(lay[blk].start + off, lay[blk].stop + off)
         mean[sl], std[sl] = gm, gs
     if actor.goal_error:
-        k = actor.enc_dim - 6
+        k = actor.enc_dim - GOAL_ERROR_DIM
         mean[k:], std[k:] = 0.0, 1.0
         std[k:k + 3] = gs
     std = std.clamp_min(min_std)
@@ -158,7 +158,8 @@ class GoalInput:
 
 
 def joint_q(env, state):
-    return state[..., env._pin]
+    """q [..., 2N] of plant states [..., 6N]."""
+    return env.state_layout.take(state, "q")
 
 
 def joint_reward(env, td):
@@ -238,8 +239,9 @@ class SettleRelabel:
 class SACAgent:
     """Actor, twin critics, SACLoss, optimizers and target updates (TorchRL)."""
 
-    def __init__(self, cfg: dict, ctx: C.Context, in_dim: int, actor: StudentActor | None = None):
-        a = cfg["algo"]
+    def __init__(self, cfg, ctx: C.Context, in_dim: int, actor: StudentActor | None = None):
+        cfg = train_config(cfg)
+        a = cfg.algo
         n = ctx.params.n
         self.actor = actor if actor is not None else C.new_student(cfg, in_dim, n)
         spec = Bounded(low=-torch.ones(2 * n), high=torch.ones(2 * n), shape=(2 * n,))
@@ -249,14 +251,14 @@ class SACAgent:
                                          distribution_class=TanhNormal, return_log_prob=False)
         # obs_norm=task (SAC + HER: set by normalize_once) or actor (fine-tuning: the cloned
         # actor's own BC normalization): the critic sees the actor's normalized features
-        feats = self.actor if a.get("obs_norm", "none") in ("task", "actor") else None
-        q = ValueOperator(QNet(in_dim, 2 * n, a["critic_widths"], features=feats),
+        feats = self.actor if a.obs_norm in ("task", "actor") else None
+        q = ValueOperator(QNet(in_dim, 2 * n, a.critic_widths, features=feats),
                           in_keys=["observation", "action"])
         self.loss = SACLoss(self.policy, q, num_qvalue_nets=2, loss_function="l2",
-                            alpha_init=float(a["alpha_init"]), action_spec=spec)
-        self.loss.make_value_estimator(gamma=float(a["gamma"]))
-        self.target = SoftUpdate(self.loss, tau=float(a["tau"]))
-        lr = float(a["lr"])
+                            alpha_init=float(a.alpha_init), action_spec=spec)
+        self.loss.make_value_estimator(gamma=float(a.gamma))
+        self.target = SoftUpdate(self.loss, tau=float(a.tau))
+        lr = float(a.lr)
         self.opt_actor = torch.optim.Adam(self.loss.actor_network_params.values(True, True), lr=lr)
         self.opt_q = torch.optim.Adam(self.loss.qvalue_network_params.values(True, True), lr=lr)
         self.opt_alpha = torch.optim.Adam([self.loss.log_alpha], lr=lr)
@@ -355,20 +357,21 @@ def store_episodes(rb, env, goal_input: GoalInput, data: TensorDict) -> TensorDi
     return data
 
 
-def normalize_once(cfg: dict, st: dict, agent: SACAgent, rb, env, goal_input: GoalInput) -> None:
+def normalize_once(cfg, st: dict, agent: SACAgent, rb, env, goal_input: GoalInput) -> None:
     """``algo.obs_norm=task``: set the input normalization from the buffer before the first
     update (recorded in the run state ``st``, so a resumed run keeps its loaded statistics)."""
-    if cfg["algo"].get("obs_norm", "none") == "task" and not st.get("obs_norm_set"):
+    if train_config(cfg).algo.obs_norm == "task" and not st.get("obs_norm_set"):
         set_task_normalization(agent.actor, rb.storage[:len(rb)], env, goal_input)
         st["obs_norm_set"] = True
 
 
-def train_online(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInput, rb,
+def train_online(cfg, ctx: C.Context, agent: SACAgent, goal_input: GoalInput, rb,
                  tag: str, warmup_updates: int = 0, dwell_bonus: float = 0.0,
                  random_frames: int = 0) -> dict:
     """Collect-then-update loop shared by SAC + HER and SAC fine-tuning (resumable per
     collection batch).  Returns the training history summary."""
-    a = cfg["algo"]
+    cfg = train_config(cfg)
+    a = cfg.algo
     run_dir = Path(ctx.run_dir)
     ck = run_dir / "checkpoints" / f"{tag}_state.pt"
     st = {"frames": 0, "updates": 0, "episodes": 0, "batches": 0, "history": []}
@@ -378,15 +381,15 @@ def train_online(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
         agent.load_state_dict(saved["agent"])
         st = saved["st"]
         rb.extend(S.load_dataset(run_dir / "data" / f"{tag}_replay"))
-    frames, B = int(a["frames"]), int(a["envs"])
-    bs, utd = int(a["batch_size"]), float(a["utd"])
-    gen = torch.Generator().manual_seed(int(cfg["seed"]) * 13 + 1)
-    torch.manual_seed(int(cfg["seed"]) + st["batches"])
+    frames, B = int(a.frames), int(a.envs)
+    bs, utd = int(a.batch_size), float(a.utd)
+    gen = torch.Generator().manual_seed(int(cfg.seed) * 13 + 1)
+    torch.manual_seed(int(cfg.seed) + st["batches"])
     bar = ctx.progress(f"{tag} frames", frames)
     bar.update(st["frames"])
     while st["frames"] < frames:
         k = st["batches"]
-        env = ctx.make_env(B, int(cfg["seed"]) * 7_777 + k)
+        env = ctx.make_env(B, int(cfg.seed) * 7_777 + k)
         pol = ExplorePolicy(agent.actor, goal_input, st["frames"] < random_frames, gen)
         ro = C.rollout(env, pol, episodes_offset=st["episodes"], round_index=-1)
         data = store_episodes(rb, env, goal_input, ro.data)
@@ -471,7 +474,7 @@ def _transition(td: TensorDict, a: torch.Tensor, nxt: TensorDict) -> TensorDict:
     return C.transition(td, a, a, nxt).apply(f)
 
 
-def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInput, rb,
+def train_stream(cfg, ctx: C.Context, agent: SACAgent, goal_input: GoalInput, rb,
                  tag: str, random_frames: int = 0, warmup_updates: int = 0,
                  dwell_bonus: float = 0.0) -> dict:
     """SAC + HER on ``algo.envs`` auto-resetting envs stepped in lock-step (``algo.collect=
@@ -495,12 +498,13 @@ def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
     """
     import time
 
-    a = cfg["algo"]
+    cfg = train_config(cfg)
+    a = cfg.algo
     run_dir = Path(ctx.run_dir)
     ck = run_dir / "checkpoints" / f"{tag}_state.pt"
     st = {"frames": 0, "updates": 0, "episodes": 0, "history": [], "curve": [],
-          "wall_s": 0.0, "next_eval": 0, "next_ck": int(cfg["algo"]["checkpoint_every"])}
-    keep_best = bool(a.get("keep_best", False)) and int(a["eval_every"]) > 0
+          "wall_s": 0.0, "next_eval": 0, "next_ck": int(cfg.algo.checkpoint_every)}
+    keep_best = a.keep_best and int(a.eval_every) > 0
     best = {"state": None}  # the actor at the best learning-curve point (keep_best)
     if ctx.resume and ck.exists():
         saved = torch.load(ck, map_location="cpu", weights_only=True)
@@ -509,14 +513,14 @@ def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
         st = saved["st"]
         best["state"] = saved.get("best_actor")
         rb.extend(S.load_dataset(run_dir / "data" / f"{tag}_replay"))
-    frames, B = int(a["frames"]), int(a["envs"])
-    bs, ups = int(a["batch_size"]), float(a["updates_per_step"])
-    flush_every, eval_every = int(a["flush_every"]), int(a["eval_every"])
-    ck_every = int(a["checkpoint_every"])
-    precision = resolve_precision(a["precision"], torch.device("cpu"))
-    gen = torch.Generator().manual_seed(int(cfg["seed"]) * 13 + 1 + st["frames"])
-    torch.manual_seed(int(cfg["seed"]) + st["frames"])
-    env = ctx.make_env(B, int(cfg["seed"]) * 7_777 + st["episodes"])
+    frames, B = int(a.frames), int(a.envs)
+    bs, ups = int(a.batch_size), float(a.updates_per_step)
+    flush_every, eval_every = int(a.flush_every), int(a.eval_every)
+    ck_every = int(a.checkpoint_every)
+    precision = resolve_precision(a.precision, torch.device("cpu"))
+    gen = torch.Generator().manual_seed(int(cfg.seed) * 13 + 1 + st["frames"])
+    torch.manual_seed(int(cfg.seed) + st["frames"])
+    env = ctx.make_env(B, int(cfg.seed) * 7_777 + st["episodes"])
     td = env.reset()
     # desynchronize the envs' first episodes (their step counters start spread over
     # [0, max_steps)), so that truncations, and the buffer's inflow, do not come in bursts
@@ -530,8 +534,8 @@ def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
     bar.update(st["frames"])
 
     def evaluate_now():
-        r = C.eval_student(ctx, agent.actor, int(a["eval_episodes"]), int(a["eval_seed"]),
-                           batch=int(a["eval_episodes"]))
+        r = C.eval_student(ctx, agent.actor, int(a.eval_episodes), int(a.eval_seed),
+                           batch=int(a.eval_episodes))
         pt = {"frames": st["frames"], "success": r["success"]["rate"],
               "collision": r["collision"]["rate"], "wall_s": round(st["wall_s"], 1)}
         st["curve"].append(pt)
@@ -594,7 +598,7 @@ def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
         st["wall_s"] += now - t_last
         t_last = now
         bar.update(B)
-        if window["frames"] >= int(a["log_every"]) or st["frames"] >= frames:
+        if window["frames"] >= int(a.log_every) or st["frames"] >= frames:
             dt = max(now - window["t"], 1e-9)
             rec_log = {"frames": st["frames"], "frames_per_s": window["frames"] / dt,
                        "updates_per_s": window["updates"] / dt,
@@ -637,30 +641,34 @@ def train_stream(cfg: dict, ctx: C.Context, agent: SACAgent, goal_input: GoalInp
             "kept": st.get("best") if keep_best else "last"}
 
 
-def make_her_buffer(cfg: dict, env, goal_input: GoalInput, her: bool = True):
-    a = cfg["algo"]
+def make_her_buffer(cfg, env, goal_input: GoalInput, her: bool = True):
+    """The replay buffer (``algo.buffer_size``), with HER (``algo.her_*``) when ``her``."""
+    cfg = train_config(cfg)
+    a = cfg.algo
+    if not her:  # SAC fine-tuning: a plain buffer (its config has no her_* keys)
+        return S.make_buffer(int(a.buffer_size), her=None)
     if goal_input.space == "joint":
         rf = lambda td: joint_reward(env, td)  # noqa: E731
-    elif a.get("her_settle", "exact") == "exact":
+    elif a.her_settle == "exact":
         rf = SettleRelabel(env)
     else:
         rf = lambda td: env.relabel_reward(td)  # noqa: E731
-    kw = dict(reward_fn=rf, her_ratio=float(a.get("her_ratio", 0.8)),
-              strategy=a.get("her_strategy", "future"),
-              achieved_goal_key=("next", S.ACHIEVED)) if her else None
-    return S.make_buffer(int(a["buffer_size"]), her=kw)
+    kw = dict(reward_fn=rf, her_ratio=float(a.her_ratio), strategy=a.her_strategy,
+              achieved_goal_key=("next", S.ACHIEVED))
+    return S.make_buffer(int(a.buffer_size), her=kw)
 
 
-def run(cfg: dict, ctx: C.Context) -> dict:
-    a = cfg["algo"]
+def run(cfg, ctx: C.Context) -> dict:
+    cfg = train_config(cfg)
+    a = cfg.algo
     env = ctx.make_env(1, 0)
-    gi = GoalInput(env, a.get("goal_space", "task"))
-    torch.manual_seed(int(cfg["seed"]))
+    gi = GoalInput(env, a.goal_space)
+    torch.manual_seed(int(cfg.seed))
     agent = SACAgent(cfg, ctx, gi.dim)
     rb = make_her_buffer(cfg, env, gi)
-    train = train_stream if a.get("collect", "episodes") == "stream" else train_online
+    train = train_stream if a.collect == "stream" else train_online
     hist = train(cfg, ctx, agent, gi, rb, "sac_her",
-                 random_frames=int(a.get("init_random_frames", 0)))
+                 random_frames=int(a.init_random_frames))
     actor = agent.actor.eval()
     ck = Path(ctx.run_dir) / "checkpoints" / "sac_her.pt"
     save_checkpoint(actor, ck, {"goal_space": gi.space})
@@ -670,8 +678,8 @@ def run(cfg: dict, ctx: C.Context) -> dict:
         # the student's input is not the env's observation: evaluate here, export as is
         out["actor"] = actor
         out["joint_goal_eval"] = C.eval_student(ctx, JointGoalPolicy(actor, gi),
-                                                int(cfg["budget"]["eval_episodes"]),
-                                                int(cfg["budget"]["eval_seeds"][0]))
+                                                int(cfg.budget.eval_episodes),
+                                                int(cfg.budget.eval_seeds[0]))
         out["policy_wrapper"] = "joint"
     return out
 

@@ -27,6 +27,7 @@ from torchrl.data import Bounded
 from torchrl.modules import ValueOperator
 from torchrl.objectives import SoftUpdate, TD3BCLoss
 
+from ..config import train_config
 from ..data import schema as S
 from ..policy import save_checkpoint
 from . import common as C
@@ -35,8 +36,11 @@ from .fitting import autocast, resolve_precision
 from .sac_her import QNet
 
 
-def dataset(cfg: dict, ctx: C.Context):
-    src = cfg["algo"].get("dataset_in")
+def dataset(cfg, ctx: C.Context):
+    """``algo.dataset_in``, the run's saved demos on resume, else fresh teacher demonstrations
+    (``budget.demo_episodes``, kept by ``algo.demo_keep``).  -> (data, source)."""
+    cfg = train_config(cfg)
+    src = cfg.algo.dataset_in
     env = ctx.make_env(1, 0)
     if src:
         data = S.load_dataset(src, required=S.OFFPOLICY_KEYS)
@@ -44,51 +48,49 @@ def dataset(cfg: dict, ctx: C.Context):
     path = Path(ctx.run_dir) / "data" / "round_0"
     if ctx.resume and path.exists():
         return S.load_dataset(path), str(path)
-    b = cfg["budget"]
-    data, _ = D.teacher_demos(ctx, int(b["demo_episodes"]), int(cfg["seed"]),
-                              int(b.get("rollout_batch", 256)),
-                              keep=cfg["algo"].get("demo_keep", "all"))
+    b = cfg.budget
+    data, _ = D.teacher_demos(ctx, int(b.demo_episodes), int(cfg.seed), int(b.rollout_batch),
+                              keep=cfg.algo.demo_keep)
     S.save_dataset(data, path)
     return data, str(path)
 
 
-def run(cfg: dict, ctx: C.Context) -> dict:
-    a = cfg["algo"]
+def run(cfg, ctx: C.Context) -> dict:
+    cfg = train_config(cfg)
+    a = cfg.algo
     n = ctx.params.n
     data, source = dataset(cfg, ctx)
-    if a.get("bc_target", "executed") not in ("executed", "teacher"):
-        raise ValueError(f"algo.bc_target={a.get('bc_target')!r}; allowed: executed, teacher")
-    if a.get("bc_target") == "teacher":
+    if a.bc_target == "teacher":
         data = data.clone()
         data.set(S.ACTION, data.get(S.TEACHER_ACTION).clone())
     obs_dim = data.get(S.OBS).shape[-1]
-    torch.manual_seed(int(cfg["seed"]))
+    torch.manual_seed(int(cfg.seed))
     actor = C.new_student(cfg, obs_dim, n)
     actor.set_normalization(data.get(S.OBS))
     spec = Bounded(low=-torch.ones(2 * n), high=torch.ones(2 * n), shape=(2 * n,))
     pol = TensorDictModule(actor, in_keys=["observation"], out_keys=["action"])
     # obs_norm=actor: the critic applies the actor's input normalization (the dataset's
     # statistics); raw SI inputs left the SAC critics blind to centimetre goal errors
-    feats = actor if a.get("obs_norm", "none") == "actor" else None
-    q = ValueOperator(QNet(obs_dim, 2 * n, a["critic_widths"], features=feats),
+    feats = actor if a.obs_norm == "actor" else None
+    q = ValueOperator(QNet(obs_dim, 2 * n, a.critic_widths, features=feats),
                       in_keys=["observation", "action"])
-    loss = TD3BCLoss(pol, q, action_spec=spec, alpha=float(a["alpha"]),
-                     policy_noise=float(a["policy_noise"]), noise_clip=float(a["noise_clip"]),
+    loss = TD3BCLoss(pol, q, action_spec=spec, alpha=float(a.alpha),
+                     policy_noise=float(a.policy_noise), noise_clip=float(a.noise_clip),
                      loss_function="l2")
-    loss.make_value_estimator(gamma=float(a["gamma"]))
-    target = SoftUpdate(loss, tau=float(a["tau"]))
-    lr = float(a["lr"])
+    loss.make_value_estimator(gamma=float(a.gamma))
+    target = SoftUpdate(loss, tau=float(a.tau))
+    lr = float(a.lr)
     opt_a = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=lr)
     opt_q = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=lr)
     run_dir = Path(ctx.run_dir)
     ck = run_dir / "checkpoints" / "td3bc_state.pt"
     st = {"updates": 0, "history": [], "curve": []}
-    eval_every = int(a.get("eval_every", 0))
+    eval_every = int(a.eval_every)
 
     def evaluate_now():  # the learning curve: closed-loop success of the current actor
         actor.eval()
-        r = C.eval_student(ctx, actor, int(a["eval_episodes"]), int(a["eval_seed"]),
-                           batch=int(a["eval_episodes"]))
+        r = C.eval_student(ctx, actor, int(a.eval_episodes), int(a.eval_seed),
+                           batch=int(a.eval_episodes))
         actor.train()
         pt = {"updates": st["updates"], "success": r["success"]["rate"],
               "collision": r["collision"]["rate"]}
@@ -110,16 +112,16 @@ def run(cfg: dict, ctx: C.Context) -> dict:
                   ("next", S.TERMINATED)]
     flat = data.select(*batch_keys)
     M = int(flat.batch_size[0])
-    U, bs, every = int(a["updates"]), int(a["batch_size"]), int(a.get("log_every", 500))
-    delay = int(a.get("policy_delay", 2))
-    precision = resolve_precision(a.get("precision", "fp32"), torch.device("cpu"))
+    U, bs, every = int(a.updates), int(a.batch_size), int(a.log_every)
+    delay = int(a.policy_delay)
+    precision = resolve_precision(a.precision, torch.device("cpu"))
     bar = ctx.progress("td3bc updates", U)
     bar.update(st["updates"])
     while st["updates"] < U:
         if eval_every and (not st["curve"] or st["updates"] - st["curve"][-1]["updates"]
                            >= eval_every):
             evaluate_now()
-        g = torch.Generator().manual_seed(int(cfg["seed"]) * 7 + st["updates"])
+        g = torch.Generator().manual_seed(int(cfg.seed) * 7 + st["updates"])
         block = []
         n_block = min(every, U - st["updates"])
         if eval_every:  # blocks end at the curve's points

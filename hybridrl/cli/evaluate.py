@@ -15,11 +15,12 @@ Keys (Hydra-style ``key=value`` overrides):
   sensor_noise  scale S of the measurement noise model on what the policy sees (default 0;
              hybridrl.envs.goal_env.SENSOR_NOISE, docs/model.md)
   estimator, gate_radius   teacher integral action and its gate (m)
-  ik_starts  teacher IK starts: yaw (default, as conf/teacher/mpc.yaml) | home | null (paper)
+             (the teacher's keys: null, the default, takes conf/teacher/<teacher_name>.yaml's)
+  ik_starts  teacher IK starts: yaw | home | paper (home at N <= 2, yaw above)
   ik_accept_tol  teacher IK: admit the lowest-residual posture below this many m when no start
-             converges (default 0.005, as conf/teacher/mpc.yaml; 0: the paper's rule, reject)
+             converges (0: the paper's rule, reject)
   inertia_scaling  MPC teacher: joint torque deviations scaled by M_jj(q) / M_jj(q_ref)
-             (default true, as conf/teacher/mpc.yaml; false: the paper's MPC)
+             (false: the paper's MPC)
   diagnose   true: also print the failure diagnostic (needs the goals' canonical postures)
   action_gap true: with diagnose, the teacher's fresh solve at every visited state, so the
              diagnostic reports the action gap |a - a*| on failures and successes (slow: one

@@ -32,9 +32,18 @@ def main(argv=None) -> None:
     """``python scripts/train.py [overrides]``.  The command line is composed and checked first,
     before Hydra creates its output directory: bad input raises ``BadInput`` (exit status 2, one
     line naming the key, nothing created; ``HYBRIDRL_DEBUG=1`` shows the traceback instead).
-    With Hydra's own flags (``--help``, ``--cfg``, ``-m``, ...) Hydra parses the command line and
-    the run checks its config before any work."""
+    ``--help`` lists the groups and every key with its default and allowed values (for the
+    groups given beside it: ``algo=sac_her --help``).  With Hydra's own flags (``--cfg``,
+    ``-m``, ...) Hydra parses the command line and the run checks its config before any work."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    if any(a in ("-h", "--help") for a in argv):  # the keys with their types and defaults
+        from hybridrl.config import train_keys_help
+
+        with refuse_bad_input(PROG):
+            cfg = compose(CONF, [a for a in argv if a not in ("-h", "--help")])
+        print(f"{__doc__.strip()}\n\nusage: {PROG} [group=option ...] [key=value ...]\n\n"
+              f"{train_keys_help(cfg)}")
+        return None
     if not any(a.startswith("-") for a in argv):
         with refuse_bad_input(PROG):
             validate(compose(CONF, argv))

@@ -44,13 +44,13 @@ half-written dataset).  ``validate`` names the keys a dataset lacks.
 from __future__ import annotations
 
 import os
-import shutil
-import uuid
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
+
+from ..files import atomic_write
 
 OBS, ACTION, TEACHER_ACTION, WEIGHT = "observation", "action", "teacher_action", "sample_weight"
 ACHIEVED, DESIRED, GOAL_Q, STATE = "achieved_goal", "desired_goal", "goal_q", "state"
@@ -221,25 +221,10 @@ def _her_buffer_class():
     return HERBuffer
 
 
-def _atomic_dir_write(path: Path, write) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-    write(tmp)
-    old = None
-    if path.exists():
-        old = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
-        os.replace(path, old)
-    os.replace(tmp, path)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-    return path
-
-
 def save_dataset(td: TensorDictBase, path: str | os.PathLike) -> Path:
     """Write dataset ``td`` to directory ``path`` atomically (temp dir, then rename)."""
     td = td.to_tensordict() if hasattr(td, "to_tensordict") else td
-    return _atomic_dir_write(Path(path), lambda tmp: td.memmap(str(tmp), num_threads=0))
+    return atomic_write(path, lambda tmp: td.memmap(str(tmp), num_threads=0))
 
 
 def load_dataset(path: str | os.PathLike, required=None) -> TensorDict:

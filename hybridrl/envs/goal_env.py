@@ -21,9 +21,11 @@ from ..plant.chamber import feedback_linearizing_flow
 from ..plant.integrate import compiled_step, step as plant_step
 from ..plant.kinematics import (collision_potential, collision_report, forward_kinematics,
                                 max_reach)
+from ..layouts import StateLayout
 from ..plant.linearize import equilibrium_state
 from ..plant.params import ArmParams, presets
 from .goals import UniformGoalSampler
+from ..layouts import ObsLayout
 
 ACTION_MODES = ("normalized", "raw")
 PRESSURE_MODELS = ("dynamic", "ideal")
@@ -290,8 +292,9 @@ class HybridArmEnv(EnvBase):
             lo = -hi
         self._a_lo, self._a_hi = lo, hi
         self._a_scale = hi  # raw -> normalized for the |a|^2 term (ones in normalized mode)
-        self._pin = torch.tensor([6 * i + k for i in range(nN) for k in (0, 2)], device=self.device)
-        self._slow = torch.tensor([6 * i + k for i in range(nN) for k in range(4)], device=self.device)
+        self.state_layout = StateLayout(nN)  # named indices of x [6N]
+        self._pin = torch.tensor(self.state_layout.q, device=self.device)
+        self._slow = torch.tensor(self.state_layout.slow, device=self.device)
         self.obs_layout = self._layout()
         self._make_specs()
         self.set_seed(seed)
@@ -299,20 +302,10 @@ class HybridArmEnv(EnvBase):
     # ------------------------------------------------------------------------------------------
     # specs (written once)
     # ------------------------------------------------------------------------------------------
-    def _layout(self) -> dict:
-        n = self.params.n
-        w = 5 * n if self.obs_sincos else 4 * n
-        out = {"x_slow": slice(0, w), "p_ee": slice(w, w + 3), "p_goal": slice(w + 3, w + 6)}
-        end = w + 6
-        if self.obs_pressure:
-            out["P"] = slice(end, end + n)
-            end += n
-        if self.history > 1:
-            out["history"] = slice(end, end + (self.history - 1) * self.frame_dim)
-            end += (self.history - 1) * self.frame_dim
-        if self.obs_state:
-            out["x_meas"] = slice(end, end + 5 * n)
-        return out
+    def _layout(self) -> ObsLayout:
+        return ObsLayout(self.params.n, sincos=self.obs_sincos, pressure=self.obs_pressure,
+                         history_width=(self.history - 1) * self.frame_dim,
+                         state=self.obs_state)
 
     @property
     def frame_dim(self) -> int:
@@ -322,7 +315,7 @@ class HybridArmEnv(EnvBase):
 
     @property
     def obs_dim(self) -> int:
-        return max(s.stop for s in self.obs_layout.values())
+        return self.obs_layout.dim
 
     def _make_specs(self):
         B, p, dt, dev = self.batch_size, self.params, self.dtype, self.device
@@ -364,7 +357,7 @@ class HybridArmEnv(EnvBase):
         if self.action_mode == "raw":
             a = self.u_home.clone()
         else:
-            P0 = self.x_home[4::6]
+            P0 = self.x_home[self.state_layout.strided("P")]
             a = torch.stack([tau0 / p.tau_max, 2 * P0 / p.P_max - 1], -1).flatten()
         return a.expand(*self.batch_size, p.nq).clone()
 
@@ -392,8 +385,8 @@ class HybridArmEnv(EnvBase):
         S = self.sensor_noise
         if S == 0:
             return x
-        n, c = self.params.n, SENSOR_NOISE
-        s = x.unflatten(-1, (n, 6))
+        c = SENSOR_NOISE
+        s = self.state_layout.segments(x)
 
         def noise(std):
             return S * std * torch.randn(s.shape[:-1], generator=self.rng, dtype=x.dtype,
@@ -418,18 +411,19 @@ class HybridArmEnv(EnvBase):
         p_ee_m = p_ee if xm is x else forward_kinematics(p, self._q(xm))
         parts = [self._slow_obs(xm), p_ee_m, goal]
         if self.obs_pressure:
-            parts.append(xm[..., 4::6] / p.P_max)
+            parts.append(xm[..., self.state_layout.strided("P")] / p.P_max)
         if self.history > 1:
             s = self.history_stride
             parts.append(hist[:, s - 1::s].flatten(1))
         if self.obs_state:
-            parts.append(xm.unflatten(-1, (p.n, 6))[..., :5].flatten(-2))
+            # x_meas: [theta, theta_dot, L, L_dot, P] per segment (z is never observed)
+            parts.append(self.state_layout.segments(xm)[..., :5].flatten(-2))
         return torch.cat(parts, -1), p_ee, q
 
     def _in_bounds(self, x: torch.Tensor) -> torch.Tensor:
         """x: [B, 6N] -> [B] bool: finite and within ``state_bounds``."""
         b = self.state_bounds
-        s = x.unflatten(-1, (self.params.n, 6))
+        s = self.state_layout.segments(x)
         ok = torch.isfinite(x).all(-1)
         ok &= (s[..., 1].abs() <= b["theta_dot"]).all(-1)
         ok &= ((s[..., 2] >= b["L_lo"]) & (s[..., 2] <= b["L_hi"])).all(-1)
@@ -462,7 +456,7 @@ class HybridArmEnv(EnvBase):
             return a
         p = self.params
         tau, P_cmd = action_to_commands(p, a)
-        s = x.unflatten(-1, (p.n, 6))
+        s = self.state_layout.segments(x)
         mdot = feedback_linearizing_flow(p, s[..., 2], s[..., 3], s[..., 4], P_cmd, self.lambda_P)
         return torch.stack([tau, mdot], -1).flatten(-2)
 
@@ -526,7 +520,7 @@ class HybridArmEnv(EnvBase):
             tau, P_cmd = action_to_commands(p, a)
             P_cmd = P_cmd.to(x_safe.dtype)
             x_safe = x_safe.clone()
-            x_safe[..., 4::6] = P_cmd
+            x_safe[..., self.state_layout.strided("P")] = P_cmd
             u = torch.stack([tau, torch.zeros_like(tau)], -1).flatten(-2)
         else:
             u = self._plant_input(x_safe, a)
@@ -546,7 +540,7 @@ class HybridArmEnv(EnvBase):
             x_new = self._plant_step(x_safe, u)
         if P_cmd is not None:
             x_new = x_new.clone()
-            x_new[..., 4::6] = P_cmd
+            x_new[..., self.state_layout.strided("P")] = P_cmd
         diverged = bad_in | ~self._in_bounds(x_new)
         x_new = torch.where(diverged.unsqueeze(-1), x_safe, x_new)
         diverged = diverged.unsqueeze(-1)

@@ -34,6 +34,7 @@ import torch
 
 from . import kresling
 from .dynamics import elastic_force, gravity, mass_matrix
+from ..layouts import StateLayout
 from .kinematics import bodies, collision_report, joint_limits
 from .linearize import equilibrium_state, holding_inputs, linearize_full
 from .params import ArmParams
@@ -80,8 +81,8 @@ def home_linearization(p: ArmParams):
 def chamber_slopes(p: ArmParams) -> dict:
     """eq. (4) slopes at home from ``linearize_full``: dP'/dL' and dP'/dP per bellows (lists)."""
     A, _, _, _ = home_linearization(p)
-    iP = [6 * i + 4 for i in range(p.n)]
-    iLd = [6 * i + 3 for i in range(p.n)]
+    lay = StateLayout(p.n)
+    iP, iLd = lay.P, lay.L_dot
     return {
         "dPdot_dLdot": [A[a, b].item() for a, b in zip(iP, iLd)],
         "dPdot_dP": [A[a, a].item() for a in iP],
@@ -99,7 +100,7 @@ def modes(p: ArmParams) -> list:
     A, _, x, _ = home_linearization(p)
     lam, V = np.linalg.eig(A.numpy())
     M = mass_matrix(p, home_configuration(p)).numpy()
-    iqd = [6 * i + k for i in range(p.n) for k in (1, 3)]  # q order: theta_i', L_i'
+    iqd = StateLayout(p.n).qd  # q order: theta_i', L_i'
     isL = np.array([k % 2 == 1 for k in range(p.nq)])
     out = []
     for k in np.argsort(np.abs(lam)):

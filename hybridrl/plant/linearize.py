@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import torch
 
+from ..layouts import StateLayout
 from .dynamics import derivative, elastic_force, gravity, join_state
 from .kresling import crease_force
 from .params import ArmParams
@@ -65,7 +66,7 @@ def linearize_full(p: ArmParams, x: torch.Tensor, u: torch.Tensor):
 
 def slow_state_indices(p: ArmParams) -> list:
     """Indices of [theta, theta', L, L'] per segment inside the full state x."""
-    return [6 * i + k for i in range(p.n) for k in range(4)]
+    return StateLayout(p.n).slow
 
 
 def slow_derivative(p: ArmParams, x_slow: torch.Tensor, u_slow: torch.Tensor,

@@ -17,18 +17,11 @@ function"):  pi*(o) = u_MPC(x, q_goal = Canon(p_goal)).
   state of recorded trajectories (it is a function of the trajectory alone), so that a stateful
   teacher still labels states one at a time.
 
-``teacher_cfg`` keys (all optional): ``name`` ("mpc" | "lqr"), ``canon`` ("first" |
-``"pressure_aware"``; default by task: pressure_aware on the widened task, first otherwise),
-``ik_starts`` ("home" | "yaw" | None: the first rule's IK starts; None is the paper's, home only
-at N <= 2 and the base-yaw starts at N >= 3), ``estimator`` (bool), ``gate_radius`` (m, default 0.03), ``hysteresis_comp`` (bool),
-``horizon`` (MPC stages), ``observer`` (bool, default true: the MPC's model-based disturbance
-observer, ``teachers.observer``; false gives the paper's MPC), ``observer_T`` (s, its filter
-time constant on the joints, default 0.01), ``observer_T_bellows`` (s, on the bellows, default
-0.05) and ``observer_channels`` ("all" default | "joints"), ``inertia_scaling`` (bool, default
-true: the MPC's joint torque deviations scaled by M_jj(q) / M_jj(q_lin), ``teachers.mpc``; false
-gives the paper's MPC) and ``ik_accept_tol`` (m, default ``IK_ACCEPT_TOL`` = 0.005: a goal no IK
-start converges on takes its lowest-residual posture if that is nearer than this,
-``IKConfig.accept_tol``; 0 gives the paper's rule, reject).
+``teacher_cfg``: a typed teacher config (``hybridrl.config.TeacherConfig`` /
+``MPCTeacherConfig``) or a mapping of overrides on ``conf/teacher/<name>.yaml``
+(``hybridrl.config.teacher_config``: the YAML holds every default and documents each key;
+the schema checks them).  ``canon`` null is chosen by task: pressure_aware on the widened task,
+first otherwise.
 """
 
 from __future__ import annotations
@@ -38,6 +31,7 @@ from collections import OrderedDict
 import numpy as np
 import torch
 
+from ..config import teacher_config
 from ..plant.kinematics import forward_kinematics
 from ..plant.params import ArmParams
 from .estimator import DisturbanceEstimator
@@ -46,65 +40,37 @@ from .ik import (IKConfig, canonicalize_first, canonicalize_pressure_aware, home
                  yaw_start_configs)
 from .sensitivity import affine_term_jacobian, command_jacobian, feedforward_jacobian
 
-TEACHERS = ("mpc", "lqr")
 IK_STARTS = ("home", "yaw")
-# m, the goal teacher's default best-residual IK admission (``IKConfig.accept_tol``; 0 is the
-# paper's rule): half the protocol's 10 mm settle tolerance; the raw N = 2 goals no IK start
-# converges on lie 1.0-2.7 mm outside the IK's box (docs/model.md, "Goal canonicalization")
-IK_ACCEPT_TOL = 0.005
 
 
 def default_canon(task: str) -> str:
     return "pressure_aware" if task == "widened" else "first"
 
 
-def _check_cfg(cfg: dict) -> dict:
-    cfg = dict(cfg or {})
-    name = cfg.get("name", "mpc")
-    if name not in TEACHERS:
-        raise ValueError(f"teacher.name={name!r}; allowed: {TEACHERS}")
-    canon = cfg.get("canon")
-    if canon is not None and canon not in ("first", "pressure_aware"):
-        raise ValueError(f"teacher.canon={canon!r}; allowed: 'first', 'pressure_aware'")
-    starts = cfg.get("ik_starts")
-    if starts is not None and starts not in IK_STARTS:
-        raise ValueError(f"teacher.ik_starts={starts!r}; allowed: {IK_STARTS} or null")
-    tol = cfg.get("ik_accept_tol", IK_ACCEPT_TOL)
-    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not (0 <= tol < 0.01):
-        raise ValueError(f"teacher.ik_accept_tol={tol!r}; allowed: a number of metres in "
-                         f"[0, 0.01) (0: the paper's rule, reject unconverged goals)")
-    if not isinstance(cfg.get("inertia_scaling", True), bool):
-        raise ValueError(f"teacher.inertia_scaling={cfg['inertia_scaling']!r}; allowed: true or "
-                         f"false")
-    return cfg
+def ik_config(cfg) -> IKConfig:
+    """The teacher's IK settings: ``IKConfig`` with the typed teacher config's
+    ``ik_accept_tol``."""
+    return IKConfig(accept_tol=float(teacher_config(cfg).ik_accept_tol))
 
 
-def ik_config(cfg: dict) -> IKConfig:
-    """The teacher's IK settings: ``IKConfig`` with its ``ik_accept_tol`` (default
-    ``IK_ACCEPT_TOL``)."""
-    return IKConfig(accept_tol=float(cfg.get("ik_accept_tol", IK_ACCEPT_TOL)))
-
-
-def make_controller(p: ArmParams, cfg: dict, estimator=None):
-    """The teacher's controller on the nominal model ``p`` (a ``Controller``)."""
-    cfg = _check_cfg(cfg)
-    if cfg.get("name", "mpc") == "mpc":
+def make_controller(p: ArmParams, cfg=None, estimator=None):
+    """The teacher's controller on the nominal model ``p`` (a ``Controller``).  cfg: a typed
+    teacher config or a mapping of overrides on ``conf/teacher/<name>.yaml``
+    (``hybridrl.config.teacher_config``)."""
+    cfg = teacher_config(cfg)
+    if cfg.name == "mpc":
         from .mpc import TwoTimescaleMPC
 
-        kw = {}
-        if "horizon" in cfg:
-            kw["horizon"] = int(cfg["horizon"])
-        if cfg.get("observer", True):
-            kw["observer"] = DisturbanceObserver(
-                p, T_o=float(cfg.get("observer_T", 0.01)),
-                T_o_bellows=float(cfg.get("observer_T_bellows", 0.05)),
-                channels=cfg.get("observer_channels", "all"))
-        kw["inertia_scaling"] = bool(cfg.get("inertia_scaling", True))
-        return TwoTimescaleMPC(p, estimator=estimator,
-                               hysteresis_comp=bool(cfg.get("hysteresis_comp", False)), **kw)
+        observer = (DisturbanceObserver(p, T_o=float(cfg.observer_T),
+                                        T_o_bellows=float(cfg.observer_T_bellows),
+                                        channels=cfg.observer_channels)
+                    if cfg.observer else None)
+        return TwoTimescaleMPC(p, estimator=estimator, hysteresis_comp=cfg.hysteresis_comp,
+                               horizon=int(cfg.horizon), observer=observer,
+                               inertia_scaling=cfg.inertia_scaling)
     from .lqr import LQR
 
-    return LQR(p, estimator=estimator, hysteresis_comp=bool(cfg.get("hysteresis_comp", False)))
+    return LQR(p, estimator=estimator, hysteresis_comp=cfg.hysteresis_comp)
 
 
 def canonicalize(p: ArmParams, p_goal: torch.Tensor, rule: str, cfg: IKConfig = IKConfig(),
@@ -210,15 +176,15 @@ class TeacherPolicy:
 
     action_mode = "normalized"
 
-    def __init__(self, params: ArmParams, teacher_cfg: dict | None = None, task: str = "raw"):
+    def __init__(self, params: ArmParams, teacher_cfg=None, task: str = "raw"):
         self.p = params
-        self.cfg = _check_cfg(teacher_cfg)
-        self.rule = self.cfg.get("canon") or default_canon(task)
+        self.cfg = teacher_config(teacher_cfg)
+        self.rule = self.cfg.canon or default_canon(task)
         est = None
-        if self.cfg.get("estimator", False):
+        if self.cfg.estimator:
             est = GatedEstimator(DisturbanceEstimator(params))
         self.estimator = est
-        self.gate_radius = float(self.cfg.get("gate_radius", 0.03))
+        self.gate_radius = float(self.cfg.gate_radius)
         self.controller = make_controller(params, self.cfg, estimator=est)
         self.q_goal = None
         self.goal_ok = None
@@ -226,7 +192,7 @@ class TeacherPolicy:
     def reset(self, td) -> None:
         goal = td.get("desired_goal")
         q, ok = canonicalize(self.p, goal, self.rule, ik_config(self.cfg),
-                             starts=self.cfg.get("ik_starts"))
+                             starts=self.cfg.ik_starts)
         # rejected goals (no IK candidate converged, none within ik_accept_tol) are regulated
         # to home: they count as teacher failures in the protocol, never silently dropped
         q = torch.where(ok.unsqueeze(-1), q, home(self.p).expand_as(q))
@@ -243,7 +209,7 @@ class TeacherPolicy:
         return a.to(x.dtype)
 
 
-def make_teacher_policy(params: ArmParams, teacher_cfg: dict | None = None,
+def make_teacher_policy(params: ArmParams, teacher_cfg=None,
                         task: str = "raw") -> TeacherPolicy:
     """The teacher as a protocol policy for ``hybridrl.eval.protocol.evaluate``."""
     return TeacherPolicy(params, teacher_cfg, task)
@@ -254,10 +220,10 @@ class FreshLabels:
     state the evaluated policy visits (the labels DAgger would give there), batched in-process,
     for the diagnostic's *action gap*.  td -> action [B, 2N] (normalized)."""
 
-    def __init__(self, params: ArmParams, teacher_cfg: dict | None = None, task: str = "raw"):
+    def __init__(self, params: ArmParams, teacher_cfg=None, task: str = "raw"):
         self.p = params
-        self.cfg = _check_cfg(teacher_cfg)
-        self.rule = self.cfg.get("canon") or default_canon(task)
+        self.cfg = teacher_config(teacher_cfg)
+        self.rule = self.cfg.canon or default_canon(task)
         self.controller = make_controller(params, self.cfg)
         self._goal = None
         self.q_goal = None
@@ -267,7 +233,7 @@ class FreshLabels:
         goal, x = td.get("desired_goal"), td.get("state")
         if self._goal is None or self._goal.shape != goal.shape or not torch.equal(self._goal, goal):
             q, ok = canonicalize(self.p, goal, self.rule, ik_config(self.cfg),
-                                 starts=self.cfg.get("ik_starts"))
+                                 starts=self.cfg.ik_starts)
             self.q_goal = torch.where(ok.unsqueeze(-1), q, home(self.p).expand_as(q))
             self._goal = goal.clone()
         self.controller.reset(goal.shape[0])  # held commands cleared: a fresh outer solve
@@ -277,9 +243,9 @@ class FreshLabels:
 class GoalLabeller:
     """Stateless labels of the teacher: the action it would command at each state."""
 
-    def __init__(self, params: ArmParams, teacher_cfg: dict):
+    def __init__(self, params: ArmParams, teacher_cfg=None):
         self.p = params
-        self.cfg = _check_cfg(teacher_cfg)
+        self.cfg = teacher_config(teacher_cfg)
         self.controller = make_controller(params, self.cfg)
         # QPs by goal, least recently used first: the fresh-solve demonstrator labels one state of
         # each of its B envs per step, so every env's goal must stay set up between steps
@@ -287,8 +253,8 @@ class GoalLabeller:
         self.qp_cache_size = 512
 
     def canonicalize(self, p_goal, rule: str | None = None):
-        q, ok = canonicalize(self.p, torch.as_tensor(p_goal), rule or self.cfg.get("canon")
-                             or "first", ik_config(self.cfg), starts=self.cfg.get("ik_starts"))
+        q, ok = canonicalize(self.p, torch.as_tensor(p_goal), rule or self.cfg.canon
+                             or "first", ik_config(self.cfg), starts=self.cfg.ik_starts)
         return q.numpy(), ok.numpy()
 
     @torch.no_grad()
@@ -346,7 +312,7 @@ class GoalLabeller:
         jac = np.full((M, self.p.nq, 4 * n), np.nan) if jacobian else None
         sens = [None] * M if jacobian else None
         c = self.controller
-        name = self.cfg.get("name", "mpc")
+        name = self.cfg.name
         if name == "lqr":
             if jacobian:
                 raise ValueError("label_with_jacobian needs the MPC teacher (teacher.name='mpc'), "
@@ -432,9 +398,9 @@ class GoalLabeller:
 class TeacherFactory:
     """Picklable factory of ``GoalLabeller`` for the labeller pool's workers."""
 
-    def __init__(self, params_dict: dict, teacher_cfg: dict | None = None):
+    def __init__(self, params_dict: dict, teacher_cfg=None):
         self.params_dict = dict(params_dict)
-        self.teacher_cfg = _check_cfg(teacher_cfg)
+        self.teacher_cfg = teacher_config(teacher_cfg)
 
     def __call__(self) -> GoalLabeller:
         return GoalLabeller(ArmParams.from_dict(self.params_dict), self.teacher_cfg)

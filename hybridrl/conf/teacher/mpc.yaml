@@ -9,3 +9,7 @@ gate_radius: 0.03      # m, estimator integrates only within this distance of th
 hysteresis_comp: false
 horizon: 25            # outer QP stages
 inertia_scaling: true  # joint torque deviations scaled by M_jj(q) / M_jj(q_ref) (false: the paper's MPC); removes the N=2 base-yaw limit cycle
+observer: true         # the MPC's model-based disturbance observer (hybridrl.teachers.observer; false: the paper's MPC)
+observer_T: 0.01       # s, the observer's filter time constant on the joints
+observer_T_bellows: 0.05  # s, on the bellows
+observer_channels: all # all | joints (the channels the observer corrects)
