@@ -6,6 +6,7 @@ killed by SIGINT or SIGTERM closes its labeller pool (no leaked semaphores, no o
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import subprocess
@@ -127,6 +128,160 @@ def test_debug_flag_shows_the_original_exception(train, evaluate, monkeypatch):
         evaluate.main(["payload=-1"])
 
 
+# ---------------------------------------------------------------------------------------------
+# one grammar (hybridrl.cli.args.parse): every other user-facing script, the same refusals
+# ---------------------------------------------------------------------------------------------
+SCRIPTS = {  # script under scripts/: (a bad value, the key its message names)
+    "experiments/robustness.py": (["arm=n4"], "arm"),
+    "experiments/robust_students.py": (["episodes=0"], "episodes"),
+    "experiments/n3_campaign.py": (["scale=huge"], "scale"),
+    "experiments/teacher_eval.py": (["cases=[n3:wide]"], "cases"),
+    "experiments/figures.py": (["figure=latency", "metric=gpu"], "metric"),
+    "experiments/hold_test.py": (["per_bin=0"], "per_bin"),
+    "experiments/latency.py": (["arms=[n4]"], "arms"),
+    "experiments/depth_ladder.py": (["run_dir=/no/such/run"], "run_dir"),
+    "experiments/distill_table.py": (["run_dir=/no/such/run"], "run_dir"),
+    "experiments/history_student.py": (["variants=[h5:x:4]"], "variants"),
+    "experiments/payload_stiffness.py": (["payload=0"], "payload"),
+    "experiments/rq1_pressure_loop.py": (["outer=pid"], "outer"),
+    "experiments/rq2_coupling.py": (["arms=[n1]"], "arms"),
+    "experiments/rq3_tracking.py": (["quick=maybe"], "quick"),
+    "experiments/rq4_hysteresis.py": (["benchmark=six_leg"], "benchmark"),
+    "experiments/rq5_mpc_cost.py": (["solves=0"], "solves"),
+    "bench_env.py": (["batches=[0]"], "batches"),
+    "bench_fit.py": (["precisions=[fp16]"], "precisions"),
+    "bench_labeller.py": (["backends=[local0]"], "backends"),
+    "bench_mpc.py": (["soft=sometimes"], "soft"),
+    "bench_policy.py": (["repeats=0"], "repeats"),
+    "bench_rl.py": (["updates_per_step=0"], "updates_per_step"),
+    "convergence_study.py": (["t_end=-1"], "t_end"),
+    "model_report.py": (["configs=0"], "configs"),
+    "report.py": (["only=[nope]"], "only"),
+    "rollout_demo.py": (["fps=0"], "fps"),
+    # its default student and out are relative to the repository: named here (the test runs
+    # elsewhere)
+    "export_robust.py": (["student={r}/models/n2_dagger_student_small.onnx", "out=x", "T_o=0"],
+                         "T_o"),
+    "backfill_provenance.py": (["overwrite=maybe"], "overwrite"),
+    "examples/sb3_sac.py": (["task=wide"], "task"),
+}
+
+
+def _script(rel):
+    return load_script(f"scripts/{rel}", "bad_input_" + rel.replace("/", "_").removesuffix(".py"))
+
+
+def _prog(rel):
+    return rel.rsplit("/", 1)[-1]
+
+
+def _keys(mod):
+    """The script's schema(s): {subcommand or None: dataclass}."""
+    if hasattr(mod, "COMMANDS"):  # figures.py: figure=NAME selects the keys
+        return {k: s for k, (s, _) in mod.COMMANDS.items()}
+    for name in ("Keys", "RolloutDemoConfig", "ExportRobustConfig"):
+        if hasattr(mod, name):
+            return {None: getattr(mod, name)}
+    raise AssertionError(f"{mod.__name__}: no key schema")
+
+
+@pytest.mark.parametrize("rel", sorted(SCRIPTS))
+@pytest.mark.parametrize("case", ["unknown key", "bad value", "old flag"])
+def test_every_script_refuses_bad_input_in_one_line(rel, case, capsys, tmp_path, monkeypatch):
+    """An unknown key, a bad value and the old ``--flag`` grammar: ``BadInput`` (exit 2), one
+    line naming the key (or the argument), before any work: nothing is created."""
+    monkeypatch.chdir(tmp_path)
+    mod = _script(rel)
+    sub = ["figure=latency"] if rel.endswith("figures.py") else []
+    argv, name = {"unknown key": (sub + ["colour=red"], "colour"),
+                  "bad value": SCRIPTS[rel],
+                  "old flag": (sub + ["--seed", "3"], "--seed")}[case]
+    msg = _refused(mod.main, [a.format(r=ROOT) for a in argv], _prog(rel), name, capsys)
+    if case == "unknown key":
+        assert "unknown key" in msg and "allowed" in msg
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("rel", sorted(SCRIPTS))
+def test_every_script_lists_its_keys_on_help(rel, capsys, monkeypatch, tmp_path):
+    """``--help``: the docstring, then every key as ``name=default`` with what it allows; no
+    work and nothing written."""
+    monkeypatch.chdir(tmp_path)
+    mod = _script(rel)
+    for sub, schema in _keys(mod).items():
+        mod.main(([f"figure={sub}"] if sub else []) + ["--help"])
+        out = capsys.readouterr().out
+        assert out.startswith(mod.__doc__.strip()[:40]) and "keys (key=default" in out
+        defaults = dataclasses.asdict(schema())
+        for k, v in defaults.items():
+            shown = ("[" + ",".join(map(str, v)) + "]" if isinstance(v, list) else "null"
+                     if v is None else str(v).lower() if isinstance(v, bool) else str(v))
+            assert f"  {k}={shown}" in out, (rel, k, out[-2000:])
+    assert not list(tmp_path.iterdir())
+
+
+def test_figures_needs_the_figure_key(capsys):
+    mod = _script("experiments/figures.py")
+    msg = _refused(mod.main, ["out=x"], "figures.py", "figure", capsys)
+    assert msg.endswith("figure: missing; allowed: latency, hold, distill, labels, rq6, rollout3d")
+    _refused(mod.main, ["figure=distill"], "figures.py", "summary, stages", capsys)
+
+
+COMMITTED = [  # (script, argv, the committed files it must not touch)
+    ("experiments/latency.py", [], ["docs/latency.json"]),
+    ("experiments/robustness.py", ["policy={r}/models/n2_dagger_student_small.onnx",
+                                   "out={r}/docs/robustness_n2.json"], ["docs/robustness_n2.json"]),
+    ("experiments/robustness.py", ["plot_only=[{r}/docs/robustness_n2.json]",
+                                   "plot_stem={r}/docs/figures/robustness"],
+     ["docs/figures/robustness.png"]),
+    ("experiments/figures.py", ["figure=latency", "out={r}/docs/figures/latency"],
+     ["docs/figures/latency.png", "docs/figures/latency.pdf"]),
+    ("experiments/rq2_coupling.py", ["out={r}/docs/rq2_coupling.json"], ["docs/rq2_coupling.json"]),
+    ("experiments/rq1_pressure_loop.py", ["out={r}/docs/results_tracking.md"],
+     ["docs/results_tracking.md"]),
+    ("experiments/teacher_eval.py", ["out={r}/docs/teacher_eval.json"], ["docs/teacher_eval.json"]),
+    ("experiments/robust_students.py", ["policies=[{r}/models/n2_robust_student.onnx]",
+                                        "out={r}/docs/robust_students_n2.json"],
+     ["docs/robust_students_n2.json"]),
+    ("experiments/payload_stiffness.py", ["out={r}/docs/payload_stiffness_n2.json"],
+     ["docs/payload_stiffness_n2.json"]),
+    ("bench_mpc.py", ["out={r}/docs/bench_mpc_avx2"], ["docs/bench_mpc_avx2/bench_mpc_n3.json"]),
+    ("bench_policy.py", ["policy={r}/models/n2_dagger_student_small.onnx",
+                         "out={r}/docs/bench_fast_n2.json"], ["docs/bench_fast_n2.json"]),
+    ("rollout_demo.py", ["out={r}/docs/figures/rollout_n3.gif"], ["docs/figures/rollout_n3.gif"]),
+]
+
+
+@pytest.mark.parametrize("rel,argv,paths", COMMITTED)
+def test_a_committed_file_is_replaced_only_when_told(rel, argv, paths, capsys, tmp_path,
+                                                     monkeypatch):
+    """A committed output (docs/, models/) is refused without ``overwrite=true``: one line
+    naming the key and ``overwrite=true``, the file untouched."""
+    monkeypatch.chdir(tmp_path)
+    before = {p: (ROOT / p).stat().st_mtime_ns for p in paths}
+    msg = _refused(_script(rel).main, [a.format(r=ROOT) for a in argv], _prog(rel),
+                   "overwrite=true", capsys)
+    assert "would replace the committed" in msg
+    assert {p: (ROOT / p).stat().st_mtime_ns for p in paths} == before
+    assert not list(tmp_path.iterdir())
+
+
+def test_parse_lists_and_flags_as_yaml(tmp_path):
+    """The grammar's values: lists, flags, null, quoted strings; a list default is a fresh copy
+    per parse."""
+    from hybridrl.cli.args import parse
+
+    rob = _script("experiments/robustness.py")
+    a = parse("robustness.py", rob.Keys, ["seeds=[1000,2000,3000]", "plot=true", "batch=null",
+                                           "note='a: b, c'", "conditions=[]"])
+    assert a["seeds"] == [1000, 2000, 3000] and a["plot"] is True and a["batch"] is None
+    assert a["note"] == "a: b, c" and a["conditions"] == []
+    b = parse("robustness.py", rob.Keys, [])
+    assert b["seeds"] == [1000, 2000] and b["conditions"] is not rob.Keys().conditions
+    b["seeds"].append(1)
+    assert parse("robustness.py", rob.Keys, [])["seeds"] == [1000, 2000]
+
+
 def _run(args, tmp, env=None):
     return subprocess.run([sys.executable, *args], capture_output=True, text=True, cwd=tmp,
                           timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
@@ -143,10 +298,14 @@ def _run(args, tmp, env=None):
     ("quantize.py", ["policy={m}/n2_dagger_student_small.onnx", "variants=fp32_folded"],
      "overwrite=true"),
     ("quantize.py", ["policy={m}/n2_dagger_student_small.onnx", "episodes=0"], "episodes"),
+    ("experiments/robustness.py", ["--policy", "x.onnx"], "--policy"),
+    ("experiments/figures.py", ["figure=latency", "out={r}/docs/figures/latency"],
+     "overwrite=true"),
+    ("bench_env.py", ["env=maybe"], "env"),
 ])
 def test_a_user_sees_one_line_and_status_2(script, args, name, files, tmp_path):
     """The real command line: stderr is the one line, stdout is empty, Hydra made no dir."""
-    args = [a.format(d=files, m=ROOT / "models") for a in args]
+    args = [a.format(d=files, m=ROOT / "models", r=ROOT) for a in args]
     models = {f: f.stat().st_mtime_ns for f in (ROOT / "models").iterdir()}
     r = _run([str(ROOT / "scripts" / script), *args, f"hydra.run.dir={tmp_path}/hydra"]
              if script == "train.py" else [str(ROOT / "scripts" / script), *args], tmp_path)
