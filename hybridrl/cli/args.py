@@ -32,6 +32,7 @@ import os
 import subprocess
 import sys
 import typing
+from dataclasses import dataclass
 from pathlib import Path
 
 from hybridrl import config
@@ -88,6 +89,19 @@ def train_run(v) -> str | None:
     return None if (Path(v) / "config.yaml").is_file() else "no config.yaml in it (a train.py run)"
 
 
+def plant_conditions(v) -> str | None:
+    """A ``check=``: every item a plant condition (``nominal``, ``massX``, ``payloadX``:
+    ``hybridrl.teachers.perturb.parse_condition``)."""
+    from hybridrl.teachers.perturb import parse_condition
+
+    for c in v or ():
+        try:
+            parse_condition(c)
+        except ValueError as err:
+            return str(err)
+    return None
+
+
 def creatable(v) -> str | None:
     """A ``check=``: ``None`` or a path whose nearest existing ancestor is a directory (its
     directories can be made)."""
@@ -124,6 +138,17 @@ def refuse_committed(cfg: dict, name: str, *paths) -> None:
     if hit and not cfg.get("overwrite"):
         raise ConfigError(f"{name}={cfg[name]!r}: would replace the committed "
                           f"{', '.join(hit)}; allowed: another path, or overwrite=true")
+
+
+@dataclass
+class TrackingKeys:
+    """The keys the tracking experiments share (``rq1_pressure_loop.py``, ``rq3_tracking.py``,
+    ``rq4_hysteresis.py``: each rewrites its section of the committed
+    ``docs/results_tracking.md``)."""
+    quick: bool = key(default=False)  # tiny budget (tests)
+    out: str = key(check=creatable, allowed="a markdown file (its section is rewritten)",
+                   default="docs/results_tracking.md")
+    overwrite: bool = key(default=False)
 
 
 def _default(f):

@@ -40,7 +40,8 @@ from types import SimpleNamespace
 from typing import Optional
 
 from hybridrl.cli import run_main
-from hybridrl.cli.args import arm, arm_n, creatable, existing_file, key, parse, refuse_committed
+from hybridrl.cli.args import (arm, arm_n, creatable, existing_file, key, parse, plant_conditions,
+                               refuse_committed)
 from hybridrl.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -183,17 +184,6 @@ def _variants(v) -> str | None:
     return None
 
 
-def _plants(v) -> str | None:
-    from hybridrl.teachers.perturb import parse_condition
-
-    for c in v:
-        try:
-            parse_condition(c)
-        except ValueError as err:
-            return str(err)
-    return None
-
-
 @dataclass
 class Keys:
     arm: str = arm("n2", ("n2", "n3"))
@@ -205,7 +195,7 @@ class Keys:
     scale: str = key(choices=tuple(sorted(SCALES)), default="small")
     variants: list[str] = key(length=(1, None), check=_variants, default=["h1:1:1", "h5:5:4"],
                               allowed="a non-empty list of name:H:stride[:states]")
-    train_plants: list[str] = key(length=(1, None), check=_plants,
+    train_plants: list[str] = key(length=(1, None), check=plant_conditions,
                                   default=["nominal", "mass1.3", "payload0.15", "payload0.30"])
     # a robustness.py result whose goals, teacher rows and frozen student are reused
     teacher_from: Optional[str] = key(check=existing_file, default=None,

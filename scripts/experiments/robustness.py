@@ -50,7 +50,7 @@ from tqdm import tqdm
 from hybridrl.algos.runfiles import json_safe
 from hybridrl.cli import run_main
 from hybridrl.cli.args import (arm, arm_n, creatable, existing_file, existing_files, key, parse,
-                               refuse_committed, seeds)
+                               plant_conditions, refuse_committed, seeds)
 from hybridrl.config import ConfigError
 from hybridrl.envs.goals import GOAL_SAMPLERS
 from hybridrl.eval.metrics import rate
@@ -118,15 +118,6 @@ def teacher_config(overrides, name: str = "mpc") -> dict:
         raise ValueError(f"unknown teacher key(s) {sorted(unknown)}; allowed: {sorted(known)}")
     cfg.update(over)
     return cfg
-
-
-def _conditions(v) -> str | None:
-    for c in v:
-        try:
-            parse_condition(c)
-        except ValueError as err:
-            return str(err)
-    return None
 
 
 def _overrides(v) -> str | None:
@@ -431,8 +422,9 @@ class Keys:
     seeds: list[int] = seeds(EVAL_SEEDS)
     task: str = key(choices=TASKS, default="raw")
     teacher_cfg: list[str] = key(check=_overrides, default=[])
-    conditions: list[str] = key(check=_conditions, default=DEFAULT_CONDITIONS.split(","))
-    estimator_conditions: list[str] = key(check=_conditions, default=["payload0.25", "mass1.4"])
+    conditions: list[str] = key(check=plant_conditions, default=DEFAULT_CONDITIONS.split(","))
+    estimator_conditions: list[str] = key(check=plant_conditions,
+                                             default=["payload0.25", "mass1.4"])
     estimator_cfg: list[str] = key(check=_overrides, default=[])
     append_to: Optional[str] = key(check=existing_file, null="no", default=None)
     batch: Optional[int] = key(ge=1, null="every episode at once", default=None)

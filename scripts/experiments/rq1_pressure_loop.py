@@ -23,7 +23,7 @@ import torch
 from tqdm import tqdm
 
 from hybridrl.cli import run_main
-from hybridrl.cli.args import creatable, key, parse, refuse_committed
+from hybridrl.cli.args import TrackingKeys, key, parse, refuse_committed
 from hybridrl.plant import presets
 from hybridrl.teachers.closedloop import (CONTROLLER_LABELS, make_controller, mpc_available,
                                           run_benchmark, write_markdown_section)
@@ -34,13 +34,10 @@ LABELS = {"modeled": "modeled (feedback-linearizing)", "naive_pi": "naive PI", "
 
 
 @dataclass
-class Keys:
-    quick: bool = key(default=False)  # tiny budget (tests)
-    out: str = key(check=creatable, allowed="a markdown file (its section is rewritten)",
-                   default="docs/results_tracking.md")
-    overwrite: bool = key(default=False)
+class Keys(TrackingKeys):
     # outer controller (auto: MPC when available, else LQR)
     outer: str = key(choices=("auto", "mpc", "lqr"), default="auto")
+
 
 def main(argv=None):
     cfg = parse("rq1_pressure_loop.py", Keys, argv, __doc__, lambda c: refuse_committed(c, "out"))

@@ -25,7 +25,7 @@ import torch
 from tqdm import tqdm
 
 from hybridrl.cli import run_main
-from hybridrl.cli.args import creatable, key, parse, refuse_committed
+from hybridrl.cli.args import TrackingKeys, key, parse, refuse_committed
 from hybridrl.plant import presets
 from hybridrl.plant.linearize import equilibrium_state
 from hybridrl.teachers import pid as pid_mod
@@ -68,13 +68,10 @@ def fmt(v, d=3):
 
 
 @dataclass
-class Keys:
-    quick: bool = key(default=False)  # tiny budget (tests): 15 steps, fewer cases
-    out: str = key(check=creatable, allowed="a markdown file (its section is rewritten)",
-                   default="docs/results_tracking.md")
-    overwrite: bool = key(default=False)
+class Keys(TrackingKeys):
     tune_pid: bool = key(default=False)  # re-run the PID gain search first
     mpc: bool = key(default=True)  # false: skip the MPC even if it is available
+
 
 def main(argv=None):
     cfg = parse("rq3_tracking.py", Keys, argv, __doc__, lambda c: refuse_committed(c, "out"))

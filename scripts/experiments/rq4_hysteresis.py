@@ -24,7 +24,7 @@ import torch
 from tqdm import tqdm
 
 from hybridrl.cli import run_main
-from hybridrl.cli.args import creatable, key, parse, refuse_committed
+from hybridrl.cli.args import TrackingKeys, key, parse, refuse_committed
 from hybridrl.plant import presets
 from hybridrl.teachers.closedloop import (CONTROLLER_LABELS, make_controller, mpc_available,
                                           run_benchmark, write_markdown_section)
@@ -35,13 +35,10 @@ ALPHAS = (0.985, 0.95, 0.90, 0.85, 0.80)
 
 
 @dataclass
-class Keys:
-    quick: bool = key(default=False)  # tiny budget (tests)
-    out: str = key(check=creatable, allowed="a markdown file (its section is rewritten)",
-                   default="docs/results_tracking.md")
-    overwrite: bool = key(default=False)
+class Keys(TrackingKeys):
     benchmark: str = key(choices=("single_target", "five_leg"), default="single_target")
     mpc: bool = key(default=True)  # false: skip the MPC even if it is available
+
 
 def main(argv=None):
     cfg = parse("rq4_hysteresis.py", Keys, argv, __doc__, lambda c: refuse_committed(c, "out"))
