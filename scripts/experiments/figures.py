@@ -59,7 +59,7 @@ from hybridrl.eval.metrics import wilson_interval  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 # a user's figures go under outputs/ by default; the committed ones in docs/figures/ are drawn
-# by scripts/report.py, which names every --out (hybridrl.report.FIGURES)
+# by scripts/report.py, which names every out= (hybridrl.report.FIGURES)
 FIG_DIR = ROOT / "outputs" / "figures"
 PROG = "figures.py"
 N_COLORS = {2: "#1f77b4", 3: "#d62728", 1: "#2ca02c", 4: "#9467bd", 5: "#8c564b"}

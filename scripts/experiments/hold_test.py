@@ -1,13 +1,13 @@
 """The hold test (paper, Table "Hold test"): MPC regulating at a goal's exact static equilibrium.
 
-For goals binned by holding pressure (30, 50, 70 kPa; ``--per-bin`` goals each, the paper uses
+For goals binned by holding pressure (30, 50, 70 kPa; ``per_bin`` goals each, the paper uses
 3), the arm starts at rest at the goal posture's static equilibrium (``equilibrium_state``) and
 the MPC regulates for 500 steps; *held* means the end effector never leaves 10 mm of the goal.
 Second column: the ring after a 1 mm bellows kick without the outer QP (feedforward torques and
 the holding pressures as P_cmd through the inner loop; the kicked bellows is the one with the
 highest holding pressure): the peak end-effector excursion over 500 steps.
 
-Linear analysis (``linear_loops``, ``summarize_modes``; off with ``--no-modes``): at each goal's
+Linear analysis (``linear_loops``, ``summarize_modes``; off with ``modes=false``): at each goal's
 equilibrium, the bellows mode with the valves closed, the ring loop's poles (inner loop, no outer
 QP) and the poles of the MPC's closed loop (its DARE gain at Ts, the inner loop at dt, lifted
 over Ts): frequency and damping ratio of the least-damped modes and the spectral radius, i.e.
