@@ -7,6 +7,7 @@ file behind and ``resume`` can trust what it finds.
   like ``path``: ``torch.export.save`` names its archive's root folder after the file), then
   ``tmp`` replaces ``path`` (an existing directory is moved aside first and removed after).
 * ``write_json(path, obj)``, ``torch_save_atomic(obj, path)``: the two common cases.
+* ``write_markdown_section(path, key, text)``: one generated block of a markdown file.
 """
 
 from __future__ import annotations
@@ -50,3 +51,17 @@ def torch_save_atomic(obj, path) -> Path:
     import torch
 
     return atomic_write(path, lambda tmp: torch.save(obj, tmp))
+
+
+def write_markdown_section(path, key: str, text: str, title: str | None = None) -> None:
+    """Replace (or append) the block between ``<!-- key:begin -->`` and ``<!-- key:end -->``
+    of the markdown file ``path`` (created with ``# title`` if missing), atomically."""
+    begin, end = f"<!-- {key}:begin -->", f"<!-- {key}:end -->"
+    block = f"{begin}\n{text.rstrip()}\n{end}\n"
+    old = open(path).read() if os.path.exists(path) else (f"# {title}\n\n" if title else "")
+    if begin in old and end in old:
+        a, b = old.index(begin), old.index(end) + len(end)
+        new = old[:a] + block.rstrip("\n") + old[b:]
+    else:
+        new = old.rstrip("\n") + ("\n\n" if old.strip() else "") + block
+    atomic_write(path, lambda tmp: tmp.write_text(new))

@@ -28,6 +28,7 @@ from ..envs.goals import AdmittedGoalSampler, RegionGoalSampler, goal_features  
 from ..eval.protocol import PolicyAdapter, evaluate
 from ..plant.params import ArmParams
 from ..policy import StudentActor, config_hash, export, load_checkpoint, save_checkpoint
+from ..rollout import episodes
 from .fitting import fit_student, hold_weights, new_student, split_by_episode  # noqa: F401
 from .runfiles import read_json, torch_save_atomic, write_json  # noqa: F401
 
@@ -171,41 +172,37 @@ def rollout(env: HybridArmEnv, policy, episodes_offset: int = 0, round_index: in
     noise injection: the demonstrator's clean action stays the label, ``teacher_action``, and
     ``action`` records what the plant received).
     """
-    td = env.reset()
     B = env.batch_size[0]
-    T = max_steps or env.max_steps
-    policy.reset(td)
-    act = policy.act
-    if teacher is not None:
-        teacher.reset(td)
-    alive = torch.ones(B, dtype=torch.bool)
-    steps, total = [], 0
-    outcome = {k: np.zeros(B, dtype=bool) for k in ("settled", "collision", "diverged")}
-    length = np.zeros(B, dtype=np.int64)
-    for t in range(T):
-        a = act(td).to(env.dtype)
+    labels = {}
+
+    def act(td):  # the executed action; the label (teacher or policy) kept for the record
+        a = policy.act(td).to(env.dtype)
         a_t = teacher.act(td).to(env.dtype) if teacher is not None else a
         if teacher is not None and beta > 0:
             use_t = torch.rand(B, generator=rng) < beta
             a = torch.where(use_t.unsqueeze(-1), a_t, a)
         if noise is not None:
             a = noise(a).to(env.dtype)
-        td.set("action", a)
-        out = env.step(td)
-        nxt = out.get("next")
-        rec = transition(td, a, a_t, nxt)
+        labels["a_t"] = a_t
+        return a
+
+    def reset(td):
+        policy.reset(td)
+        if teacher is not None:
+            teacher.reset(td)
+
+    steps, total = [], 0
+    outcome = {k: np.zeros(B, dtype=bool) for k in ("settled", "collision", "diverged")}
+    length = np.zeros(B, dtype=np.int64)
+    for st in episodes(env, act, max_steps, reset=reset, progress=progress):
+        alive, nxt = st.alive, st.next
+        rec = transition(st.td, st.action, labels["a_t"], nxt)
         rec.set("alive", alive.clone())
         steps.append(rec)
         total += int(alive.sum())
         length += alive.numpy()
         for k in outcome:
             outcome[k] |= (alive & nxt.get(k).squeeze(-1)).numpy()
-        alive = alive & ~nxt.get("done").squeeze(-1)
-        if progress is not None:
-            progress(1)
-        if not alive.any():
-            break
-        td = nxt
     traj = torch.stack(steps, 1)  # [B, T']
     Tn = traj.shape[1]
     traj.set(S.EPISODE, (episodes_offset + torch.arange(B)).view(B, 1, 1).expand(B, Tn, 1).clone())

@@ -179,11 +179,11 @@ def teacher_demos(ctx: Context, episodes: int, seed: int, batch: int, progress_d
 def attach_d_hat(ctx: Context, data: TensorDict) -> TensorDict:
     """``data`` (whole episodes in time order, as ``rollout`` returns them) with ``d_hat``
     [M, 2N]: the gated estimator teacher's disturbance estimate at each state
-    (``goal_teacher.estimator_trace``), when the teacher has one (``ctx.estimator``); else
+    (``goal_labeller.estimator_trace``), when the teacher has one (``ctx.estimator``); else
     ``data`` unchanged.  Call before any strided subsampling."""
     if ctx.estimator is None or int(data.batch_size[0]) == 0:
         return data
-    from ..teachers.goal_teacher import estimator_trace
+    from ..teachers.goal_labeller import estimator_trace
 
     x = data.get(S.STATE).double()
     p = ctx.params

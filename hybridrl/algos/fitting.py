@@ -47,7 +47,7 @@ from ..data import schema as S
 from ..layouts import ObsLayout
 from ..policy import StudentActor
 from ..sysinfo import cpu_info
-from .runfiles import torch_save_atomic
+from .runfiles import RunState
 
 PRECISIONS = ("auto", "bf16", "fp32")
 
@@ -278,14 +278,9 @@ def _fit(ctx, cfg, data, tag, seed, select_fn, init, device, precision, epochs, 
     if sched_kind == "cosine":
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(
             opt, T_max=epochs * steps_per_epoch, eta_min=float(f.lr_min))
-    st = {"epoch": 0, "best": None, "best_score": None, "history": []}
-    if ctx.resume and state_path.exists():
-        saved = torch.load(state_path, map_location="cpu", weights_only=True)
-        actor.load_state_dict(saved["actor"])
-        opt.load_state_dict(saved["opt"])
-        if sched is not None and saved.get("sched") is not None:
-            sched.load_state_dict(saved["sched"])
-        st = saved["st"]
+    run_state = RunState(state_path, actor=actor, opt=opt, sched=sched)
+    st, _ = run_state.load({"epoch": 0, "best": None, "best_score": None, "history": []},
+                           ctx.resume)
 
     def val_metrics(model):
         if len(va) == 0:
@@ -345,9 +340,7 @@ def _fit(ctx, cfg, data, tag, seed, select_fn, init, device, precision, epochs, 
         for k, v in rec.items():
             if k != "epoch":
                 ctx.log(f"{tag}/{k}", v, ep + 1)
-        torch_save_atomic({"actor": actor.state_dict(), "opt": opt.state_dict(), "st": st,
-                           "sched": sched.state_dict() if sched is not None else None},
-                          state_path)
+        run_state.save(st)
         bar.update(1)
         bar.set_postfix(val_mse=f"{mse:.4f}")
     bar.close()

@@ -57,3 +57,36 @@ def _json_default(o):
 
 
 torch_save_atomic = files.torch_save_atomic
+
+
+class RunState:
+    """The state file of a resumable loop (a fit's epochs, SAC's batches, TD3+BC's updates):
+    ``st`` (plain numbers, strings, lists, tensors) and the ``state_dict`` of each named part
+    (modules, optimizers, schedulers, agents: anything with ``state_dict`` /
+    ``load_state_dict``; None: absent), written atomically and read back with
+    ``weights_only=True`` (loading never runs code).
+
+        rs = RunState(ck, actor=actor, opt=opt)
+        st, saved = rs.load(st, resume=ctx.resume)   # the parts restored in place
+        ...
+        rs.save(st)                                   # after each completed unit of work
+    """
+
+    def __init__(self, path, **parts):
+        self.path, self.parts = Path(path), parts
+
+    def load(self, st: dict, resume: bool) -> tuple[dict, dict]:
+        """With ``resume`` and a state file: every part's state restored, -> (the saved
+        ``st``, the whole saved dict: extra entries such as ``best_actor``); else (st, {})."""
+        if not (resume and self.path.exists()):
+            return st, {}
+        saved = torch.load(self.path, map_location="cpu", weights_only=True)
+        for name, part in self.parts.items():
+            if part is not None and saved.get(name) is not None:
+                part.load_state_dict(saved[name])
+        return saved["st"], saved
+
+    def save(self, st: dict, **extra) -> None:
+        """Write ``st``, every part's state and ``extra`` (plain data or tensors)."""
+        torch_save_atomic({**{k: (p.state_dict() if p is not None else None)
+                              for k, p in self.parts.items()}, "st": st, **extra}, self.path)

@@ -48,6 +48,7 @@ from ..config import train_config
 from ..data import schema as S
 from ..policy import GOAL_ERROR_DIM, StudentActor, save_checkpoint
 from . import common as C
+from .runfiles import RunState
 from .fitting import autocast, resolve_precision
 
 
@@ -374,12 +375,10 @@ def train_online(cfg, ctx: C.Context, agent: SACAgent, goal_input: GoalInput, rb
     a = cfg.algo
     run_dir = Path(ctx.run_dir)
     ck = run_dir / "checkpoints" / f"{tag}_state.pt"
-    st = {"frames": 0, "updates": 0, "episodes": 0, "batches": 0, "history": []}
-    if ctx.resume and ck.exists():
-        saved = torch.load(ck, map_location="cpu", weights_only=True)
-        agent.actor.load_state_dict(saved["actor"])
-        agent.load_state_dict(saved["agent"])
-        st = saved["st"]
+    run_state = RunState(ck, actor=agent.actor, agent=agent)
+    st, saved = run_state.load({"frames": 0, "updates": 0, "episodes": 0, "batches": 0,
+                                "history": []}, ctx.resume)
+    if saved:
         rb.extend(S.load_dataset(run_dir / "data" / f"{tag}_replay"))
     frames, B = int(a.frames), int(a.envs)
     bs, utd = int(a.batch_size), float(a.utd)
@@ -421,8 +420,7 @@ def train_online(cfg, ctx: C.Context, agent: SACAgent, goal_input: GoalInput, rb
             if isinstance(v, (int, float)):
                 ctx.log(f"{tag}/{key}", v, st["frames"])
         S.save_buffer(rb, run_dir / "data" / f"{tag}_replay")
-        C.torch_save_atomic({"actor": agent.actor.state_dict(), "agent": agent.state_dict(),
-                             "st": st}, ck)
+        run_state.save(st)
         bar.update(n_new)
     bar.close()
     last = st["history"][-1] if st["history"] else {}
@@ -506,11 +504,9 @@ def train_stream(cfg, ctx: C.Context, agent: SACAgent, goal_input: GoalInput, rb
           "wall_s": 0.0, "next_eval": 0, "next_ck": int(cfg.algo.checkpoint_every)}
     keep_best = a.keep_best and int(a.eval_every) > 0
     best = {"state": None}  # the actor at the best learning-curve point (keep_best)
-    if ctx.resume and ck.exists():
-        saved = torch.load(ck, map_location="cpu", weights_only=True)
-        agent.actor.load_state_dict(saved["actor"])
-        agent.load_state_dict(saved["agent"])
-        st = saved["st"]
+    run_state = RunState(ck, actor=agent.actor, agent=agent)
+    st, saved = run_state.load(st, ctx.resume)
+    if saved:
         best["state"] = saved.get("best_actor")
         rb.extend(S.load_dataset(run_dir / "data" / f"{tag}_replay"))
     frames, B = int(a.frames), int(a.envs)
@@ -616,16 +612,14 @@ def train_stream(cfg, ctx: C.Context, agent: SACAgent, goal_input: GoalInput, rb
         if ck_every and st["frames"] >= st["next_ck"] and st["frames"] < frames and len(rb):
             st["next_ck"] = st["frames"] + ck_every
             S.save_buffer(rb, run_dir / "data" / f"{tag}_replay")
-            C.torch_save_atomic({"actor": agent.actor.state_dict(), "agent": agent.state_dict(),
-                                 "st": st, "best_actor": best["state"]}, ck)
+            run_state.save(st, best_actor=best["state"])
             t_last = time.perf_counter()
     bar.close()
     if eval_every:
         evaluate_now()
     if len(rb):
         S.save_buffer(rb, run_dir / "data" / f"{tag}_replay")
-    C.torch_save_atomic({"actor": agent.actor.state_dict(), "agent": agent.state_dict(),
-                         "st": st, "best_actor": best["state"]}, ck)
+    run_state.save(st, best_actor=best["state"])
     if keep_best and best["state"] is not None:
         # the returned (evaluated, exported) actor is the one of the best curve point: the
         # curve's goals come from a training-side seed, never from budget.eval_seeds

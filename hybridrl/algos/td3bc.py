@@ -33,6 +33,7 @@ from ..policy import save_checkpoint
 from . import common as C
 from . import demos as D
 from .fitting import autocast, resolve_precision
+from .runfiles import RunState
 from .sac_her import QNet
 
 
@@ -98,16 +99,12 @@ def run(cfg, ctx: C.Context) -> dict:
         ctx.log("td3bc/eval_success", pt["success"], st["updates"])
         ctx.log("td3bc/eval_collision", pt["collision"], st["updates"])
 
-    def save_state():  # the run state a resume continues from
-        C.torch_save_atomic({"loss": loss.state_dict(), "opt_a": opt_a.state_dict(),
-                             "opt_q": opt_q.state_dict(), "st": st}, ck)
+    run_state = RunState(ck, loss=loss, opt_a=opt_a, opt_q=opt_q)
 
-    if ctx.resume and ck.exists():
-        saved = torch.load(ck, map_location="cpu", weights_only=True)
-        loss.load_state_dict(saved["loss"])
-        opt_a.load_state_dict(saved["opt_a"])
-        opt_q.load_state_dict(saved["opt_q"])
-        st = saved["st"]
+    def save_state():  # the run state a resume continues from
+        run_state.save(st)
+
+    st, _ = run_state.load(st, ctx.resume)
     batch_keys = [S.OBS, S.ACTION, ("next", S.OBS), ("next", S.REWARD), ("next", S.DONE),
                   ("next", S.TERMINATED)]
     flat = data.select(*batch_keys)

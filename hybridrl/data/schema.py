@@ -32,7 +32,7 @@ key                                    shape     meaning
 =====================================  ========  =============================================
 
 Optional (present only where it applies, kept by ``conform``): ``d_hat`` [2N], the estimator
-teacher's disturbance estimate at x_t (N m, N; ``teachers.goal_teacher.estimator_trace``),
+teacher's disturbance estimate at x_t (N m, N; ``teachers.goal_labeller.estimator_trace``),
 which its labels were solved with.
 
 Storage: ``make_buffer`` (TorchRL ``ReplayBuffer`` on ``LazyTensorStorage`` or

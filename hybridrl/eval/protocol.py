@@ -25,6 +25,7 @@ import torch
 
 from ..envs.goal_env import HybridArmEnv
 from ..plant.params import ArmParams
+from ..rollout import episodes as run_episodes
 from .metrics import rate
 
 EVAL_SEEDS = (1000, 2000)
@@ -107,10 +108,6 @@ def evaluate(policy, params: ArmParams, episodes: int = 500, seed: int = 1000,
         B = min(batch, episodes - done_eps)
         env = HybridArmEnv(params, batch_size=B, max_steps=max_steps, goal_sampler=goal_sampler,
                            seed=int(torch.randint(0, 2**62, (1,), generator=gen)), **kw)
-        td = env.reset()
-        policy.reset(td)
-        rec["p_goal"].append(td.get("desired_goal").double().numpy())
-        rec["goal_q"].append(td.get("goal_q").double().numpy())
         alive = torch.ones(B, dtype=torch.bool)
         outcome = torch.full((B,), TIMEOUT, dtype=torch.long)
         settle_step = torch.full((B,), -1, dtype=torch.long)
@@ -121,16 +118,29 @@ def evaluate(policy, params: ArmParams, episodes: int = 500, seed: int = 1000,
         non_any = torch.zeros(B, dtype=torch.bool)
         gap_sum = torch.zeros(B, dtype=torch.float64)
         gap_n = torch.zeros(B, dtype=torch.float64)
-        x_final = td.get("state").double().clone()
-        for t in range(max_steps):
+        start = {}
+
+        def reset(td):
+            policy.reset(td)
+            start["td"] = td
+
+        def act(td):
             a = policy.act(td)
-            if label_fn is not None:
+            if label_fn is not None:  # the teacher's action at the policy's own state
                 a_star = label_fn(td)
                 g = (a.double() - a_star.double()).norm(dim=-1)
-                gap_sum += torch.where(alive, g, torch.zeros_like(g))
-                gap_n += alive.double()
-            td.set("action", a.to(env.dtype))
-            out = env.step(td).get("next")
+                gap_sum.add_(torch.where(alive, g, torch.zeros_like(g)))
+                gap_n.add_(alive.double())
+            return a
+
+        x_final = None
+        for st in run_episodes(env, act, max_steps, reset=reset, progress=progress):
+            if x_final is None:
+                td0 = start["td"]
+                rec["p_goal"].append(td0.get("desired_goal").double().numpy())
+                rec["goal_q"].append(td0.get("goal_q").double().numpy())
+                x_final = td0.get("state").double().clone()
+            t, out = st.t, st.next
             d = out.get("dist").squeeze(-1).double()
             settled = out.get("settled").squeeze(-1)
             coll = out.get("collision").squeeze(-1)
@@ -148,12 +158,7 @@ def evaluate(policy, params: ArmParams, episodes: int = 500, seed: int = 1000,
             outcome = torch.where(ended, code, outcome)
             settle_step = torch.where(alive & settled, torch.full_like(settle_step, t + 1),
                                       settle_step)
-            alive &= ~ended
-            if progress is not None:
-                progress(1)
-            if not alive.any():
-                break
-            td = out
+            alive &= ~ended  # as the engine's mask: an episode ends when it is done
         rec["outcome"].append(outcome.numpy())
         rec["settle_step"].append(settle_step.numpy())
         rec["final_dist"].append(final.numpy())
