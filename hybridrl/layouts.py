@@ -62,24 +62,26 @@ class _SegmentLayout:
     def width(self) -> int:
         return len(self.FIELDS) * self.n
 
-    def _of(self, *fields: str) -> list[int]:
+    def indices(self, *fields: str) -> list[int]:
+        """The positions of ``fields`` in every segment, segment by segment
+        (``indices("L", "L_dot", "P")``: each bellows' length, rate and pressure)."""
         k = [self.FIELDS.index(f) for f in fields]
         return [len(self.FIELDS) * i + j for i in range(self.n) for j in k]
 
     def __getattr__(self, name: str):  # theta, L, ...: the field's index in every segment
         if name in type(self).FIELDS:
-            return self._of(name)
+            return self.indices(name)
         raise AttributeError(name)
 
     @cached_property
     def q(self) -> list[int]:
         """[theta_0, L_0, theta_1, L_1, ...]: q [2N] in the generalized coordinates' order."""
-        return self._of("theta", "L")
+        return self.indices("theta", "L")
 
     @cached_property
     def qd(self) -> list[int]:
         """[theta_dot_0, L_dot_0, ...]: q' [2N]."""
-        return self._of("theta_dot", "L_dot")
+        return self.indices("theta_dot", "L_dot")
 
     def strided(self, name: str) -> slice:
         """One field of every segment as a strided slice (``x[..., lay.strided("P")]``: a view,
@@ -108,7 +110,7 @@ class StateLayout(_SegmentLayout):
     @cached_property
     def slow(self) -> list[int]:
         """x_slow [4N] inside x: per segment [theta, theta_dot, L, L_dot]."""
-        return self._of(*SLOW_FIELDS)
+        return self.indices(*SLOW_FIELDS)
 
 
 @dataclass(frozen=True)

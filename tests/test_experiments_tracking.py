@@ -8,8 +8,9 @@ import torch
 from hybridrl.plant import presets
 from hybridrl.plant.dynamics import split_state
 from hybridrl.plant.linearize import equilibrium_state
-from hybridrl.teachers.closedloop import (make_controller, run_closed_loop, tracking_metrics,
-                                          write_markdown_section)
+from hybridrl.files import write_markdown_section
+from hybridrl.teachers.benchmarks import make_benchmark_controller
+from hybridrl.teachers.closedloop import run_closed_loop, tracking_metrics
 from hybridrl.teachers.perturb import perturbed
 from hybridrl.teachers.references import check_feasible, home, reference, waypoints
 from scriptload import load_script
@@ -52,14 +53,14 @@ def test_ideal_loop_sets_pressure_and_counts_collisions():
     q_d = reference(P3, "single_target")
     res = {}
     for loop in ("modeled", "ideal"):
-        out = run_closed_loop(make_controller("lqr", P3, pressure_loop=loop), P3, x0, q_d, 30)
+        out = run_closed_loop(make_benchmark_controller("lqr", P3, pressure_loop=loop), P3, x0, q_d, 30)
         assert out["x"].shape == (31, 1, 18) and out["P_cmd"].shape == (30, 1, 3)
         res[loop] = tracking_metrics(P3, out)["rms_P_err"].max().item()
     assert res["ideal"] < 0.5 * res["modeled"]
     # a reference driven into the pitch joint's touching angle collides and is counted
     bad = home(P3).clone()
     bad[2] = 2.2
-    out = run_closed_loop(make_controller("lqr", P3), P3, x0, bad.expand(120, -1), 120)
+    out = run_closed_loop(make_benchmark_controller("lqr", P3), P3, x0, bad.expand(120, -1), 120)
     assert out["colliding_steps"][0] > 0
 
 

@@ -4,7 +4,9 @@
 controller's raw input.  With an ideal pressure loop (``pressure_loop_ideal=True`` or the
 controller's ``pressure_loop.ideal``) the plant's P is set to the controller's ``last_P_cmd``
 before each step (the IdealLoop contract of ``pressure.py``).  The plant parameters may differ
-from the controller's model (perturbations).
+from the controller's model (perturbations).  ``tracking_metrics`` turns a run into RMS
+errors.  The tracking benchmarks built on it (the paper's controllers by name, one benchmark
+run) are ``benchmarks``; the goal teacher's controller is ``goal_teacher.make_controller``.
 """
 
 from __future__ import annotations
@@ -114,21 +116,3 @@ def tracking_metrics(p: ArmParams, out: dict, skip: int = 0) -> dict:
 # ---------------------------------------------------------------------------------------------
 # experiment helpers (used by scripts/experiments/rq*.py)
 # ---------------------------------------------------------------------------------------------
-
-
-# the tracking benchmarks' controllers and runs live in ``benchmarks`` and the markdown
-# section writer in ``hybridrl.files``; their names stay importable from here (the experiment
-# scripts), resolved on first use (``benchmarks`` imports this module)
-_MOVED = {"CONTROLLER_LABELS": "benchmarks", "make_controller": "benchmarks",
-          "make_benchmark_controller": "benchmarks", "mpc_available": "benchmarks",
-          "run_benchmark": "benchmarks", "write_markdown_section": "files"}
-
-
-def __getattr__(name: str):
-    if name in _MOVED:
-        import importlib
-
-        mod = importlib.import_module(("hybridrl." if _MOVED[name] == "files"
-                                       else "hybridrl.teachers.") + _MOVED[name])
-        return getattr(mod, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

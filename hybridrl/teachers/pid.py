@@ -47,7 +47,7 @@ PID_GAINS = {"kp_th": (3.0, 10.0, 3.0), "ki_th": (1.0, 5.0, 5.0), "kd_th": (0.03
              "kp_L": (1e6, 1e6, 1e6), "ki_L": (1e8, 1e8, 1e8), "kd_L": (1e4, 1e4, 1e4)}
 TUNE_BASE = {"kp_th": 2.0, "ki_th": 2.0, "kd_th": 0.02, "kp_L": 1e6, "ki_L": 1e7, "kd_L": 1e3}
 PID_TUNING = """\
-Procedure (re-run: python scripts/experiments/rq3_tracking.py --tune-pid): tune_pid on the
+Procedure (re-run: python scripts/experiments/rq3_tracking.py tune_pid=true overwrite=true): tune_pid on the
 single-target benchmark at N = 3, nominal plant, deterministic (no noise, no seed needed), the
 full 500 steps, starting from kp_th = 2, ki_th = 2, kd_th = 0.02, kp_L = 1e6, ki_L = 1e7,
 kd_L = 1e3.  Stage 1 (joints): kp_th in {1, 3, 10, 30} x kd_th in {0.003, 0.01, 0.03, 0.1} x

@@ -368,38 +368,34 @@ def rollout(policy, p, seed: int, task: str = "raw", env_kwargs: dict | None = N
     seed ``seed``: {"q": [T+1, 2N], "p_ee": [T+1, 3], "p_goal": [3], "outcome", "steps",
     "final_dist_mm"} (numpy, float64)."""
     import torch
-    from torchrl.envs.utils import step_mdp
 
     from hybridrl.envs.goal_env import HybridArmEnv
     from hybridrl.envs.goals import GOAL_SAMPLERS
+    from hybridrl.rollout import episodes
 
     if task not in GOAL_SAMPLERS:
         raise ValueError(f"task={task!r}; allowed: {sorted(GOAL_SAMPLERS)}")
     env = HybridArmEnv(p, batch_size=1, max_steps=max_steps, seed=int(seed),
                        goal_sampler=GOAL_SAMPLERS[task](p), **(env_kwargs or {}))
-    td = env.reset()
 
     def q_of(x):  # state [1, 6N] -> q [2N] = [theta_i, L_i]
-        return x[0].unflatten(-1, (p.n, 6))[:, [0, 2]].flatten().double().numpy()
+        return env.state_layout.take(x, "q")[0].double().numpy()
 
-    qs = [q_of(td["state"])]
-    ee = [td["achieved_goal"][0].double().numpy()]
-    outcome = "timeout"
-    with torch.no_grad():
-        for _ in range(max_steps):
-            td.set("action", torch.as_tensor(policy(td["observation"])).to(env.dtype))
-            td = env.step(td)
-            nxt = td["next"]
-            qs.append(q_of(nxt["state"]))
-            ee.append(nxt["achieved_goal"][0].double().numpy())
-            if bool(nxt["done"].any()):
-                for flag in ("settled", "collision", "diverged"):
-                    if bool(nxt[flag].any()):
-                        outcome = flag
-                        break
-                break
-            td = step_mdp(td)
-    p_goal = td["next"]["desired_goal"][0].double().numpy()
+    qs, ee, outcome = [], [], "timeout"
+
+    def start(td):
+        qs.append(q_of(td["state"]))
+        ee.append(td["achieved_goal"][0].double().numpy())
+
+    for st in episodes(env, lambda td: torch.as_tensor(policy(td["observation"])), max_steps,
+                       reset=start):
+        nxt = st.next
+        qs.append(q_of(nxt["state"]))
+        ee.append(nxt["achieved_goal"][0].double().numpy())
+        if bool(nxt["done"].any()):
+            outcome = next((f for f in ("settled", "collision", "diverged")
+                            if bool(nxt[f].any())), outcome)
+    p_goal = nxt["desired_goal"][0].double().numpy()
     return {"q": np.stack(qs), "p_ee": np.stack(ee), "p_goal": p_goal, "outcome": outcome,
             "steps": len(qs) - 1, "final_dist_mm": float(1e3 * np.linalg.norm(ee[-1] - p_goal))}
 

@@ -35,6 +35,7 @@ from tqdm import tqdm
 
 from hybridrl.cli import run_main
 from hybridrl.cli.args import arm, arm_n, creatable, key, parse, refuse_committed
+from hybridrl.layouts import StateLayout
 from hybridrl.plant import collision_report, forward_kinematics, mass_matrix, presets, step
 from hybridrl.plant.chamber import feedback_linearizing_flow
 from hybridrl.plant.linearize import (discretize, equilibrium_state, holding_inputs,
@@ -74,7 +75,7 @@ def hold(p, q, steps: int, tol: float):
     peak = torch.zeros(q.shape[0], dtype=torch.float64)
     for _ in range(steps):
         x = step(p, x, mpc.act(x, q))
-        d = (forward_kinematics(p, x.unflatten(-1, (p.n, 6))[..., [0, 2]].flatten(-2)) - goal).norm(dim=-1)
+        d = (forward_kinematics(p, StateLayout(p.n).take(x, "q")) - goal).norm(dim=-1)
         peak = torch.maximum(peak, d)
     return peak < tol, 1e3 * peak, mpc.n_failures
 
@@ -91,18 +92,18 @@ def ring(p, q, steps: int, kick: float = 1e-3, omega: float = 20.0, zeta: float 
     tau0, P0 = holding_inputs(p, q)
     goal = forward_kinematics(p, q)
     k = P0.argmax(-1)
-    s = x.unflatten(-1, (p.n, 6)).clone()
+    s = StateLayout(p.n).segments(x).clone()
     rows = torch.arange(q.shape[0])
     L = s[rows, k, 2]
     s[rows, k, 2] = torch.where(L + kick <= p.L_max, L + kick, L - kick)  # kick into the box
     x = s.flatten(-2)
     peak = torch.zeros(q.shape[0], dtype=torch.float64)
     for _ in range(steps):
-        s = x.unflatten(-1, (p.n, 6))
+        s = StateLayout(p.n).segments(x)
         mdot = feedback_linearizing_flow(p, s[..., 2], s[..., 3], s[..., 4], P0)
         tau = tau0 - kp * (s[..., 0] - q[..., 0::2]) - kd * s[..., 1]
         x = step(p, x, torch.stack([tau, mdot], -1).flatten(-2))
-        d = (forward_kinematics(p, x.unflatten(-1, (p.n, 6))[..., [0, 2]].flatten(-2)) - goal).norm(dim=-1)
+        d = (forward_kinematics(p, StateLayout(p.n).take(x, "q")) - goal).norm(dim=-1)
         peak = torch.maximum(peak, d)
     return 1e3 * peak
 
@@ -158,20 +159,20 @@ def linear_loops(p, q, omega: float = 20.0, zeta: float = 1.0, lambda_P: float =
     Ad, Bd = (t.numpy() for t in discretize(A, B, dt))
 
     def flow(x, P_cmd):
-        s = x.unflatten(-1, (n, 6))
+        s = StateLayout(n).segments(x)
         return feedback_linearizing_flow(p, s[..., 2], s[..., 3], s[..., 4], P_cmd, lambda_P)
 
     F_x, F_c = (t.numpy() for t in torch.func.jacrev(flow, argnums=(0, 1))(x0, P0))
     B_tau, B_m = Bd[:, 0::2], Bd[:, 1::2]
     Phi_in = Ad + B_m @ F_x
     G_tau, G_P = B_tau, B_m @ F_c
-    bell = [6 * i + k for i in range(n) for k in (2, 3, 4)]  # the bellows' L, L', P
+    bell = StateLayout(n).indices("L", "L_dot", "P")  # the bellows' L, L', P
     # ring: joint PD scaled by M_ii (as ``ring``)
     Mii = torch.diagonal(mass_matrix(p, qd), dim1=-2, dim2=-1)[0::2].numpy()
     Kr = np.zeros((n, p.nx))
-    for i in range(n):
-        Kr[i, 6 * i] = omega**2 * Mii[i]
-        Kr[i, 6 * i + 1] = 2 * zeta * omega * Mii[i]
+    lay = StateLayout(n)
+    Kr[range(n), lay.theta] = omega**2 * Mii
+    Kr[range(n), lay.theta_dot] = 2 * zeta * omega * Mii
     Phi_ring = Phi_in - G_tau @ Kr
     lam, W = np.linalg.eig(Phi_ring)
     ring_modes = _modes(lam, dt, W, bell)

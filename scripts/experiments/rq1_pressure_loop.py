@@ -25,8 +25,9 @@ from tqdm import tqdm
 from hybridrl.cli import run_main
 from hybridrl.cli.args import TrackingKeys, key, parse, refuse_committed
 from hybridrl.plant import presets
-from hybridrl.teachers.closedloop import (CONTROLLER_LABELS, make_controller, mpc_available,
-                                          run_benchmark, write_markdown_section)
+from hybridrl.files import write_markdown_section
+from hybridrl.teachers.benchmarks import (CONTROLLER_LABELS, make_benchmark_controller,
+                                          mpc_available, run_benchmark)
 from hybridrl.teachers.references import reference
 
 LOOPS = ("modeled", "naive_pi", "ideal")
@@ -55,7 +56,7 @@ def main(argv=None):
     with tqdm(total=total, desc="rq1", unit="step") as bar:
         for b in benches:
             for loop in LOOPS:
-                ctrl = make_controller(outer, p, pressure_loop=loop)
+                ctrl = make_benchmark_controller(outer, p, pressure_loop=loop)
                 res[f"{b}|{loop}"] = run_benchmark(ctrl, p, b, steps, lambda: bar.update(1))
     wall = time.perf_counter() - t0
     cmd = "python scripts/experiments/rq1_pressure_loop.py" + (" quick=true" if a.quick else "")

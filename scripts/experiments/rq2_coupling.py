@@ -55,7 +55,8 @@ from hybridrl.plant import presets
 from hybridrl.plant.dynamics import split_state
 from hybridrl.plant.kinematics import collision_report, joint_limits
 from hybridrl.plant.linearize import equilibrium_state
-from hybridrl.teachers.closedloop import make_controller, run_closed_loop
+from hybridrl.teachers.benchmarks import make_benchmark_controller
+from hybridrl.teachers.closedloop import run_closed_loop
 from hybridrl.teachers.references import BENCHMARKS, DT, home, reference, waypoints
 
 # The paper's RQ2 figures (coupled-hybrid-arm.tex, "The pitch joint switches the coupling",
@@ -129,7 +130,7 @@ def closed_loop_share(p, name: str, controller: str = "lqr") -> dict:
     q_d, qd_d = reference_velocity(p, name)
     with tqdm(total=q_d.shape[0], desc=f"N={p.n} {controller} {name}", unit="step",
               leave=False) as bar:
-        out = run_closed_loop(make_controller(controller, p), p, x0, q_d, q_d.shape[0],
+        out = run_closed_loop(make_benchmark_controller(controller, p), p, x0, q_d, q_d.shape[0],
                               progress=lambda: bar.update(1))
     q, qd, _, _ = split_state(p, out["x"][1:, 0])
     s = K.coriolis_share(p, q, qd).max(-1).values

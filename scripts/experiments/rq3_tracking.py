@@ -29,9 +29,10 @@ from hybridrl.cli.args import TrackingKeys, key, parse, refuse_committed
 from hybridrl.plant import presets
 from hybridrl.plant.linearize import equilibrium_state
 from hybridrl.teachers import pid as pid_mod
-from hybridrl.teachers.closedloop import (CONTROLLER_LABELS, make_controller, mpc_available,
-                                          run_benchmark, run_closed_loop, tracking_metrics,
-                                          write_markdown_section)
+from hybridrl.files import write_markdown_section
+from hybridrl.teachers.benchmarks import (CONTROLLER_LABELS, make_benchmark_controller,
+                                          mpc_available, run_benchmark)
+from hybridrl.teachers.closedloop import run_closed_loop, tracking_metrics
 from hybridrl.teachers.perturb import perturbed
 from hybridrl.teachers.references import home, reference
 
@@ -100,13 +101,13 @@ def main(argv=None):
         res = {"single_target": {}, "five_leg": {}, "payload": {}, "mass_1.4": {}}
         for nm in names:
             for bench in ("single_target", "five_leg"):
-                res[bench][nm] = run_benchmark(make_controller(nm, p), p, bench, steps, prog)
+                res[bench][nm] = run_benchmark(make_benchmark_controller(nm, p), p, bench, steps, prog)
             p_mass = perturbed(p, "mass_scale", 1.4)
-            res["mass_1.4"][nm] = run_benchmark(make_controller(nm, p), p_mass, "single_target",
+            res["mass_1.4"][nm] = run_benchmark(make_benchmark_controller(nm, p), p_mass, "single_target",
                                                 steps, prog)
             for m in payloads:
                 for est in (False, True):
-                    r = run_benchmark(make_controller(nm, p, estimator=est),
+                    r = run_benchmark(make_benchmark_controller(nm, p, estimator=est),
                                       perturbed(p, "payload", m), "single_target", steps, prog)
                     res["payload"][f"{nm}|{m}|{est}"] = r
     wall = time.perf_counter() - t_start

@@ -26,8 +26,9 @@ from tqdm import tqdm
 from hybridrl.cli import run_main
 from hybridrl.cli.args import TrackingKeys, key, parse, refuse_committed
 from hybridrl.plant import presets
-from hybridrl.teachers.closedloop import (CONTROLLER_LABELS, make_controller, mpc_available,
-                                          run_benchmark, write_markdown_section)
+from hybridrl.files import write_markdown_section
+from hybridrl.teachers.benchmarks import (CONTROLLER_LABELS, make_benchmark_controller,
+                                          mpc_available, run_benchmark)
 from hybridrl.teachers.perturb import perturbed
 from hybridrl.teachers.references import reference
 
@@ -58,7 +59,7 @@ def main(argv=None):
             for al in alphas:
                 p = perturbed(p0, "alpha", al)
                 for comp in (False, True):
-                    r = run_benchmark(make_controller(nm, p, hysteresis_comp=comp), p, a.benchmark,
+                    r = run_benchmark(make_benchmark_controller(nm, p, hysteresis_comp=comp), p, a.benchmark,
                                       steps, lambda: bar.update(1))
                     r["mean_L_mm"] = sum(r["rms_L_mm"]) / len(r["rms_L_mm"])
                     res[f"{nm}|{al}|{comp}"] = r
