@@ -24,6 +24,7 @@ from ..policy import load_checkpoint, save_checkpoint
 from . import common as C
 from . import demos as D
 from ..config import train_config
+from ..seeds import derive
 
 
 def demonstrations(cfg, ctx: C.Context) -> tuple:
@@ -119,7 +120,7 @@ def run(cfg, ctx: C.Context) -> dict:
         actor, saved = load_checkpoint(ck)
         info = saved["info"]
     else:
-        sel = C.selection_fn(ctx, cfg, 90_000 + int(cfg.seed)) \
+        sel = C.selection_fn(ctx, cfg, derive("selection", cfg.seed)) \
             if cfg.fit.select == "success" else None
         actor, info = C.fit_student(ctx, cfg, data, "bc", int(cfg.seed), sel)
         save_checkpoint(actor, ck, {"info": info})

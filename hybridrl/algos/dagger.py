@@ -34,6 +34,7 @@ import torch
 
 from ..data import schema as S
 from ..config import train_config
+from ..seeds import derive
 from ..policy import load_checkpoint, save_checkpoint
 from . import bc
 from . import common as C
@@ -66,7 +67,7 @@ def collect_round(cfg, ctx: C.Context, actor, k: int, episode_offset: int) -> tu
     episodes, batch = int(b.dagger_episodes), int(b.rollout_batch)
     sampler, hard = round_sampler(cfg, ctx, k)
     beta = beta_for(cfg, k)
-    rng = torch.Generator().manual_seed(int(cfg.seed) * 31 + k)
+    rng = torch.Generator().manual_seed(derive("dagger_mix", cfg.seed, k))
     parts, done, j = [], 0, 0
     out = {"settled": 0, "collision": 0}
     bar = ctx.progress(f"round {k} rollouts", episodes)
@@ -74,7 +75,7 @@ def collect_round(cfg, ctx: C.Context, actor, k: int, episode_offset: int) -> tu
     while done < episodes:
         B = min(batch, episodes - done)
         _, plant = ctx.plant(j)
-        env = ctx.make_env(B, int(cfg.seed) * 104_729 + 1000 * k + j, goal_sampler=sampler,
+        env = ctx.make_env(B, derive("dagger_env", cfg.seed, k, j), goal_sampler=sampler,
                            plant=plant)
         teacher = ctx.make_teacher() if beta > 0 else None
         ro = C.rollout(env, C.student_policy(actor), episodes_offset=episode_offset + done,
@@ -118,7 +119,7 @@ def run(cfg, ctx: C.Context) -> dict:
     state = C.read_json(state_path) if ctx.resume else None
     state = state or {"completed": -1, "rounds": [], "best": None, "best_success": None,
                       "stopped": False}
-    eval_seed = 90_000 + seed
+    eval_seed = derive("selection", seed)
     sel = C.selection_fn(ctx, cfg, eval_seed)
     parts = []
 
@@ -163,7 +164,8 @@ def run(cfg, ctx: C.Context) -> dict:
         init = None
         if k > 0 and cfg.fit.warm_start:
             init, _ = load_checkpoint(run_dir / "checkpoints" / f"round_{state['best']}.pt")
-        actor, info = C.fit_student(ctx, cfg, agg, tag, seed + k, select_fn, init=init)
+        actor, info = C.fit_student(ctx, cfg, agg, tag, derive("dagger_fit", seed, k), select_fn,
+                                     init=init)
         ev = C.eval_student(ctx, actor, int(cfg.budget.round_eval_episodes), eval_seed,
                             goal_sampler=C.AdmittedGoalSampler(ctx.goal_sampler,
                                                                ctx.teacher().canonicalize))

@@ -26,6 +26,7 @@ import torch
 from tensordict import TensorDict
 
 from ..data import schema as S
+from ..seeds import derive
 from ..layouts import StateLayout
 from .common import AdmittedGoalSampler, Context, rollout
 
@@ -130,7 +131,7 @@ def teacher_demos(ctx: Context, episodes: int, seed: int, batch: int, progress_d
                          "(teacher.estimator=true): use relabel")
     sampler = AdmittedGoalSampler(ctx.goal_sampler, ctx.teacher().canonicalize)
     parts, stats = [], {"episodes": 0, "settled": 0, "collision": 0, "transitions": 0}
-    g = torch.Generator().manual_seed(int(seed) * 7_717 + 11)
+    g = torch.Generator().manual_seed(derive("demo_noise", seed))
     if jacobian and not fresh:
         raise ValueError("algo.label_jacobian=true needs algo.demo_labels=fresh or relabel")
     fresh_pol = FreshTeacher(ctx.labeller, jacobian) if fresh else None
@@ -140,7 +141,7 @@ def teacher_demos(ctx: Context, episodes: int, seed: int, batch: int, progress_d
     while done < episodes:
         B = min(batch, episodes - done)
         name, plant = ctx.plant(k)
-        env = ctx.make_env(B, seed * 7919 + k, goal_sampler=sampler, plant=plant)
+        env = ctx.make_env(B, derive("demo_env", seed, k), goal_sampler=sampler, plant=plant)
         pol = fresh_pol if fresh else ctx.make_teacher()
         ro = rollout(env, pol, episodes_offset=episode_offset + done, round_index=0,
                      noise=DartNoise(noise, B, g) if noise else None, max_steps=max_steps)

@@ -44,6 +44,7 @@ from tensordict import TensorDict
 
 from ..config import train_config
 from ..data import schema as S
+from ..seeds import derive
 from ..layouts import ObsLayout
 from ..policy import StudentActor
 from ..sysinfo import cpu_info
@@ -297,7 +298,7 @@ def _fit(ctx, cfg, data, tag, seed, select_fn, init, device, precision, epochs, 
     bar.update(st["epoch"])
     t_train, n_train = 0.0, 0
     for ep in range(st["epoch"], epochs):
-        g = torch.Generator().manual_seed(int(seed) * 100_003 + ep)
+        g = torch.Generator().manual_seed(derive("fit_epoch", seed, ep))
         perm = tr[torch.randperm(len(tr), generator=g).to(device)]
         actor.train()
         tot = torch.zeros((), device=device)

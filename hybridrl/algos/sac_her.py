@@ -46,6 +46,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 
 from ..config import train_config
 from ..data import schema as S
+from ..seeds import derive
 from ..policy import GOAL_ERROR_DIM, StudentActor, save_checkpoint
 from . import common as C
 from .runfiles import RunState
@@ -382,13 +383,13 @@ def train_online(cfg, ctx: C.Context, agent: SACAgent, goal_input: GoalInput, rb
         rb.extend(S.load_dataset(run_dir / "data" / f"{tag}_replay"))
     frames, B = int(a.frames), int(a.envs)
     bs, utd = int(a.batch_size), float(a.utd)
-    gen = torch.Generator().manual_seed(int(cfg.seed) * 13 + 1)
-    torch.manual_seed(int(cfg.seed) + st["batches"])
+    gen = torch.Generator().manual_seed(derive("sac_explore", cfg.seed))
+    torch.manual_seed(derive("sac_torch", cfg.seed, st["batches"]))
     bar = ctx.progress(f"{tag} frames", frames)
     bar.update(st["frames"])
     while st["frames"] < frames:
         k = st["batches"]
-        env = ctx.make_env(B, int(cfg.seed) * 7_777 + k)
+        env = ctx.make_env(B, derive("sac_env", cfg.seed, k))
         pol = ExplorePolicy(agent.actor, goal_input, st["frames"] < random_frames, gen)
         ro = C.rollout(env, pol, episodes_offset=st["episodes"], round_index=-1)
         data = store_episodes(rb, env, goal_input, ro.data)
@@ -514,9 +515,9 @@ def train_stream(cfg, ctx: C.Context, agent: SACAgent, goal_input: GoalInput, rb
     flush_every, eval_every = int(a.flush_every), int(a.eval_every)
     ck_every = int(a.checkpoint_every)
     precision = resolve_precision(a.precision, torch.device("cpu"))
-    gen = torch.Generator().manual_seed(int(cfg.seed) * 13 + 1 + st["frames"])
-    torch.manual_seed(int(cfg.seed) + st["frames"])
-    env = ctx.make_env(B, int(cfg.seed) * 7_777 + st["episodes"])
+    gen = torch.Generator().manual_seed(derive("sac_explore", cfg.seed, st["frames"]))
+    torch.manual_seed(derive("sac_torch", cfg.seed, st["frames"]))
+    env = ctx.make_env(B, derive("sac_env", cfg.seed, st["episodes"]))
     td = env.reset()
     # desynchronize the envs' first episodes (their step counters start spread over
     # [0, max_steps)), so that truncations, and the buffer's inflow, do not come in bursts

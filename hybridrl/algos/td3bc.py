@@ -29,6 +29,7 @@ from torchrl.objectives import SoftUpdate, TD3BCLoss
 
 from ..config import train_config
 from ..data import schema as S
+from ..seeds import derive
 from ..policy import save_checkpoint
 from . import common as C
 from . import demos as D
@@ -118,7 +119,7 @@ def run(cfg, ctx: C.Context) -> dict:
         if eval_every and (not st["curve"] or st["updates"] - st["curve"][-1]["updates"]
                            >= eval_every):
             evaluate_now()
-        g = torch.Generator().manual_seed(int(cfg.seed) * 7 + st["updates"])
+        g = torch.Generator().manual_seed(derive("td3bc_batch", cfg.seed, st["updates"]))
         block = []
         n_block = min(every, U - st["updates"])
         if eval_every:  # blocks end at the curve's points

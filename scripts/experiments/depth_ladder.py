@@ -33,6 +33,7 @@ from hybridrl.data import schema as S
 from hybridrl.eval.protocol import pooled
 from hybridrl.pipeline import build_context
 from hybridrl.policy import save_checkpoint
+from hybridrl.seeds import derive
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -82,7 +83,7 @@ def main(argv=None):
         ctx = build_context(cfg, work)
         t0 = time.perf_counter()
         # the run's selection rule, closed-loop selection included (on DAgger's held-out seed)
-        sel = (selection_fn(ctx, cfg, 90_000 + int(cfg["seed"]))
+        sel = (selection_fn(ctx, cfg, derive("selection", cfg["seed"]))
                if cfg["fit"]["select"] == "success" else None)
         actor, info = fit_student(ctx, cfg, data, f"depth{depth}", int(cfg["seed"]), sel)
         t_fit = time.perf_counter() - t0
