@@ -61,6 +61,9 @@ def load(cfg: dict):
         return load_policy(path, threads=int(cfg["threads"]))
     except FileNotFoundError as err:  # e.g. the export a .json sidecar points to
         raise ConfigError(f"policy={str(path)!r}: {err}") from None
+    except ImportError as err:  # a runtime the file needs is not installed
+        raise ConfigError(f"policy={str(path)!r}: needs the module {err.name!r}, not installed "
+                          "here (pip install onnxruntime)") from None
     except _load_errors() as err:
         first = (str(err).strip().splitlines() or [type(err).__name__])[0]
         raise ConfigError(f"policy={str(path)!r}: not a readable exported policy "

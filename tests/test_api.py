@@ -139,3 +139,19 @@ def test_train_help_lists_every_key_with_its_default_and_type(capsys):
         assert re.search(rf"^  {re.escape(path)}=", out, re.M), path
     assert re.search(r"^  algo.her_ratio=0.8 +a number in \[0, 1\]$", out, re.M), out
     assert "  algo=bc | dagger | sac_finetune | sac_her | td3bc" in out
+
+
+def test_a_missing_runtime_is_one_line_naming_the_module(monkeypatch):
+    """An install without the runtime an export needs: a ConfigError naming the policy and the
+    module (evaluate.py prints it as its one line), not an ImportError's traceback."""
+    import hybridrl.policy
+    from hybridrl.config import ConfigError
+    from hybridrl.evaluation import load
+
+    def no_ort(*a, **k):
+        raise ModuleNotFoundError("No module named 'onnxruntime'", name="onnxruntime")
+
+    monkeypatch.setattr(hybridrl.policy, "load_policy", no_ort)
+    path = str(ROOT / "models" / "n2_dagger_student_small.onnx")
+    with pytest.raises(ConfigError, match=r"policy=.*n2_dagger_student_small.onnx.*'onnxruntime'"):
+        load({"policy": path, "threads": 1})
