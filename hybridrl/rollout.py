@@ -7,7 +7,9 @@ evaluation protocol (``eval.protocol.evaluate``) and the figures' trajectories.
         step.t, step.td, step.action, step.next, step.alive   # what the consumer records
 
 ``act(td) -> action [B, 2N]`` computes the batch's action from the env's tensordict ``td`` (a
-protocol policy's ``act``, possibly mixed with a teacher's or with noise by the caller); the
+protocol policy's ``act``, possibly mixed with a teacher's or with noise by the caller), or
+``act`` is a TorchRL policy module (a ``TensorDictModule``, ``ProbabilisticActor``: whatever
+writes ``action`` into the tensordict it is given; it sees a shallow copy); the
 engine casts it to the env's dtype, steps the env and yields a :class:`Step`.  ``alive`` [B] is
 the mask of the episodes still running *before* this step (an episode's last transition is the
 step whose ``next["done"]`` is set; the env keeps stepping ended episodes in lock-step, their
@@ -29,6 +31,7 @@ from typing import Callable, Iterator
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 
 
 @dataclass
@@ -51,6 +54,11 @@ def episodes(env, act: Callable, max_steps: int | None = None, reset: Callable |
     docstring).  reset: ``reset(td)`` called on the reset tensordict first (a policy's
     ``reset``: goal canonicalization, a carry); progress: ``progress(1)`` after each step.
     max_steps: default the env's."""
+    if isinstance(act, TensorDictModuleBase):  # a TorchRL policy: its "action" entry
+        module = act
+
+        def act(td):
+            return module(td.copy()).get("action")
     td = env.reset()
     if reset is not None:
         reset(td)
