@@ -77,7 +77,7 @@ def test_teacher_config_reads_yaml_and_checks_keys():
     cfg = rob.teacher_config(["ik_starts=yaw", "estimator=true", "gate_radius=0.02"])
     assert cfg["name"] == "mpc" and cfg["estimator"] is True and cfg["gate_radius"] == 0.02
     assert "supported_n" not in cfg and cfg["ik_starts"] == "yaw"
-    with pytest.raises(ValueError, match="unknown teacher key"):
+    with pytest.raises(ValueError, match="teacher.horizn: unknown key"):
         rob.teacher_config(["horizn=10"])
     # the paper's MPC (no disturbance observer) for comparison runs
     assert rob.teacher_config(["observer=false"])["observer"] is False

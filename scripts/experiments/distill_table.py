@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from hybridrl.cli import run_main
 from hybridrl.cli.args import creatable, existing_file, key, parse, refuse_committed, seeds, train_run
-from hybridrl.config import ConfigError
+from hybridrl.config import ConfigError, teacher_config
 from hybridrl.envs.goals import GOAL_SAMPLERS
 from hybridrl.eval.protocol import PolicyAdapter, evaluate, pooled
 from hybridrl.plant import presets
@@ -77,7 +77,7 @@ def main(argv=None):
     p = presets(n)
     env_kwargs = {k: cfg["env"][k] for k in ("obs_pressure", "obs_sincos", "pressure_model")
                   if k in cfg["env"]}
-    tcfg = {k: v for k, v in cfg["teacher"].items() if k != "supported_n" and v is not None}
+    tcfg = teacher_config(cfg["teacher"])  # the run's teacher (keys it lacks: today's YAML)
     state = json.loads((run / "dagger_state.json").read_text())
     rows = []
     for ck in sorted((run / "checkpoints").glob("round_*.pt"), key=lambda f: int(f.stem.split("_")[1])):

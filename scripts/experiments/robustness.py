@@ -51,7 +51,8 @@ from hybridrl.algos.runfiles import json_safe
 from hybridrl.cli import run_main
 from hybridrl.cli.args import (arm, arm_n, creatable, existing_file, existing_files, key, parse,
                                plant_conditions, refuse_committed, seeds)
-from hybridrl.config import ConfigError
+from hybridrl.config import ConfigError, as_dict
+from hybridrl.config import teacher_config as typed_teacher_config
 from hybridrl.envs.goals import GOAL_SAMPLERS
 from hybridrl.eval.metrics import rate
 from hybridrl.eval.protocol import (COLLISION, DIVERGED, EVAL_SEEDS, SETTLED, TIMEOUT,
@@ -97,26 +98,17 @@ def _value(v: str):
 
 
 def teacher_config(overrides, name: str = "mpc") -> dict:
-    """conf/teacher/<name>.yaml (less ``supported_n``) with ``key=value`` overrides applied."""
-    cfg = {}
+    """conf/teacher/<name>.yaml with ``key=value`` overrides applied and checked by the
+    teacher's schema (``hybridrl.config.teacher_config``; less ``supported_n``, which no run
+    here reads): a ``ConfigError`` names an unknown key or a bad value."""
     over = {}
     for kv in overrides or []:
         if "=" not in kv:
             raise ValueError(f"teacher_cfg entries must be key=value, got {kv!r}")
         k, v = kv.split("=", 1)
         over[k.strip()] = _value(v)
-    name = over.get("name", name)
-    f = ROOT / "conf" / "teacher" / f"{name}.yaml"
-    if f.exists():
-        cfg = yaml.safe_load(f.read_text()) or {}
-    cfg.pop("supported_n", None)
-    known = set(cfg) | {"name", "canon", "ik_starts", "estimator", "gate_radius",
-                        "hysteresis_comp", "horizon", "observer", "observer_T",
-                        "observer_T_bellows", "observer_channels"}
-    unknown = set(over) - known
-    if unknown:
-        raise ValueError(f"unknown teacher key(s) {sorted(unknown)}; allowed: {sorted(known)}")
-    cfg.update(over)
+    cfg = as_dict(typed_teacher_config({"name": name, **over}))
+    cfg.pop("supported_n")
     return cfg
 
 
