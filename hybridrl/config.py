@@ -25,6 +25,13 @@ to ``5`` silently, so it is not used to check.)  Values pass unchanged: validati
 a config.  Every error is a :class:`ConfigError` with a one-line message that names the key
 (dotted, e.g. ``fit.lr``), the bad value and what is allowed.  Cross-field rules (a key that is
 valid alone but not with another) stay with their script (``scripts/train.py validate``).
+
+Typed: :func:`train_config` instantiates a checked config as these dataclasses (``cfg.fit.lr``,
+``cfg.algo`` the dataclass of its name), which is what the algorithms read; a teacher's config
+is :func:`teacher_config` (its YAML with overrides).  Dataclasses rather than pydantic models:
+the checker above already refuses every coercion pydantic's lax mode would make, its messages
+are the project's one-line form naming the key, and the schema stays free of a dependency;
+instantiating after the check is all typing needs.
 """
 
 from __future__ import annotations
