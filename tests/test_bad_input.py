@@ -164,6 +164,9 @@ SCRIPTS = {  # script under scripts/: (a bad value, the key its message names)
                          "T_o"),
     "backfill_provenance.py": (["overwrite=maybe"], "overwrite"),
     "examples/sb3_sac.py": (["task=wide"], "task"),
+    "export.py": (["int8=maybe"], "int8"),
+    "quantize.py": (["variants=[int4]"], "variants"),
+    "evaluate.py": (["episodes=0"], "episodes"),
 }
 
 
@@ -179,7 +182,8 @@ def _keys(mod):
     """The script's schema(s): {subcommand or None: dataclass}."""
     if hasattr(mod, "COMMANDS"):  # figures.py: figure=NAME selects the keys
         return {k: s for k, (s, _) in mod.COMMANDS.items()}
-    for name in ("Keys", "RolloutDemoConfig", "ExportRobustConfig"):
+    for name in ("Keys", "RolloutDemoConfig", "ExportRobustConfig", "ExportKeys", "QuantizeKeys",
+                 "EvaluateConfig"):
         if hasattr(mod, name):
             return {None: getattr(mod, name)}
     raise AssertionError(f"{mod.__name__}: no key schema")
@@ -211,7 +215,8 @@ def test_every_script_lists_its_keys_on_help(rel, capsys, monkeypatch, tmp_path)
     for sub, schema in _keys(mod).items():
         mod.main(([f"figure={sub}"] if sub else []) + ["--help"])
         out = capsys.readouterr().out
-        assert out.startswith(mod.__doc__.strip()[:40]) and "keys (key=default" in out
+        doc = sys.modules[mod.main.__module__].__doc__  # a shim runs hybridrl.cli's program
+        assert out.startswith(doc.strip()[:40]) and "keys (key=default" in out
         defaults = dataclasses.asdict(schema())
         for k, v in defaults.items():
             shown = ("[" + ",".join(map(str, v)) + "]" if isinstance(v, list) else "null"
@@ -295,7 +300,7 @@ def _run(args, tmp, env=None):
     # a committed model is not overwritten unless told (its files are compared below)
     ("export.py", ["policy={m}/n2_dagger_student_small.onnx", "out={m}/n2_dagger_student_small"],
      "overwrite=true"),
-    ("quantize.py", ["policy={m}/n2_dagger_student_small.onnx", "variants=fp32_folded"],
+    ("quantize.py", ["policy={m}/n2_dagger_student_small.onnx", "variants=[fp32_folded]"],
      "overwrite=true"),
     ("quantize.py", ["policy={m}/n2_dagger_student_small.onnx", "episodes=0"], "episodes"),
     ("experiments/robustness.py", ["--policy", "x.onnx"], "--policy"),

@@ -41,7 +41,7 @@ import torch
 from tqdm import tqdm
 
 from hybridrl.cli import run_main
-from hybridrl.config import BadInput, refuse_bad_input  # noqa: F401
+from hybridrl.config import BadInput, EvaluateConfig, refuse_bad_input  # noqa: F401
 # the evaluation's parts live in hybridrl.evaluation (hybridrl.evaluate runs it from Python);
 # importable from the script as before (robust_students.py, rollout_demo.py, tests)
 from hybridrl.evaluation import (ARMS, _teacher_cfg, build, load, parse,  # noqa: F401

@@ -20,78 +20,91 @@ object last; the re-export is checked to act as the source file does (max action
 from __future__ import annotations
 
 import json
-import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
-KEYS = ("checkpoint", "policy", "out", "config", "int8", "overwrite")
-USAGE = ("usage: export.py (checkpoint=PATH [config=PATH] | policy=FILE.onnx) out=STEM "
-         "[int8=true] [overwrite=true]")
+from hybridrl.cli import run_main
+from hybridrl.cli.args import creatable, existing_file, key, parse
+from hybridrl.config import ConfigError, refuse_bad_input
 
-
-def _refuse(msg: str):
-    print(f"export.py: {msg}", file=sys.stderr)
-    sys.exit(2)
+PROG = "export.py"
 
 
-def _parse(argv) -> dict:
-    from hybridrl.config import ConfigError, key_values
+def _onnx(v) -> str | None:
+    if v is None:
+        return None
+    if not Path(v).is_file():
+        return "no such file"
+    return None if str(v).endswith(".onnx") else ("re-export reads an .onnx export (its named "
+                                                  "weights and metadata)")
 
-    try:
-        args = key_values(argv, KEYS, USAGE)
-    except ConfigError as err:
-        _refuse(str(err))
-    if "out" not in args or ("checkpoint" in args) == ("policy" in args):
-        _refuse(f"give out= and exactly one of checkpoint= or policy=; {USAGE}")
-    for k in ("int8", "overwrite"):
-        if args.get(k, "false").lower() not in ("true", "false"):
-            _refuse(f"{k}={args[k]!r}; allowed: true, false")
+
+@dataclass
+class ExportKeys:
+    checkpoint: Optional[str] = key(check=existing_file, null="none: give policy=",
+                                    default=None)
+    policy: Optional[str] = key(check=_onnx, null="none: give checkpoint=", default=None)
+    out: Optional[str] = key(check=creatable, null="required: the path stem",
+                             default=None)
+    config: Optional[str] = key(check=existing_file,
+                                null="config.yaml two levels above the checkpoint",
+                                default=None)
+    int8: bool = key(default=False)
+    overwrite: bool = key(default=False)
+
+
+def _check(cfg: dict) -> None:
+    if cfg["out"] is None or (cfg["checkpoint"] is None) == (cfg["policy"] is None):
+        raise ConfigError("give out= and exactly one of checkpoint= or policy=")
+    if cfg["config"] is not None and cfg["checkpoint"] is None:
+        raise ConfigError("config= goes with checkpoint= (a re-export carries its metadata)")
     # the files export() writes: an existing one (a committed model) only with overwrite=true
-    suffixes = (".pt2", ".onnx", ".json") + (("_int8.onnx",)
-                                             if args.get("int8", "false").lower() == "true" else ())
-    there = [f"{args['out']}{x}" for x in suffixes if Path(f"{args['out']}{x}").exists()]
-    if there and args.get("overwrite", "false").lower() != "true":
-        _refuse(f"out={args['out']}: would overwrite {', '.join(there)}; give overwrite=true "
-                "to replace them")
-    src = Path(args.get("checkpoint") or args["policy"])
-    if not src.is_file():
-        _refuse(f"{'checkpoint' if 'checkpoint' in args else 'policy'}={src}: no such file")
-    if "policy" in args and src.suffix != ".onnx":
-        _refuse(f"policy={src}: re-export reads an .onnx export (its named weights and metadata)")
-    return args
+    suffixes = (".pt2", ".onnx", ".json") + (("_int8.onnx",) if cfg["int8"] else ())
+    there = [f"{cfg['out']}{x}" for x in suffixes if Path(f"{cfg['out']}{x}").exists()]
+    if there and not cfg["overwrite"]:
+        raise ConfigError(f"out={cfg['out']}: would overwrite {', '.join(there)}; give "
+                          "overwrite=true to replace them")
 
 
-def main(argv):
-    args = _parse(argv)
+def main(argv=None):
+    """Bad input (a key, a value, a file) raises ``BadInput`` before any work (exit 2)."""
+    args = parse(PROG, ExportKeys, argv, __doc__, _check)
+    if args is None:  # --help
+        return None
     import torch
 
     from hybridrl.policy import actor_from_onnx, export, load_checkpoint, load_policy
 
-    int8 = args.get("int8", "false").lower() == "true"
-    if "checkpoint" in args:
+    int8 = args["int8"]
+    if args["checkpoint"] is not None:
         from omegaconf import OmegaConf
 
         from hybridrl.algos.common import Context, export_metadata
         from hybridrl.plant.params import presets
 
         ck = Path(args["checkpoint"])
-        cfg_path = Path(args.get("config") or ck.resolve().parent.parent / "config.yaml")
+        cfg_path = Path(args["config"] or ck.resolve().parent.parent / "config.yaml")
         if not cfg_path.exists():
-            _refuse(f"no config at {cfg_path}; give config=PATH")
+            with refuse_bad_input(PROG):
+                raise ConfigError(f"checkpoint={ck}: no config at {cfg_path}; give config=PATH")
         cfg = OmegaConf.to_container(OmegaConf.load(cfg_path), resolve=True)
         actor, saved = load_checkpoint(ck)
         ctx = Context(run_dir=ck.parent, params=presets(int(cfg["arm"]["n"])),
                       env_kwargs={k: bool(cfg["env"][k]) for k in ("obs_pressure", "obs_sincos")})
         meta = export_metadata(ctx, cfg, {"checkpoint": str(ck)})
         if meta["obs_dim"] != actor.obs_dim:
-            _refuse(f"checkpoint takes observations of width {actor.obs_dim}, the config's env "
-                    f"gives {meta['obs_dim']}")
+            with refuse_bad_input(PROG):
+                raise ConfigError(f"checkpoint={ck} takes observations of width "
+                                  f"{actor.obs_dim}, the config's env gives {meta['obs_dim']}")
         source = None
     else:
         source = Path(args["policy"])
-        try:
-            actor, meta = actor_from_onnx(source)
-        except (ValueError, KeyError) as e:
-            _refuse(f"policy={source}: {e}")
+        with refuse_bad_input(PROG):
+            try:
+                actor, meta = actor_from_onnx(source)
+            except (ValueError, KeyError) as e:
+                raise ConfigError(f"policy={source}: {e}") from None
         meta = {k: v for k, v in meta.items() if k != "network"}
         meta["reexported_from"] = source.name
     g = torch.Generator().manual_seed(0)
@@ -115,4 +128,4 @@ def main(argv):
 
 def entry() -> None:
     """``hybridrl-export`` (``python scripts/export.py``): bad input in one line, exit 2."""
-    main(sys.argv[1:])
+    run_main(main)

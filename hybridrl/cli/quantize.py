@@ -1,12 +1,12 @@
 """Quantize an exported student and score every variant in closed loop beside the float file.
 
     python scripts/quantize.py policy=models/n3_widened_student.onnx
-    python scripts/quantize.py policy=models/n2_dagger_student.onnx variants=int8_dynamic \\
-        episodes=100 seeds=1000 out=/tmp/q.json
+    python scripts/quantize.py policy=models/n2_dagger_student.onnx variants=[int8_dynamic] \\
+        episodes=100 seeds=[1000] out=/tmp/q.json
 
 Keys (``key=value``):
   policy        the float ONNX export (``hybridrl.policy.export``)
-  variants      comma list of ``int8_dynamic``, ``int8_static`` (``hybridrl.quantize.VARIANTS``)
+  variants      a list of ``int8_dynamic``, ``int8_static`` (``hybridrl.quantize.VARIANTS``)
                 and their ``_inner`` forms (only the hidden-to-hidden layers quantized, the
                 first and last linear layers kept in float), and ``fp32_folded`` (the same
                 fp32 network with its input normalization folded into the first layer and
@@ -18,7 +18,7 @@ Keys (``key=value``):
   calib_method  minmax | percentile (default minmax)
   calib_obs     observations used for calibration (default 4096, drawn uniformly)
   episodes      goals per evaluation seed (default 500)
-  seeds         comma list of evaluation seeds (default 1000,2000)
+  seeds         evaluation seeds (default [1000,2000])
   max_drop      points of pooled settled success a variant may lose and still be recommended
                 (default 0.5)
   out_dir       where the variants go (default: beside the policy, ``<stem>_<variant>.onnx``)
@@ -40,73 +40,67 @@ from __future__ import annotations
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import torch
 from tqdm import tqdm
+
+from hybridrl.cli import run_main
+from hybridrl.cli.args import creatable, key, parse, seeds
+from hybridrl.config import ConfigError, refuse_bad_input
 from hybridrl.timing import median_p95
 
 PROG = "quantize.py"
-DEFAULTS = {"policy": None, "variants": "int8_dynamic,int8_dynamic_inner,int8_static,"
-                                      "int8_static_inner",
-            "calib_goals": 256, "calib_seed": 70000, "calib_method": "minmax",
-            "calib_obs": 4096, "episodes": 500, "seeds": "1000,2000", "max_drop": 0.5,
-            "out_dir": None, "out": None, "repeats": 3000, "overwrite": "false"}
 ALL_VARIANTS = ("int8_dynamic", "int8_dynamic_inner", "int8_static", "int8_static_inner",
                 "fp32_folded")
 
 
-def _refuse(msg):
-    print(f"{PROG}: {msg}", file=sys.stderr)
-    raise SystemExit(2)
-
-
-def parse(argv) -> dict:
+def _calib_methods():
     from hybridrl.quantize import CALIB_METHODS
 
-    from hybridrl.config import ConfigError, key_values
+    return CALIB_METHODS
 
-    try:
-        cfg = {**DEFAULTS, **key_values(argv, DEFAULTS, f"keys: {', '.join(DEFAULTS)}")}
-    except ConfigError as err:
-        _refuse(str(err))
-    for k in ("calib_goals", "calib_seed", "calib_obs", "episodes", "repeats"):
-        try:
-            cfg[k] = int(cfg[k])
-        except (TypeError, ValueError):
-            _refuse(f"{k}={cfg[k]!r} must be an integer")
-        if cfg[k] < (0 if k == "calib_seed" else 1):
-            _refuse(f"{k}={cfg[k]} must be >= {0 if k == 'calib_seed' else 1}")
-    try:
-        cfg["max_drop"] = float(cfg["max_drop"])
-        cfg["seeds"] = [int(s) for s in str(cfg["seeds"]).split(",")]
-    except ValueError:
-        _refuse(f"max_drop={cfg['max_drop']!r} must be a number and seeds={cfg['seeds']!r} a "
-                "comma list of integers")
-    cfg["variants"] = [v for v in str(cfg["variants"]).split(",") if v]
-    bad = [v for v in cfg["variants"] if v not in ALL_VARIANTS]
-    if bad or not cfg["variants"]:
-        _refuse(f"variants={','.join(cfg['variants'])!r}; allowed: {', '.join(ALL_VARIANTS)}")
-    if cfg["calib_method"] not in CALIB_METHODS:
-        _refuse(f"calib_method={cfg['calib_method']!r}; allowed: {', '.join(CALIB_METHODS)}")
+
+def _float_onnx(v) -> str | None:
+    if v is None:
+        return None
+    return None if Path(v).is_file() and str(v).endswith(".onnx") else "not an .onnx file"
+
+
+@dataclass
+class QuantizeKeys:
+    policy: Optional[str] = key(check=_float_onnx, null="required: the float .onnx export",
+                                default=None)
+    variants: list[str] = key(choices=ALL_VARIANTS, length=(1, None),
+                              default=list(ALL_VARIANTS[:4]))
+    calib_goals: int = key(ge=1, default=256)
+    calib_seed: int = key(ge=0, default=70000)
+    calib_method: str = key(choices=_calib_methods, default="minmax")
+    calib_obs: int = key(ge=1, default=4096)
+    episodes: int = key(ge=1, default=500)
+    seeds: list[int] = seeds()
+    max_drop: float = key(ge=0, default=0.5)
+    out_dir: Optional[str] = key(null="beside the policy", default=None)
+    out: Optional[str] = key(check=creatable, null="no report file", default=None)
+    repeats: int = key(ge=1, default=3000)
+    overwrite: bool = key(default=False)
+
+
+def _check(cfg: dict) -> None:
     if cfg["policy"] is None:
-        _refuse("give policy=FILE.onnx (a float export)")
-    p = Path(cfg["policy"])
-    if not p.is_file() or p.suffix != ".onnx":
-        _refuse(f"policy={p}: not an .onnx file")
-    if str(cfg["overwrite"]).lower() not in ("true", "false"):
-        _refuse(f"overwrite={cfg['overwrite']!r}; allowed: true, false")
-    cfg["overwrite"] = str(cfg["overwrite"]).lower() == "true"
+        raise ConfigError("policy: missing; give policy=FILE.onnx (a float export)")
     # the files it writes (each variant beside the policy or in out_dir, the report): an
     # existing one (a committed model) only with overwrite=true
+    p = Path(cfg["policy"])
     out_dir = Path(cfg["out_dir"] or p.parent)
     there = [str(f) for f in [out_dir / f"{p.stem}_{v}.onnx" for v in cfg["variants"]]
              + ([Path(cfg["out"])] if cfg["out"] else []) if f.exists()]
     if there and not cfg["overwrite"]:
-        _refuse(f"would overwrite {', '.join(there)}; give overwrite=true to replace them, or "
-                "out_dir= / out= elsewhere")
-    return cfg
+        raise ConfigError(f"would overwrite {', '.join(there)}; give overwrite=true to replace "
+                          "them, or out_dir= / out= elsewhere")
 
 
 class _Recorder:
@@ -139,7 +133,10 @@ def _timing(lp, obs: np.ndarray, repeats: int) -> dict:
 
 
 def main(argv=None):
-    cfg = parse(sys.argv[1:] if argv is None else argv)
+    """Bad input (a key, a value, the policy file) raises ``BadInput`` before any work."""
+    cfg = parse(PROG, QuantizeKeys, argv, __doc__, _check)
+    if cfg is None:  # --help
+        return None
     torch.set_num_threads(1)
     from hybridrl.envs.goals import GOAL_SAMPLERS
     from hybridrl.eval.metrics import rate
@@ -150,15 +147,19 @@ def main(argv=None):
     from hybridrl.sysinfo import cpu_info
 
     src = Path(cfg["policy"])
-    try:
-        flt = load_policy(src, threads=1)
-    except Exception as e:  # noqa: BLE001 - any unreadable file is the user's input
-        _refuse(f"policy={src}: not a readable ONNX export ({type(e).__name__}: {e})")
-    meta = flt.metadata
-    if "network" not in meta:
-        _refuse(f"policy={src}: no hybridrl metadata (not written by hybridrl.policy.export)")
-    if meta.get("quantization"):
-        _refuse(f"policy={src} is already a quantized variant; give the float export")
+    with refuse_bad_input(PROG):
+        try:
+            flt = load_policy(src, threads=1)
+        except Exception as e:  # noqa: BLE001 - any unreadable file is the user's input
+            raise ConfigError(f"policy={src}: not a readable ONNX export "
+                              f"({type(e).__name__}: {e})") from None
+        meta = flt.metadata
+        if "network" not in meta:
+            raise ConfigError(f"policy={src}: no hybridrl metadata (not written by "
+                              "hybridrl.policy.export)")
+        if meta.get("quantization"):
+            raise ConfigError(f"policy={src} is already a quantized variant; give the float "
+                              "export")
     n = int(meta.get("N", meta["network"]["n"]))
     task = meta.get("task") or "raw"
     p = presets(n)
@@ -253,4 +254,4 @@ def main(argv=None):
 
 def entry() -> None:
     """``hybridrl-quantize`` (``python scripts/quantize.py``): bad input in one line, exit 2."""
-    main()
+    run_main(main)
