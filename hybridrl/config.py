@@ -749,13 +749,15 @@ def describe(tp, meta) -> str:
     if isinstance(meta.get("choices"), dict):
         return f"a mapping with a name in {_choices_text(tuple(meta['choices']))}"
     choices = _choices(meta)
-    if choices is not None:
+    if choices is not None and typing.get_origin(tp) is not list:
         return f"one of {_choices_text(choices)}"
     if typing.get_origin(tp) is list:
         (item,) = typing.get_args(tp)
         lo, hi = meta.get("length", (0, None))
         n = (f"a list of {lo}..{hi}" if hi is not None else "a non-empty list of" if lo == 1
              else f"a list of at least {lo}" if lo else "a list of")
+        if choices is not None:  # e.g. variants=[int8_dynamic,fp32_folded]
+            return f"{n} items among {_choices_text(choices)}"
         plural = {int: "integers", float: "numbers", str: "strings"}.get(item, "items")
         rng = _range_text(meta)
         return f"{n} {plural}{' ' + rng if rng else ''}"
