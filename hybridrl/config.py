@@ -157,21 +157,17 @@ def _ik_starts():
     return tuple(IK_STARTS)
 
 
-def _plant_condition(c) -> str | None:
+def plant_conditions(v) -> str | None:
+    """A ``check=``: every item a plant condition (``nominal``, ``massX``, ``payloadX``:
+    ``hybridrl.teachers.perturb.parse_condition``); the train schema's ``env.train_plants`` and
+    the scripts' condition lists (``hybridrl.cli.args``)."""
     from .teachers.perturb import parse_condition
 
-    try:
-        parse_condition(c)
-    except ValueError as err:
-        return str(err)
-    return None
-
-
-def _plants(v) -> str | None:
-    for c in v:
-        bad = _plant_condition(c)
-        if bad:
-            return bad
+    for c in v or ():
+        try:
+            parse_condition(c)
+        except ValueError as err:
+            return str(err)
     return None
 
 
@@ -263,7 +259,7 @@ class EnvConfig:
     history: int = key(ge=1)
     history_stride: int = key(ge=1)
     history_actions: bool = key()
-    train_plants: list[str] = key(check=_plants)
+    train_plants: list[str] = key(check=plant_conditions)
     compile_plant: bool = key()
 
 

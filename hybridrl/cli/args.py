@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hybridrl import config
-from hybridrl.config import ConfigError
+from hybridrl.config import ConfigError, plant_conditions  # noqa: F401  (a check= of scripts)
 
 ROOT = Path(__file__).resolve().parents[2]
 ARMS = ("n1", "n2", "n3")
@@ -87,19 +87,6 @@ def train_run(v) -> str | None:
     if v is None:
         return "missing; allowed: a scripts/train.py run directory"
     return None if (Path(v) / "config.yaml").is_file() else "no config.yaml in it (a train.py run)"
-
-
-def plant_conditions(v) -> str | None:
-    """A ``check=``: every item a plant condition (``nominal``, ``massX``, ``payloadX``:
-    ``hybridrl.teachers.perturb.parse_condition``)."""
-    from hybridrl.teachers.perturb import parse_condition
-
-    for c in v or ():
-        try:
-            parse_condition(c)
-        except ValueError as err:
-            return str(err)
-    return None
 
 
 def creatable(v) -> str | None:
