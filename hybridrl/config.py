@@ -69,25 +69,10 @@ def debug() -> bool:
     return os.environ.get(DEBUG_ENV, "") not in ("", "0", "false")
 
 
-def key_values(argv, allowed, hint: str) -> dict:
-    """Flat ``key=value`` arguments as strings, every key among ``allowed``; ``ConfigError``
-    naming the argument (with ``hint``: the usage) or the unknown key (the scripts that parse
-    their own values: export.py, quantize.py)."""
-    args = {}
-    for a in argv:
-        if "=" not in a:
-            raise ConfigError(f"argument {a!r} is not key=value; {hint}")
-        k, v = a.split("=", 1)
-        if k not in allowed:
-            raise ConfigError(f"unknown key {k!r}; allowed: {', '.join(allowed)}")
-        args[k] = v
-    return args
-
-
 def parse_keys(argv, schema) -> dict:
     """Flat ``key=value`` arguments (OmegaConf dotlist values) over ``schema``'s defaults ->
-    the checked config; ``ConfigError`` naming the argument or key (scripts/evaluate.py,
-    scripts/export_robust.py)."""
+    the checked config; ``ConfigError`` naming the argument or key (hybridrl.cli.args.parse:
+    every script)."""
     import yaml
     from omegaconf import OmegaConf
 
