@@ -23,7 +23,12 @@ the hot-path columns.
     python scripts/bench_mpc.py arm=n3 solves=600
     python scripts/bench_mpc.py arm=n3 solves=600 plant=torch  # the torch plant between solves
     python scripts/bench_mpc.py arm=n4 soft=off affine=false   # the controller before issue 3's follow-up
-    python scripts/bench_mpc.py arm=n3 "solver_settings={eps_abs:1e-6}"
+    python scripts/bench_mpc.py arm=n3 "solver_settings={eps_abs: 1e-6}"   # over the defaults
+    python scripts/bench_mpc.py arm=n3 "solver_settings={eps_duality_gap_abs: null}"  # PIQP's
+
+``solver_settings`` is merged over the controller's PIQP settings
+(``teachers.mpc.DEFAULT_SOLVER_SETTINGS``); a ``null`` value drops that setting (PIQP's own
+default); the JSON records the effective settings.  YAML needs the space after each colon.
 
 Also reported: failed solves, colliding steps (all, and between adjacent bellows), relaxed solves
 (a soft state box's slack active) and the largest predicted violation (rad, m).  The controller
@@ -55,7 +60,7 @@ from hybridrl.plant.linearize import equilibrium_state, holding_inputs
 from hybridrl.plant.params import presets
 from hybridrl.plant.scalar import scalar_step
 from hybridrl.sysinfo import cpu_info
-from hybridrl.teachers.mpc import TwoTimescaleMPC
+from hybridrl.teachers.mpc import DEFAULT_SOLVER_SETTINGS, TwoTimescaleMPC
 from hybridrl.timing import median_p95
 
 
@@ -106,6 +111,36 @@ def _stats(v):
                 max_ms=float(v.max()))
 
 
+def _settings_error(v) -> str | None:
+    """Why ``solver_settings`` is not a mapping of PIQP settings to numbers/booleans/null (None:
+    it is); ``{eps_abs:1e-6}`` without the space is YAML for the key 'eps_abs:1e-6'."""
+    import piqp
+
+    known = {k for k in dir(piqp.SparseSolver().settings) if not k.startswith("_")}
+    known -= {"kkt_solver", "num_threads", "verbose", "compute_timings"}  # the bench sets them
+    if not isinstance(v, dict):
+        return "not a mapping"
+    for k, x in v.items():
+        if isinstance(k, str) and ":" in k and k.split(":")[0] in known:
+            return (f"{k!r} is read as one key: YAML needs a space after the colon "
+                    f"({{{k.split(':')[0]}: {k.split(':', 1)[1]}}})")
+        if k not in known:
+            return f"unknown PIQP setting {k!r} (known: {', '.join(sorted(known))})"
+        if x is not None and not isinstance(x, (int, float)):
+            return f"{k}={x!r} is not a number or boolean"
+    return None
+
+
+def _references_error(v) -> str | None:
+    if not isinstance(v, list):
+        return "not a list"
+    for i, x in enumerate(v):
+        err = _settings_error(x)
+        if err:
+            return f"item {i}: {err}"
+    return None
+
+
 @dataclass
 class Keys:
     arm: str = arm("n3", ARMS_ANY)
@@ -115,15 +150,34 @@ class Keys:
     seed: int = key(ge=0, default=0)
     out: str = key(check=creatable, allowed="a folder for the table and the JSON",
                    default="outputs/bench_mpc")
-    # PIQP settings for both paths, e.g. {eps_abs:1e-6}; replaces the controller's defaults
-    solver_settings: dict = key(default={})
+    # PIQP settings for both paths over the controller's, e.g. {eps_abs: 1e-6}; null drops one
+    solver_settings: dict = key(default={}, check=_settings_error,
+                                allowed="a mapping of PIQP setting names to numbers or booleans "
+                                        "(null: PIQP's default), e.g. {eps_abs: 1e-6}")
     # soft state boxes: the exact-penalty QP only when the hard one fails, always, or never
     soft: str = key(choices=("fallback", "always", "off"), default="fallback")
     affine: bool = key(default=True)  # false: no affine linearization-error term
     # between controller calls: 'scalar' plant.scalar.scalar_step (one compiled call per 5 ms
     # step, a single-arm loop); 'torch' hybridrl.plant.step at batch 1 (before issue 13 item 3)
     plant: str = key(choices=PLANTS, default="scalar")
+    # the back-to-back replay is also run, interleaved, under each of these settings over the
+    # above (same-run references; the default: PIQP's own absolute duality-gap tolerance, the
+    # controller's before issue 22)
+    references: list[dict] = key(default=[{"eps_duality_gap_abs": None}], check=_references_error,
+                           allowed="a list of PIQP settings mappings over solver_settings, e.g. "
+                                   "[{eps_duality_gap_abs: null}, {tau: 0.99}]")
     overwrite: bool = key(default=False)
+
+
+def effective_settings(over: dict) -> dict:
+    """The controller's PIQP settings with ``over`` merged in (a None value drops a setting)."""
+    out = dict(DEFAULT_SOLVER_SETTINGS)
+    for k, v in over.items():
+        if v is None:
+            out.pop(k, None)
+        else:
+            out[k] = v
+    return out
 
 
 def _check(a: dict) -> None:
@@ -136,7 +190,7 @@ def main(argv=None):
     if cfg is None:
         return None
     a = SimpleNamespace(**cfg, n=arm_n(cfg["arm"]), no_affine=not cfg["affine"])
-    settings = dict(a.solver_settings)
+    settings = effective_settings(a.solver_settings)
     torch.set_num_threads(1)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     p = presets(a.n)
@@ -148,8 +202,7 @@ def main(argv=None):
     x_home, _ = equilibrium_state(p, q_home)
     mpc = TwoTimescaleMPC(p, horizon=a.horizon, num_threads=1, soft_state=a.soft,
                           affine_correction=not a.no_affine,
-                          solver_settings=settings or None)
-    settings = dict(mpc.solver_settings)  # the effective settings (the controller's defaults)
+                          solver_settings=settings)
     record = []
     colliding = failures = relaxed = colliding_adj = 0
     viol = dict(theta_rad=0.0, L_m=0.0)
@@ -227,28 +280,68 @@ def main(argv=None):
     )
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    res["replay_warm"] = replay_warm(record, settings)
+    ref_settings = [effective_settings({**settings, **r}) for r in a.references]
+    replays = replay_warm(record, [settings] + ref_settings)
+    res["replay_warm"] = replays[0]["stats"]
+    res["references"] = [reference_block(replays[0], rep, st)
+                         for rep, st in zip(replays[1:], ref_settings)]
     (out / f"bench_mpc_n{a.n}.json").write_text(json.dumps(res, indent=1))
     (out / f"bench_mpc_n{a.n}.md").write_text(markdown(res))
     print(json.dumps(res))
 
 
-def replay_warm(record, settings, reps: int = 3):
+def replay_warm(record, settings_list, reps: int = 3):
     """The same hot-path problems solved back to back (caches warm, best of ``reps`` per
-    problem, thread CPU time): what the solver needs without the plant simulation in between."""
-    qps, best = {}, None
+    problem, thread CPU time): what the solver needs without the plant simulation in between.
+
+    One replay per entry of ``settings_list``, interleaved problem by problem (each settings on
+    its own set-up solvers), so that the comparison is of the same run and the same moment of a
+    shared machine.  -> one dict per settings: the timing stats, the iterations (median, mean)
+    and du0 [n_hot, n_u] (SI, the first input of every solve; NaN where it failed)."""
     hot = [r for r in record if not r["sol"].extra["setup"]]
-    for _ in range(reps):
-        ts = []
-        for r in hot:
+    qps = [{} for _ in settings_list]
+    best = [np.full(len(hot), np.inf) for _ in settings_list]
+    its = [np.zeros(len(hot)) for _ in settings_list]
+    du0 = [None for _ in settings_list]
+    for rep in range(reps):
+        for i, r in enumerate(hot):
             qp = r["qp"]
             args = (r["dx0"], r["u_lo"], r["u_hi"], r["x_lo"], r["x_hi"], r["x_ref"], r["d_aff"])
-            if id(qp) not in qps:
-                qps[id(qp)] = qp.like(backend="piqp", num_threads=1, solver_settings=settings)
-                qps[id(qp)].solve(*args)
-            ts.append(qps[id(qp)].solve(*args).t_cpu)
-        best = np.asarray(ts) if best is None else np.minimum(best, ts)
-    return _stats(best if best is not None else [])
+            for j, settings in enumerate(settings_list):
+                if id(qp) not in qps[j]:
+                    qps[j][id(qp)] = qp.like(backend="piqp", num_threads=1,
+                                             solver_settings=settings)
+                    qps[j][id(qp)].solve(*args)
+                sol = qps[j][id(qp)].solve(*args)
+                best[j][i] = min(best[j][i], sol.t_cpu)
+                if rep == 0:
+                    if du0[j] is None:
+                        du0[j] = np.full((len(hot), sol.du.shape[1]), np.nan)
+                    its[j][i] = sol.iterations
+                    if sol.ok:
+                        du0[j][i] = sol.du[0]
+    return [dict(stats=_stats(b), iterations_median=float(np.median(it)) if len(it) else None,
+                 iterations_mean=float(it.mean()) if len(it) else None,
+                 iterations_max=int(it.max()) if len(it) else None, du0=d)
+            for b, it, d in zip(best, its, du0)]
+
+
+def reference_block(cur, ref, ref_settings) -> dict:
+    """A reference replay against the current one (``replay_warm`` entries): its settings,
+    timings, iterations, the ratio of the medians (reference / current), its failed solves and
+    the largest first-input differences."""
+    d = np.abs(ref["du0"] - cur["du0"]) if cur["du0"] is not None else np.zeros((0, 2))
+    d = d[np.isfinite(d).all(1)]
+    return dict(settings=ref_settings, replay_warm=ref["stats"],
+                iterations_median=ref["iterations_median"],
+                iterations_mean=ref["iterations_mean"],
+                iterations_mean_current=cur["iterations_mean"],
+                iterations_max=ref["iterations_max"],
+                failures=int(np.isnan(ref["du0"]).any(1).sum()) if ref["du0"] is not None else 0,
+                ratio_median=(ref["stats"]["median_ms"] / cur["stats"]["median_ms"]
+                              if cur["stats"].get("n") else None),
+                max_abs_du0_diff=dict(torque_Nm=float(d[:, 0::2].max()) if d.size else None,
+                                      pressure_Pa=float(d[:, 1::2].max()) if d.size else None))
 
 
 def mpc_outer_times(record):
@@ -279,6 +372,8 @@ def markdown(r):
         f"| whole outer step (feedforward, bounds, QP) | {f(c['outer_step'])} | {f(c['outer_step'], 'p95_ms')} |",
         f"| first solve of a reference (linearize excluded, setup included) | {f(c['first_solve_with_setup'])} | {f(c['first_solve_with_setup'], 'p95_ms')} |",
         f"| same problems replayed back to back (warm caches, CPU, best of 3) | {f(r['replay_warm'])} | {f(r['replay_warm'], 'p95_ms')} |",
+        *[f"| the same replay, interleaved, under {ref['settings']} | {f(ref['replay_warm'])} | {f(ref['replay_warm'], 'p95_ms')} |"
+          for ref in r["references"]],
         "",
         f"Median interior-point iterations {c['iterations_median']}; colliding steps "
         f"{r['colliding_steps']}; failed solves {r['failures']}; relaxed solves (a slack active) "
@@ -287,6 +382,12 @@ def markdown(r):
         f"difference of the first input {r['cached_rebuilt_max_rel_diff_du0']:.1e}; PIQP settings "
         f"changed from PIQP's defaults: {r['solver_settings'] or 'none'} (plus "
         f"kkt_solver=sparse_multistage, num_threads=1).",
+        *[f"Reference replay {i + 1}: {ref['ratio_median']:.2f}x the current median, "
+          f"{ref['iterations_mean']:.2f} mean iterations against "
+          f"{ref['iterations_mean_current']:.2f}, {ref['failures']} failed; first inputs within "
+          f"{ref['max_abs_du0_diff']['torque_Nm']:.1e} N m and "
+          f"{ref['max_abs_du0_diff']['pressure_Pa']:.1e} Pa of the current settings'."
+          for i, ref in enumerate(r["references"])],
     ]
     return "\n".join(lines) + "\n"
 

@@ -232,6 +232,31 @@ def test_figures_needs_the_figure_key(capsys):
     _refused(mod.main, ["figure=distill"], "figures.py", "summary, stages", capsys)
 
 
+@pytest.mark.parametrize("value, says", [
+    ("{eps_abs:1e-6}", "needs a space after the colon"),  # YAML: the key 'eps_abs:1e-6'
+    ("{eps_abss: 1e-6}", "unknown PIQP setting 'eps_abss'"),
+    ("{eps_abs: abc}", "not a number"),
+    ("[1, 2]", "expected a mapping"),
+])
+def test_bench_mpc_refuses_bad_solver_settings(value, says, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    mod = _script("bench_mpc.py")
+    msg = _refused(mod.main, [f"solver_settings={value}"], "bench_mpc.py", says, capsys)
+    assert msg.split(": error: ")[1].startswith("solver_settings=")
+    assert not list(tmp_path.iterdir())
+
+
+def test_bench_mpc_merges_solver_settings_over_the_controllers():
+    from hybridrl.teachers.mpc import DEFAULT_SOLVER_SETTINGS
+
+    mod = _script("bench_mpc.py")
+    assert mod.effective_settings({}) == DEFAULT_SOLVER_SETTINGS
+    assert mod.effective_settings({"eps_abs": 1e-6}) == {**DEFAULT_SOLVER_SETTINGS,
+                                                          "eps_abs": 1e-6}
+    dropped = mod.effective_settings({"tau": None})
+    assert "tau" not in dropped and len(dropped) == len(DEFAULT_SOLVER_SETTINGS) - 1
+
+
 COMMITTED = [  # (script, argv, the committed files it must not touch)
     ("experiments/latency.py", [], ["docs/latency.json"]),
     ("experiments/robustness.py", ["policy={r}/models/n2_dagger_student_small.onnx",
