@@ -468,11 +468,12 @@ def plant_speed(root: Path) -> str:
 
 MPC_RUNS = ("docs/run_summaries/bench_mpc_n3_quiet_scalar.json",
             "docs/run_summaries/bench_mpc_n3_quiet_scalar_rerun.json",
-            "docs/bench_mpc_avx2/bench_mpc_n3.json", "docs/bench_mpc_zen3/bench_mpc_n3.json")
+            "docs/bench_mpc_avx2/bench_mpc_n3.json", "docs/bench_mpc_zen3/bench_mpc_n3.json",
+            "docs/bench_mpc_zen3_long/bench_mpc_n3.json")
 
 
 def mpc_latency(root: Path) -> str:
-    rows = []
+    rows, refs = [], []
     for src in MPC_RUNS:
         d = _load(root, src)
         c = d["cached"]
@@ -480,15 +481,55 @@ def mpc_latency(root: Path) -> str:
         if cpu == "not recorded":
             cpu = "not recorded (an Intel Xeon with AMX, by the issue 22 record)"
         met = c["median_ms"] <= 0.6 and c["p95_ms"] <= 1.0
-        rows.append([cpu, f"{c['median_ms']:.3f}", f"{c['p95_ms']:.3f}",
+        # PIQP's own absolute duality-gap tolerance (1e-8) unless the run's settings changed it
+        gap = (d.get("solver_settings") or {}).get("eps_duality_gap_abs", 1e-8)
+        rows.append([cpu, _sci(gap), f"{c['median_ms']:.3f}", f"{c['p95_ms']:.3f}",
                      f"{c['piqp_solve']['median_ms']:.3f}", f"{c['python_overhead']['median_ms']:.3f}",
                      f"{c['iterations_median']:.0f}", "met" if met else "**not met**",
                      f"`{src}`"])
-    out = _table(["CPU", "cached solve median (ms)", "p95 (ms)", "of which PIQP solve",
-                  "Python", "iterations", "goal 0.6 / 1.0 ms", "source"], rows)
+        for ref in d.get("references", []):
+            refs.append(
+                f"`{src}` ({cpu}) also replays its {d['replay_warm']['n']} hot-path problems back "
+                f"to back, interleaved with the same replay under {_settings_text(ref['settings'])}: "
+                f"median {d['replay_warm']['median_ms']:.3f} ms against "
+                f"{ref['replay_warm']['median_ms']:.3f} ms ({ref['ratio_median']:.2f}x), mean "
+                f"iterations {ref['iterations_mean_current']:.2f} against "
+                f"{ref['iterations_mean']:.2f}, first inputs within "
+                f"{ref['max_abs_du0_diff']['torque_Nm']:.0e} N m and "
+                f"{ref['max_abs_du0_diff']['pressure_Pa']:.0e} Pa of each other, "
+                f"{ref['failures']} failed.")
+    out = _table(["CPU", "duality-gap tol. (abs)", "cached solve median (ms)", "p95 (ms)",
+                  "of which PIQP solve", "Python", "iterations", "goal 0.6 / 1.0 ms", "source"],
+                 rows)
     out += ["", "`python scripts/bench_mpc.py arm=n3` (one thread, 12 episodes of 200 steps, the "
-            "outer QP every 20 ms; wall clock; the paper's CVXPY solve takes 34-118 ms at N = 2)."]
+            "outer QP every 20 ms; wall clock; the paper's CVXPY solve takes 34-118 ms at N = 2); "
+            "`docs/bench_mpc_zen3_long` is `solves=3000` (60 episodes), whose median spans about "
+            "five times as long a stretch of a shared machine's noise. "
+            f"The controller's absolute duality-gap tolerance is {_sci(_gap_now())} since issue 22 "
+            "(PIQP's default 1e-8 before; `teachers.mpc.DEFAULT_SOLVER_SETTINGS`)."]
+    for r in refs:
+        out += ["", r]
     return "\n".join(out)
+
+
+def _sci(x: float) -> str:
+    """1e-06 -> 1e-6."""
+    m, e = f"{x:.0e}".split("e")
+    return f"{m}e{int(e)}"
+
+
+def _gap_now() -> float:
+    from hybridrl.teachers.mpc import DEFAULT_SOLVER_SETTINGS
+
+    return DEFAULT_SOLVER_SETTINGS["eps_duality_gap_abs"]
+
+
+def _settings_text(settings: dict) -> str:
+    """PIQP settings as ``a=1, b=2``; a missing duality-gap tolerance is PIQP's default."""
+    txt = ", ".join(f"{k}={v}" for k, v in settings.items())
+    if "eps_duality_gap_abs" not in settings:
+        txt += ", eps_duality_gap_abs=1e-8 (PIQP's default)"
+    return txt
 
 
 def teacher_n3(root: Path) -> str:

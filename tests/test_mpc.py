@@ -19,7 +19,6 @@ from hybridrl.plant.kinematics import touching_angle
 from hybridrl.plant.linearize import discretize, equilibrium_state, holding_inputs, linearize_slow
 from hybridrl.plant.params import presets
 from hybridrl.teachers.mpc import TwoTimescaleMPC
-from hybridrl.teachers.qp import StageQP
 
 ROOT = Path(__file__).resolve().parents[1]
 torch.set_num_threads(1)
@@ -524,6 +523,29 @@ def test_partial_update_equals_full_update_and_fresh_setup():
     u_hi[1::2] = np.minimum(u_hi[1::2], 0.0)  # no pressure above the feedforward
     s = qp.solve(e["dx0"], e["u_lo"], u_hi, e["x_lo"], e["x_hi"], None, e["d_aff"])
     assert s.ok and np.all(s.du[:, 1::2] <= 1e-6)
+
+
+def test_duality_gap_tolerance_keeps_the_solution_and_saves_iterations():
+    """The controller's eps_duality_gap_abs = 1e-6 (issue 22) against PIQP's 1e-8 on the same
+    closed-loop problems: the first inputs agree to round-off level of the command (far below a
+    float32 action's resolution), with fewer interior-point iterations once near the target."""
+    from hybridrl.teachers.mpc import DEFAULT_SOLVER_SETTINGS
+
+    assert DEFAULT_SOLVER_SETTINGS["eps_duality_gap_abs"] == 1e-6
+    tight = {**DEFAULT_SOLVER_SETTINGS, "eps_duality_gap_abs": 1e-8}
+    rec = [e for e in _recorded_solves(240) if not e["sol"].extra["setup"]]
+    qps, it_new, it_old, d_tau, d_p = {}, 0, 0, 0.0, 0.0
+    for e in rec:
+        args = (e["dx0"], e["u_lo"], e["u_hi"], e["x_lo"], e["x_hi"], e["x_ref"], e["d_aff"])
+        qp = qps.setdefault(id(e["qp"]), e["qp"].like(solver_settings=tight))
+        s_old, s_new = qp.solve(*args), e["sol"]
+        assert s_old.ok and s_new.ok
+        it_new, it_old = it_new + s_new.iterations, it_old + s_old.iterations
+        d_tau = max(d_tau, float(np.abs(s_new.du[0, 0::2] - s_old.du[0, 0::2]).max()))
+        d_p = max(d_p, float(np.abs(s_new.du[0, 1::2] - s_old.du[0, 1::2]).max()))
+    assert len(rec) >= 50
+    assert d_tau <= 1e-7 and d_p <= 1e-3, (d_tau, d_p)  # N m, Pa
+    assert it_new < it_old, (it_new, it_old)
 
 
 def test_affine_terms_float_and_batched_paths_agree():

@@ -161,7 +161,7 @@ from .qp import BACKENDS, StageQP, terminal_weight
 
 
 DEFAULT_SOLVER_SETTINGS = {"preconditioner_iter": 2, "preconditioner_reuse_on_update": True,
-                           "tau": 0.999}
+                           "tau": 0.999, "eps_duality_gap_abs": 1e-6}
 # exact-penalty weights of the soft state boxes, per unit of violation [theta (1/rad), L (1/m)],
 # and the slack above which a box counts as relaxed [rad, m]; see the module docstring
 SOFT_LINEAR = (1e7, 1e8)
@@ -247,7 +247,12 @@ class TwoTimescaleMPC:
         # 0.999 instead of 0.99 (longer steps): median iterations 8 -> 6 on the closed-loop N = 3
         # problems, first inputs within 0.006 Pa and 1e-7 N m of the tau = 0.99 solutions (the
         # same spread as between other settings at the default tolerances), settled outcomes
-        # identical per goal (docs/results_mpc.md); pass {} for PIQP's defaults.
+        # identical per goal (docs/results_mpc.md); and the absolute duality-gap tolerance
+        # eps_duality_gap_abs = 1e-6 instead of 1e-8 (issue 22): near the target the cost is
+        # small, the relative gap term (1e-9 |cost|) vanishes and the absolute 1e-8 was the last
+        # test to pass, one interior-point iteration after the residuals had; median iterations
+        # 6 -> 5 on the closed-loop N = 3 problems, first inputs within 3e-6 Pa and 1e-9 N m
+        # of the 1e-8 solutions (docs/results_mpc.md).  Pass {} for PIQP's defaults.
         self.solver_settings = (dict(DEFAULT_SOLVER_SETTINGS) if solver_settings is None
                                 else dict(solver_settings))
         n = p_model.n
