@@ -33,9 +33,9 @@ import numpy as np
 import torch
 
 from . import kresling
-from .dynamics import elastic_force, gravity, mass_matrix
+from .dynamics import mass_matrix
 from ..layouts import StateLayout
-from .kinematics import bodies, collision_report, joint_limits
+from .kinematics import collision_report, joint_limits
 from .linearize import equilibrium_state, holding_inputs, linearize_full
 from .params import ArmParams
 

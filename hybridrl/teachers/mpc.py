@@ -472,7 +472,6 @@ class TwoTimescaleMPC:
             t_shared += (time.perf_counter() - t0) / B
         for i in range(B):
             t0 = time.perf_counter()
-            q_ref = tg[i]
             relin = relins[i]
             qp = qps[i]
             first = qp.backend == "piqp" and qp._solver is None  # includes the solver setup
