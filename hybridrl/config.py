@@ -701,7 +701,7 @@ def train_keys_help(cfg: dict) -> str:
         v = cfg
         for part in path.split("."):
             v = v[part]
-        rows.append(f"  {path}={_show(v)}".ljust(36) + f"  {describe(tp, meta)}")
+        rows.append(f"  {path}={_show(v, sep=',')}".ljust(36) + f"  {describe(tp, meta)}")
     return "\n".join(rows)
 
 
@@ -768,16 +768,17 @@ def _names(schema) -> str:
     return ", ".join(f.name for f in dataclasses.fields(schema))
 
 
-def _show(v) -> str:
-    """A value as the command line writes it (null, true, 'text', [1, 2])."""
+def _show(v, sep: str = ", ") -> str:
+    """A value as the command line writes it (null, true, 'text', [1, 2], {a: 1}); ``sep``
+    between items (``","``: one shell word for a list of numbers)."""
     if v is None:
         return "null"
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, list):
-        return "[" + ", ".join(_show(x) for x in v) + "]"
+        return "[" + sep.join(_show(x, sep) for x in v) + "]"
     if isinstance(v, dict):
-        return "{" + ", ".join(f"{k}: {_show(x)}" for k, x in v.items()) + "}"
+        return "{" + sep.join(f"{k}: {_show(x, sep)}" for k, x in v.items()) + "}"
     return repr(v)
 
 

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
+from omegaconf import OmegaConf
 
 from hybridrl.config import BadInput, ConfigError
 from scriptload import load_script
@@ -218,10 +219,14 @@ def test_every_script_lists_its_keys_on_help(rel, capsys, monkeypatch, tmp_path)
         doc = sys.modules[mod.main.__module__].__doc__  # a shim runs hybridrl.cli's program
         assert out.startswith(doc.strip()[:40]) and "keys (key=default" in out
         defaults = dataclasses.asdict(schema())
+        lines = {ln.split("=", 1)[0].strip(): ln for ln in out.splitlines()
+                 if ln.startswith("  ") and "=" in ln}
         for k, v in defaults.items():
-            shown = ("[" + ",".join(map(str, v)) + "]" if isinstance(v, list) else "null"
-                     if v is None else str(v).lower() if isinstance(v, bool) else str(v))
-            assert f"  {k}={shown}" in out, (rel, k, out[-2000:])
+            assert k in lines, (rel, k, out[-2000:])
+            # the default as shown reads back as that default: the help's text is the grammar's
+            shown = lines[k].split("=", 1)[1].split("  ", 1)[0].strip()
+            back = OmegaConf.to_container(OmegaConf.from_dotlist([f"{k}={shown}"]))[k]
+            assert back == v or (v == "" and back is None), (rel, k, shown, v)
     assert not list(tmp_path.iterdir())
 
 

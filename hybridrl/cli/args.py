@@ -145,9 +145,8 @@ def _default(f):
         d = f.default_factory()
     else:
         return "(required)"
-    if isinstance(d, list):
-        return "[" + ",".join(map(str, d)) + "]"
-    return "null" if d is None else str(d).lower() if isinstance(d, bool) else d
+    # what --help shows is what the command line takes back (YAML flow, no spaces in a list)
+    return d if isinstance(d, str) else config._show(d, sep=",")
 
 
 def keys_help(schema) -> str:
