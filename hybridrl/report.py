@@ -481,8 +481,8 @@ def mpc_latency(root: Path) -> str:
         if cpu == "not recorded":
             cpu = "not recorded (an Intel Xeon with AMX, by the issue 22 record)"
         met = c["median_ms"] <= 0.6 and c["p95_ms"] <= 1.0
-        # PIQP's own absolute duality-gap tolerance (1e-8) unless the run's settings changed it
-        gap = (d.get("solver_settings") or {}).get("eps_duality_gap_abs", 1e-8)
+        # PIQP's own absolute duality-gap tolerance unless the run's settings changed it
+        gap = (d.get("solver_settings") or {}).get("eps_duality_gap_abs", _gap_piqp())
         rows.append([cpu, _sci(gap), f"{c['median_ms']:.3f}", f"{c['p95_ms']:.3f}",
                      f"{c['piqp_solve']['median_ms']:.3f}", f"{c['python_overhead']['median_ms']:.3f}",
                      f"{c['iterations_median']:.0f}", "met" if met else "**not met**",
@@ -506,7 +506,7 @@ def mpc_latency(root: Path) -> str:
             "`docs/bench_mpc_zen3_long` is `solves=3000` (60 episodes), whose median spans about "
             "five times as long a stretch of a shared machine's noise. "
             f"The controller's absolute duality-gap tolerance is {_sci(_gap_now())} since issue 22 "
-            "(PIQP's default 1e-8 before; `teachers.mpc.DEFAULT_SOLVER_SETTINGS`)."]
+            f"(PIQP's default {_sci(_gap_piqp())} before; `teachers.mpc.DEFAULT_SOLVER_SETTINGS`)."]
     for r in refs:
         out += ["", r]
     return "\n".join(out)
@@ -524,11 +524,18 @@ def _gap_now() -> float:
     return DEFAULT_SOLVER_SETTINGS["eps_duality_gap_abs"]
 
 
+def _gap_piqp() -> float:
+    """PIQP's own default absolute duality-gap tolerance (what a run without the key used)."""
+    import piqp
+
+    return piqp.SparseSolver().settings.eps_duality_gap_abs
+
+
 def _settings_text(settings: dict) -> str:
     """PIQP settings as ``a=1, b=2``; a missing duality-gap tolerance is PIQP's default."""
     txt = ", ".join(f"{k}={v}" for k, v in settings.items())
     if "eps_duality_gap_abs" not in settings:
-        txt += ", eps_duality_gap_abs=1e-8 (PIQP's default)"
+        txt += f", eps_duality_gap_abs={_sci(_gap_piqp())} (PIQP's default)"
     return txt
 
 

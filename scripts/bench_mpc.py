@@ -169,9 +169,10 @@ class Keys:
     overwrite: bool = key(default=False)
 
 
-def effective_settings(over: dict) -> dict:
-    """The controller's PIQP settings with ``over`` merged in (a None value drops a setting)."""
-    out = dict(DEFAULT_SOLVER_SETTINGS)
+def effective_settings(over: dict, base: dict | None = None) -> dict:
+    """``base`` (default: the controller's PIQP settings) with ``over`` merged in (a None value
+    drops a setting)."""
+    out = dict(DEFAULT_SOLVER_SETTINGS if base is None else base)
     for k, v in over.items():
         if v is None:
             out.pop(k, None)
@@ -280,7 +281,7 @@ def main(argv=None):
     )
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    ref_settings = [effective_settings({**settings, **r}) for r in a.references]
+    ref_settings = [effective_settings(r, base=settings) for r in a.references]
     replays = replay_warm(record, [settings] + ref_settings)
     res["replay_warm"] = replays[0]["stats"]
     res["references"] = [reference_block(replays[0], rep, st)

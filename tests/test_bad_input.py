@@ -260,6 +260,9 @@ def test_bench_mpc_merges_solver_settings_over_the_controllers():
                                                           "eps_abs": 1e-6}
     dropped = mod.effective_settings({"tau": None})
     assert "tau" not in dropped and len(dropped) == len(DEFAULT_SOLVER_SETTINGS) - 1
+    # a reference over settings that dropped a key keeps it dropped
+    ref = mod.effective_settings({"eps_abs": 1e-6}, base=dropped)
+    assert "tau" not in ref and ref["eps_abs"] == 1e-6
 
 
 COMMITTED = [  # (script, argv, the committed files it must not touch)
