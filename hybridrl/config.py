@@ -510,6 +510,11 @@ class ExportRobustConfig:
     T_i: float = key(check=_t_i, allowed="0 (off) or >= 0.005 s", default=0.5)
     gate: float = key(gt=0, default=0.03)
     w_max: float = key(ge=0, default=0.03)
+    observer: str = key(choices=("endpoint", "step"), default="endpoint")
+    safety: bool = key(default=True)
+    safety_margin: float = key(ge=0, default=0.05)
+    brake_accel: float = key(gt=0, default=20.0)
+    safety_gain: float = key(gt=0, default=20.0)
     onnx: bool = key(default=True)
     overwrite: bool = key(default=False)
 

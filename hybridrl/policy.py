@@ -848,6 +848,7 @@ class LoadedPolicy:
     def __init__(self, path, threads: int | None = None):
         path = Path(path)
         self.path = path
+        self._threads = None if threads is None else int(threads)
         if path.suffix == ".pt2":
             check_pt2_archive(path)
             extra = {"metadata.json": ""}
@@ -937,8 +938,48 @@ class LoadedPolicy:
                        dtype=np.float32)
         c = np.asarray(carry.detach().cpu() if isinstance(carry, torch.Tensor) else carry,
                        dtype=np.float32)
+        if x.ndim == 2 and x.shape[0] == 1 and c.shape == (1, self.carry_dim):
+            a, c2 = self.run_one_stateful(x, c)
+            return torch.from_numpy(a), torch.from_numpy(c2)
         a, c2 = self.session.run(None, {self.input_name: x, self.carry_name: c})
         return torch.from_numpy(a), torch.from_numpy(c2)
+
+    def run_one_stateful(self, x: np.ndarray, c: np.ndarray):
+        """A stateful ONNX file's one decision of one arm: obs [1, D], carry [1, C] (numpy) ->
+        (action [1, 2N], carry_next [1, C]) (new float32 arrays), through a second session whose
+        batch dimension is fixed at 1 (``add_free_dimension_override_by_name``: static shapes,
+        so ONNX Runtime plans each node's buffer once) and preallocated, bound buffers."""
+        import threading
+
+        import onnxruntime as ort
+
+        if self._binding is None:
+            so = ort.SessionOptions()
+            so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            so.intra_op_num_threads = self._threads if self._threads is not None else 1
+            so.inter_op_num_threads = 1
+            so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+            for i in self.session.get_inputs():
+                if isinstance(i.shape[0], str):
+                    so.add_free_dimension_override_by_name(i.shape[0], 1)
+            one = ort.InferenceSession(str(self.path), sess_options=so,
+                                       providers=["CPUExecutionProvider"])
+            outs = one.get_outputs()
+            self._x1 = np.zeros((1, x.shape[1]), np.float32)
+            self._c1 = np.zeros((1, self.carry_dim), np.float32)
+            self._y1 = np.zeros((1, outs[0].shape[-1]), np.float32)
+            self._c1n = np.zeros((1, self.carry_dim), np.float32)
+            b = one.io_binding()
+            b.bind_ortvalue_input(self.input_name, ort.OrtValue.ortvalue_from_numpy(self._x1))
+            b.bind_ortvalue_input(self.carry_name, ort.OrtValue.ortvalue_from_numpy(self._c1))
+            b.bind_ortvalue_output(outs[0].name, ort.OrtValue.ortvalue_from_numpy(self._y1))
+            b.bind_ortvalue_output(outs[1].name, ort.OrtValue.ortvalue_from_numpy(self._c1n))
+            self._one, self._binding, self._lock = one, b, threading.Lock()
+        with self._lock:
+            self._x1[...] = x
+            self._c1[...] = c
+            self._one.run_with_iobinding(self._binding)
+            return self._y1.copy(), self._c1n.copy()
 
     def __call__(self, obs, carry=None):
         """obs [B, D] -> action [B, 2N]; a stateful policy (``stateful``): (obs, carry [B, C])

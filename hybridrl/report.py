@@ -359,39 +359,41 @@ def robust_table(data: dict) -> str:
 
 
 def robust_latency_table(paths: list) -> str:
-    """The per-decision latency of robust exports from ``bench_policy.py``'s JSON files."""
-    lines = ["| file | entry | median (us) | p95 (us) | target (us) |", "|---|---|---|---|---|"]
+    """The per-decision latency of robust exports from ``bench_policy.py``'s JSON files: every
+    entry timed in the same run (the file, its step-observer reference, the numba runtime, the
+    student alone, the MPC teacher), with the graphs' node counts and the ratios."""
+    lines = ["| file | entry | median (us) | p95 (us) |", "|---|---|---|---|"]
     cpus = set()
+    notes = []
     for pth in paths:
         d = json.loads(Path(pth).read_text())
         cpus.add(cpu_label(d.get("cpu")))
         for r in d["bench_policy"]:
+            f = Path(r["policy"]).name
             for k, v in r["entries"].items():
-                mark = "**" if k == r["best_entry"] else ""
-                lines.append(f"| `{Path(r['policy']).name}` | {mark}{k}{mark} | "
-                             f"{v['median_us']:.1f} | {v['p95_us']:.1f} | {r['target_us']:g} |")
+                lines.append(f"| `{f}` | {k} | {v['median_us']:.1f} | {v['p95_us']:.1f} |")
+            t = r.get("teacher_decision")
+            if t:
+                lines.append(f"| `{f}` | the MPC teacher's decision (same run) | "
+                             f"{t['median_us']:.1f} | {t['p95_us']:.1f} |")
+                lines.append(f"| `{f}` | its outer QP solve (PIQP) | "
+                             f"{t['qp_solve']['median_us']:.1f} | {t['qp_solve']['p95_us']:.1f} |")
+            one = r.get("onnx_us", r.get("best_us"))
+            g = r.get("graphs", {})
+            line = (f"- `{f}`: one decision in ONNX Runtime **{one:.1f} us** (target "
+                    f"{r['target_us']:g} us: **{'met' if r['meets_target'] else 'not met'}**)")
+            if g:
+                line += "; graphs " + ", ".join(f"`{k}` {v['nodes']} nodes ({v['nodes_optimized']} "
+                                                 "as ONNX Runtime optimizes it)"
+                                                 for k, v in g.items())
+            if r.get("ratios"):
+                line += "; ratios " + ", ".join(f"{k} {v:.1f}x" for k, v in r["ratios"].items())
+            notes.append(line + ".")
     lines.append("")
-    lines.append(f"One thread, batch 1, at a state 40 steps into an episode at 0.25 kg (the observer "
-                 f"running); from {', '.join(f'`{p}`' for p in paths)}, run on "
-                 f"{', '.join(sorted(cpus))}; bold: the fastest way to run the file's whole "
-                 "decision.")
-    for pth in paths:
-        for r in json.loads(Path(pth).read_text())["bench_policy"]:
-            e = r["entries"]
-            ref = next((v for k, v in e.items() if k.startswith("reference: the student's "
-                                                                 "folded graph")), None)
-            whole = r["best_us"]
-            lat = r.get("latency_us")
-            line = (f"- `{Path(r['policy']).name}` (target {r['target_us']:g} us): whole decision "
-                    f"{whole:.1f} us, **{'met' if r['meets_target'] else 'not met'}**")
-            if ref is not None:
-                line += (f", {whole / ref['median_us']:.2f}x the plain student's folded ONNX "
-                         f"graph in the same run ({ref['median_us']:.1f} us)")
-            if lat is not None:
-                line += (f"; latency, observation to action with the model step computed ahead, "
-                         f"{lat:.1f} us, **{'met' if r['latency_meets_target'] else 'not met'}**")
-            lines.append(line + ".")
-    return "\n".join(lines)
+    lines.append(f"One thread, at a state 40 steps into an episode at 0.25 kg (the observer "
+                 f"running), every row of a file timed in the same run, interleaved; from "
+                 f"{', '.join(f'`{p}`' for p in paths)}, run on {', '.join(sorted(cpus))}.")
+    return "\n".join(lines + notes)
 
 
 def teacher_bar_table(data: dict) -> str:

@@ -207,11 +207,13 @@ class RobustPolicy(nn.Module):
         return a.to(torch.float32), carry_next
 
 
-def robust_metadata(student_meta: dict, rp: RobustPolicy, source: str) -> dict:
+def robust_metadata(student_meta: dict, rp: RobustPolicy, source: str,
+                    student_sha256: str | None = None) -> dict:
     """The sidecar of a robust export: the student's metadata (N, task, limits, action map),
     its observation extended by ``obs_state`` (the measured state, ``x_meas`` last), the
     signature and the carry, and the observer's configuration under ``"robust"``."""
     n, d_s = rp.n, rp.student_obs_dim
+    endpoint = rp.config().get("observer") == "endpoint"
     meta = {k: v for k, v in student_meta.items()
             if k not in ("network", "input", "output", "quantization", "variant", "provenance")}
     meta["obs_options"] = {**student_meta.get("obs_options", {}), "obs_state": True}
@@ -222,9 +224,14 @@ def robust_metadata(student_meta: dict, rp: RobustPolicy, source: str) -> dict:
                  "student_network": student_meta.get("network"),
                  "provenance": provenance(),
                  "robust": {**rp.config(), "student": source,
+                            **({"student_sha256": student_sha256} if student_sha256 else {}),
                             "student_provenance": student_meta.get("provenance"),
-                            "observer": "hybridrl.teachers.observer.observer_update on the "
-                                        "nominal model (plant.integrate, branch-free)",
+                            "observer": "endpoint" if endpoint else "step",
+                            "observer_model": (
+                                "hybridrl.robust_graph: eq. (5) over the step between the two "
+                                "measured ends, closed-form M and C q' + G" if endpoint else
+                                "hybridrl.teachers.observer.observer_update on the nominal "
+                                "model (plant.integrate, branch-free)"),
                             "correction": "tau - d_hat_theta, P_cmd - d_hat_L / A"}})
     return meta
 
@@ -233,12 +240,19 @@ def export_robust(student_path, path_stem, T_o: float = T_O_STUDENT,
                   T_o_bellows: float = T_O_BELLOWS_STUDENT, channels: str = "all",
                   lambda_P: float | None = None, T_i: float = T_I_STUDENT,
                   gate: float = GATE_STUDENT, w_max: float = W_MAX_STUDENT,
-                  onnx: bool = True) -> dict:
+                  onnx: bool = True, observer: str = "endpoint", safety: bool = True,
+                  safety_margin: float = 0.05, brake_accel: float = 20.0,
+                  safety_gain: float = 20.0) -> dict:
     """Compose the exported student ``student_path`` (an ``.onnx`` of ``hybridrl.policy``) with
     the observer and write ``<stem>.pt2``, ``<stem>.onnx`` (signature of the module docstring,
     batch dynamic, opset 18) and ``<stem>.json``.  lambda_P: the env's pressure-loop gain
-    (default: the env's).  T_i, gate, w_max: the goal integrator (``RobustPolicy``).  onnx=False writes the .pt2 and .json only (the ONNX conversion of
-    the unrolled 20-substep model takes minutes).  Returns {"pt2", "onnx", "json"} paths."""
+    (default: the env's).  T_i, gate, w_max: the goal integrator (``RobustPolicy``).
+    observer: ``"endpoint"`` (default) composes ``hybridrl.robust_graph.CompactRobustPolicy``
+    (the endpoint observer with closed-form rigid terms, ~45 ONNX nodes; ``safety`` and its
+    settings: the braking barrier on the pitch torques), ``"step"`` this module's
+    ``RobustPolicy`` (the teacher's observer on the plant's 20-substep step, ~7,500 nodes, whose
+    ONNX conversion takes minutes).  onnx=False writes the .pt2 and .json only.  Returns
+    {"pt2", "onnx", "json"} paths."""
     from pathlib import Path
 
     import inspect
@@ -251,13 +265,27 @@ def export_robust(student_path, path_stem, T_o: float = T_O_STUDENT,
 
     if lambda_P is None:  # the env's own default: one source
         lambda_P = inspect.signature(HybridArmEnv.__init__).parameters["lambda_P"].default
+    if observer not in ("endpoint", "step"):
+        raise ValueError(f"observer={observer!r}; allowed: 'endpoint', 'step'")
     actor, smeta = actor_from_onnx(student_path)
     p = presets(int(smeta["N"]))
     lay = smeta.get("obs_layout", {})
-    rp = RobustPolicy(actor, p, actor.obs_dim, T_o=T_o, T_o_bellows=T_o_bellows,
-                      lambda_P=float(lambda_P), channels=channels, T_i=T_i, gate=gate,
-                      w_max=w_max, p_ee=lay.get("p_ee"), p_goal=lay.get("p_goal")).eval()
-    meta = robust_metadata(smeta, rp, Path(student_path).name)
+    if observer == "endpoint":
+        from .robust_graph import CompactRobustPolicy
+
+        rp = CompactRobustPolicy(actor, p, actor.obs_dim, T_o=T_o, T_o_bellows=T_o_bellows,
+                                 channels=channels, T_i=T_i, gate=gate, w_max=w_max,
+                                 p_ee=lay.get("p_ee"), p_goal=lay.get("p_goal"), safety=safety,
+                                 safety_margin=safety_margin, brake_accel=brake_accel,
+                                 safety_gain=safety_gain).eval()
+    else:
+        rp = RobustPolicy(actor, p, actor.obs_dim, T_o=T_o, T_o_bellows=T_o_bellows,
+                          lambda_P=float(lambda_P), channels=channels, T_i=T_i, gate=gate,
+                          w_max=w_max, p_ee=lay.get("p_ee"), p_goal=lay.get("p_goal")).eval()
+    import hashlib
+
+    meta = robust_metadata(smeta, rp, Path(student_path).name,
+                           hashlib.sha256(Path(student_path).read_bytes()).hexdigest())
     meta_s = json.dumps(meta, sort_keys=True, default=str)
     stem = Path(path_stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
@@ -483,17 +511,33 @@ def _mlp_arrays(actor) -> tuple:
 
 
 def student_from_robust_onnx(path):
-    """The ``StudentActor`` inside a robust ONNX export (its ``student.*`` initializers, its
-    config from the metadata's ``student_network``) -> (actor, metadata)."""
+    """The ``StudentActor`` inside a robust ONNX export -> (actor, metadata): a step-observer
+    file's from its ``student.*`` initializers and the metadata's ``student_network``; an
+    endpoint file (whose graph holds the student folded into the observer's layers) from the
+    student export it was composed from, named in its metadata and looked up beside it, checked
+    against the recorded sha256."""
+    import hashlib
     import json
+    from pathlib import Path
 
     import onnx
     from onnx import numpy_helper
 
-    from .policy import StudentActor
+    from .policy import StudentActor, actor_from_onnx
 
     model = onnx.load(str(path))
     meta = json.loads({e.key: e.value for e in model.metadata_props}["metadata.json"])
+    rb = meta.get("robust", {})
+    if rb.get("observer", "step") == "endpoint":
+        src = Path(path).parent / rb["student"]
+        if not src.exists():
+            raise ValueError(f"{path}: its student {rb['student']} is not beside it; allowed: the "
+                             "robust file next to the student export it was composed from")
+        sha = hashlib.sha256(src.read_bytes()).hexdigest()
+        if rb.get("student_sha256") not in (None, sha):
+            raise ValueError(f"{path}: {src} is not the student it was composed from (sha256 "
+                             f"{sha[:12]}, recorded {rb['student_sha256'][:12]})")
+        return actor_from_onnx(src)[0], meta
     actor = StudentActor.from_config(meta["student_network"])
     sd = {i.name[len("student."):]: torch.from_numpy(numpy_helper.to_array(i).copy())
           for i in model.graph.initializer if i.name.startswith("student.")}
@@ -796,6 +840,10 @@ class FastRobustPolicy:
         actor, meta = student_from_robust_onnx(path)
         self.metadata, self.action_mode = meta, "normalized"
         rb = meta["robust"]
+        if rb.get("observer") == "endpoint":
+            raise ValueError(f"{path}: FastRobustPolicy runs the step observer's exports "
+                             f"(observer=step); this file's is {rb.get('observer')!r}, whose "
+                             "ONNX graph ONNX Runtime runs directly (load_policy)")
         p = presets(int(meta["N"]))
         self.p, self.n = p, p.n
         n = p.n

@@ -8,7 +8,8 @@
     python scripts/bench_policy.py policy=models/n2_dagger_student.onnx repeats=9000 rounds=30 \
         aoti=true out=/tmp/bench.json                             # + AOTInductor, JSON file
     python scripts/bench_policy.py policy=models/n2_robust_student.onnx  # a robust (stateful)
-                                          # export: one decision, observer included (bench_robust)
+        # export: one decision, observer and safety layer included, against its step-observer
+        # reference file, the numba runtime and the MPC teacher's decision (bench_robust)
 
 Each figure is the median over ``repeats`` calls of one observation [1, D] (after ``warmup``
 calls), in microseconds, on one thread: for a network shape, torch eager, the torch.export
@@ -329,61 +330,103 @@ def bench_files(path: Path, repeats: int, warmup: int, rounds: int = 30, aoti: b
     return out
 
 
+def _teacher_decisions_us(n: int, task: str, steps: int = 120) -> dict:
+    """The MPC teacher along one episode of one arm under 0.25 kg, steps 20 on: its whole
+    decision (``TeacherPolicy.act``: observer, estimator, the outer QP and the pressure loop;
+    the goal's IK at reset, untimed) and its outer QP solve alone (``StageQP.solve``, the
+    MPC's ``solve_times``), median and p95 each."""
+    from hybridrl.config import teacher_config
+    from hybridrl.envs import GOAL_SAMPLERS, HybridArmEnv
+    from hybridrl.plant import presets
+    from hybridrl.teachers.goal_teacher import make_teacher_policy
+
+    p = presets(n)
+    pol = make_teacher_policy(p, teacher_config({"name": "mpc"}), task)
+    env = HybridArmEnv(p.replace(payload=0.25), batch_size=1, seed=0,
+                       goal_sampler=GOAL_SAMPLERS[task](p))
+    td = env.reset()
+    pol.reset(td)
+    ts, solves = [], []
+    for k in range(steps):
+        before = len(pol.controller.solve_times)
+        t0 = time.perf_counter_ns()
+        a = pol.act(td)
+        ts.append(time.perf_counter_ns() - t0)
+        if k >= 20:
+            solves += pol.controller.solve_times[before:]
+        td = td.clone()
+        td["action"] = a
+        td = env.step(td)["next"]
+    return {**median_p95(np.array(ts[20:], dtype=np.float64), 1e3, "us"), "calls": steps - 20,
+            "qp_solve": {**median_p95(np.array(solves) * 1e6, 1.0, "us"), "calls": len(solves)}}
+
+
 def bench_robust(path: Path, repeats: int, warmup: int, rounds: int = 30,
-                 progress=None) -> dict:
-    """One decision of a robust export (``hybridrl.robust``: observation and carry in, action
-    and carry out) on one thread, observer included, at a state of a real episode (N = 2 / 3
-    arm under 0.25 kg, 40 steps in, the carry valid so that the observer runs): the ONNX graph
-    through ``LoadedPolicy`` (bound buffers are not used for stateful graphs) and a plain
-    ``session.run``, the ``.pt2`` program, and ``FastRobustPolicy.step`` (one compiled call:
-    the observer in float64, the student's network in float32) twice: the whole decision, and
-    its latency with the observer's model step computed ahead by ``prepare`` (untimed, as a
-    controller runs it once the previous action is out), with ``prepare`` alone beside them;
-    the student's folded graph alone (ONNX Runtime) and its compiled forward alone as
-    references; interleaved over ``rounds`` rounds as ``bench_files``."""
+                 progress=None, reference: Path | None = None) -> dict:
+    """One decision of a robust export (``hybridrl.robust`` / ``hybridrl.robust_graph``:
+    observation and carry in, action and carry out) on one thread, observer and safety layer
+    included, at a state of a real episode (the arm under 0.25 kg, 40 steps in, the carry
+    valid so that the observer runs), interleaved over ``rounds`` rounds as ``bench_files``:
+
+    * the file's ONNX graph as a robot runs one arm (``LoadedPolicy.run_one_stateful``: batch
+      fixed at 1, bound buffers) and through a plain ``session.run``; its ``.pt2`` program;
+    * ``reference`` (default: ``<stem>_step.onnx`` beside it, the step-observer file of the same
+      student): its graph (``session.run``), its ``.pt2`` and ``FastRobustPolicy.step`` (the
+      numba runtime of the step observer, whole decision and after ``prepare``);
+    * the student's folded graph alone (ONNX Runtime, bound);
+    * the MPC teacher's decision along an episode of its own (``_teacher_decisions_us``).
+    Node counts of each graph (as written and as ONNX Runtime optimizes it) are recorded."""
+    import onnx
+    import onnxruntime as ort
+
     from hybridrl.envs import HybridArmEnv
     from hybridrl.plant import presets
-    from hybridrl.policy import load_policy
-    from hybridrl.robust import FastRobustPolicy
+    from hybridrl.policy import export_folded, load_policy
+    from hybridrl.robust import FastRobustPolicy, student_from_robust_onnx
 
     path = Path(path)
     stem = path.with_suffix("")
     lp = load_policy(stem.with_suffix(".onnx"), threads=1)
     meta = lp.metadata
     n = int(meta["N"])
-    fast = FastRobustPolicy(stem.with_suffix(".onnx"), threads=1)
     env = HybridArmEnv(presets(n).replace(payload=0.25), batch_size=1, seed=0,
                        **meta["obs_options"])
     td = env.reset()
-    c = fast.initial_carry(1).numpy()[0]
+    c = lp.initial_carry(1)
     for _ in range(40):  # a state of a real episode, the observer estimating the load
-        a, c = fast.step(td["observation"][0].numpy(), c)
+        a, c = lp(td["observation"], c)
         td = td.clone()
-        td["action"] = torch.from_numpy(a)[None]
+        td["action"] = a
         td = env.step(td)["next"]
     obs = td["observation"].numpy()
-    carry32 = c[None].astype(np.float32)
+    carry32 = c.numpy().astype(np.float32)
     xt, ct = torch.from_numpy(obs), torch.from_numpy(carry32)
-    a_onnx, _ = lp(xt, ct)
-    a_fast, _ = fast.step(obs[0], c)
-    o64 = np.ascontiguousarray(obs[0], dtype=np.float64)
-    entries = {f"{stem.name}.onnx": lambda: lp(xt, ct),
-               f"{stem.name}.onnx session_run": lambda: lp.session.run(
-                   None, {"observation": obs, "carry": carry32}),
-               STEP: lambda: fast.step(o64, c),
-               STEP_AHEAD: lambda: fast.step(o64, c),
-               "FastRobustPolicy.prepare (the model step, after the action is out)":
-                   lambda: fast.prepare(c),
-               "reference: the student's folded graph alone (ONNX Runtime)":
-                   lambda: fast.student.run_one(obs[:, :fast.d_s])}
-    pres = {STEP_AHEAD: lambda: fast.prepare(c)}
-    if fast._mlp is not None:
-        from hybridrl.robust import _I_WIDTH, _fast_mlp_flat
+    lp.run_one_stateful(obs, carry32)
 
-        o_s, a_s = obs[0, :fast.d_s].astype(np.float32), np.zeros(2 * n)
-        h = np.zeros((2, int(fast._ipar[_I_WIDTH])), np.float32)
-        entries["reference: the student's compiled forward alone (numba)"] = \
-            lambda: _fast_mlp_flat(o_s, fast._ipar, fast._wf, h[0], h[1], a_s)
+    def nodes(f):
+        so = ort.SessionOptions()
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.log_severity_level = 3  # (its note that an optimized file is CPU-specific)
+        with tempfile.TemporaryDirectory() as tmp:
+            so.optimized_model_filepath = str(Path(tmp) / "opt.onnx")
+            ort.InferenceSession(str(f), so, providers=["CPUExecutionProvider"])
+            opt = len(onnx.load(so.optimized_model_filepath).graph.node)
+        return {"nodes": len(onnx.load(str(f)).graph.node), "nodes_optimized": opt}
+
+    graphs = {stem.name: nodes(stem.with_suffix(".onnx"))}
+    name = f"{stem.name}.onnx"
+    entries = {f"{name} (one arm: batch 1, bound)": lambda: lp.run_one_stateful(obs, carry32),
+               f"{name} session_run": lambda: lp.session.run(
+                   None, {"observation": obs, "carry": carry32})}
+    pres = {}
+    tmp = tempfile.TemporaryDirectory()
+    actor, _ = student_from_robust_onnx(stem.with_suffix(".onnx"))
+    folded = Path(tmp.name) / "student_folded.onnx"
+    export_folded(actor, folded)
+    sp = load_policy(folded, threads=1)
+    d_s = int(meta["robust"]["student_obs_dim"])
+    entries["reference: the student's folded graph alone (ONNX Runtime)"] = \
+        lambda: sp.run_one(obs[:, :d_s])
     if stem.with_suffix(".pt2").exists():
         prog = load_policy(stem.with_suffix(".pt2")).module
 
@@ -391,31 +434,74 @@ def bench_robust(path: Path, repeats: int, warmup: int, rounds: int = 30,
             with torch.inference_mode():
                 return prog(xt, ct)
         entries[f"{stem.name}.pt2"] = program
+    ref = Path(reference) if reference is not None else stem.parent / f"{stem.name}_step.onnx"
+    fast_diff = None
+    if ref.exists():
+        rstem = ref.with_suffix("")
+        graphs[rstem.name] = nodes(ref)
+        rlp = load_policy(ref, threads=1)
+        fast = FastRobustPolicy(ref, threads=1)
+        rc = fast.initial_carry(1).numpy()[0]
+        td2 = env.reset()
+        for _ in range(40):
+            a2, rc = fast.step(td2["observation"][0].numpy(), rc)
+            td2 = td2.clone()
+            td2["action"] = torch.from_numpy(a2)[None]
+            td2 = env.step(td2)["next"]
+        robs = td2["observation"].numpy()
+        rc32 = rc[None].astype(np.float32)
+        o64 = np.ascontiguousarray(robs[0], dtype=np.float64)
+        fast_diff = float(np.abs(rlp(torch.from_numpy(robs), torch.from_numpy(rc32))[0].numpy()[0]
+                                 - fast.step(o64, rc)[0]).max())
+        entries[f"reference {rstem.name}.onnx session_run"] = lambda: rlp.session.run(
+            None, {"observation": robs, "carry": rc32})
+        entries[f"reference {STEP}"] = lambda: fast.step(o64, rc)
+        entries[f"reference {STEP_AHEAD}"] = lambda: fast.step(o64, rc)
+        pres[f"reference {STEP_AHEAD}"] = lambda: fast.prepare(rc)
+        if rstem.with_suffix(".pt2").exists():
+            rprog = load_policy(rstem.with_suffix(".pt2")).module
+            rx, rcc = torch.from_numpy(robs), torch.from_numpy(rc32)
+
+            def rprogram():
+                with torch.inference_mode():
+                    return rprog(rx, rcc)
+            entries[f"reference {rstem.name}.pt2"] = rprogram
     per = max(1, repeats // rounds)
     samples = {k: [] for k in entries}
     for i in range(rounds):
         for k, fn in entries.items():
-            # the graph runs are ~1e4 x slower: a few calls per round are enough
-            m = per if "onnx" not in k.split(" ")[0] and "pt2" not in k else max(3, per // 100)
+            slow = "reference" in k and ("_step.onnx" in k or ".pt2" in k) or k.endswith(".pt2")
+            m = max(3, per // 100) if slow else per  # the slow files: a few calls per round
             samples[k].append(_samples_ns(fn, m, warmup if i == 0 else min(warmup, 20),
                                           pres.get(k)))
             if progress is not None:
                 progress(1)
-    out = {"policy": str(path), "n": n, "threads": 1, "rounds": rounds, "carry_dim":
-           int(meta["carry_dim"]), "student": meta["robust"]["student"],
-           "fast_vs_onnx_max_action_diff": float(np.abs(a_onnx.numpy()[0] - a_fast).max()),
-           "entries": {}}
+    teacher = _teacher_decisions_us(n, meta.get("task") or "raw")
+    out = {"policy": str(path), "n": n, "threads": 1, "rounds": rounds,
+           "carry_dim": int(meta["carry_dim"]), "student": meta["robust"]["student"],
+           "observer": meta["robust"].get("observer", "step"),
+           "safety": bool(meta["robust"].get("safety", False)), "graphs": graphs,
+           "reference": str(ref) if ref.exists() else None,
+           "reference_fast_vs_onnx_max_action_diff": fast_diff, "entries": {},
+           "teacher_decision": teacher}
     for k, ts in samples.items():
         ts = np.concatenate(ts)
         out["entries"][k] = {**median_p95(ts, 1e3, "us"), "calls": len(ts)}
-    best = min((STEP, f"{stem.name}.onnx"), key=lambda k: out["entries"][k]["median_us"])
+    one = out["entries"][f"{name} (one arm: batch 1, bound)"]["median_us"]
     target = TARGET_ROBUST_US.get(n, 1e18)
-    out.update(target_us=TARGET_ROBUST_US.get(n), best_entry=best,
-               best_us=out["entries"][best]["median_us"],
-               meets_target=out["entries"][best]["median_us"] <= target,
-               latency_us=out["entries"][STEP_AHEAD]["median_us"],
-               latency_meets_target=out["entries"][STEP_AHEAD]["median_us"] <= target,
+    ratios = {"teacher_decision / onnx": teacher["median_us"] / one,
+              "teacher_qp_solve / onnx": teacher["qp_solve"]["median_us"] / one}
+    for k in (f"reference {ref.with_suffix('').name}.pt2", f"reference {ref.with_suffix('').name}"
+              ".onnx session_run"):
+        if k in out["entries"] and f"{stem.name}.pt2" in out["entries"]:
+            mine = out["entries"][f"{stem.name}.pt2" if k.endswith(".pt2") else
+                                  f"{name} session_run"]["median_us"]
+            ratios[f"{k} / this file's"] = out["entries"][k]["median_us"] / mine
+    out.update(target_us=TARGET_ROBUST_US.get(n), onnx_us=one, meets_target=one <= target,
+               faster_than_teacher=one < teacher["median_us"],
+               faster_than_teacher_qp_solve=one < teacher["qp_solve"]["median_us"], ratios=ratios,
                load_avg=list(os.getloadavg()))
+    tmp.cleanup()
     return out
 
 
@@ -451,6 +537,9 @@ class Keys:
     warmup: int = key(ge=0, default=300)
     rounds: int = key(ge=1, default=30)  # interleaved rounds over an export's files
     aoti: bool = key(default=False)  # an export's .pt2 compiled by AOTInductor (reference)
+    # a robust export's step-observer reference file (default: <stem>_step.onnx beside it)
+    reference: Optional[str] = key(check=existing_file, null="<stem>_step.onnx if present",
+                                   default=None)
     out: Optional[str] = key(check=creatable, null="no file", default=None)
     overwrite: bool = key(default=False)
 
@@ -490,13 +579,20 @@ def main(argv=None):
             with tqdm(desc="bench_policy rounds x entries", unit="entry", file=sys.stderr,
                       mininterval=2.0) as bar:
                 if stateful:  # a robust export: one decision, observer included
-                    r = bench_robust(p, repeats, warmup, rounds, progress=bar.update)
+                    r = bench_robust(p, repeats, warmup, rounds, progress=bar.update,
+                                     reference=args["reference"])
                 else:
                     r = bench_files(p, repeats, warmup, rounds, aoti, progress=bar.update)
             if stateful:
                 for k, v in r["entries"].items():
-                    print(f"{k:<52}{v['median_us']:>10.2f}{v['p95_us']:>10.2f} us", file=sys.stderr)
-                print(f"best {r['best_entry']} {r['best_us']:.2f} us, target {r['target_us']} us: "
+                    print(f"{k:<72}{v['median_us']:>10.2f}{v['p95_us']:>10.2f} us", file=sys.stderr)
+                td_ = r["teacher_decision"]
+                print(f"{'the MPC teacher decision':<72}{td_['median_us']:>10.2f}"
+                      f"{td_['p95_us']:>10.2f} us", file=sys.stderr)
+                print(f"{'  its outer QP solve':<72}{td_['qp_solve']['median_us']:>10.2f}"
+                      f"{td_['qp_solve']['p95_us']:>10.2f} us", file=sys.stderr)
+                print(f"graphs {r['graphs']}; ratios {r['ratios']}; one arm {r['onnx_us']:.2f} "
+                      f"us, target {r['target_us']} us: "
                       f"{'met' if r['meets_target'] else 'not met'}", file=sys.stderr)
             else:
                 _print_files(r)

@@ -13,7 +13,13 @@ Keys (``key=value``; types and ranges: ``hybridrl.config.ExportRobustConfig``):
   channels     all | joints
   T_i, gate, w_max   the goal integrator: time constant (s, 0: off; default 0.5), gate (m,
                0.03) and largest goal shift (m, 0.03): hybridrl.robust.RobustPolicy
-  onnx         false: write the .pt2 and .json only (the ONNX conversion takes minutes)
+  observer     endpoint (default): the compact graph of hybridrl.robust_graph (the endpoint
+               observer with closed-form rigid terms, ~45 ONNX nodes); step: the teacher's
+               observer on the plant's own 5 ms step (hybridrl.robust.RobustPolicy, ~7,500 nodes)
+  safety       true (default, endpoint only): the braking barrier on the pitch torques, in the
+               graph; safety_margin (rad, 0.05), brake_accel (rad/s^2, 20), safety_gain
+               (1/rad, 20): hybridrl.robust_graph.CompactRobustPolicy
+  onnx         false: write the .pt2 and .json only
   overwrite    true: replace existing files at out (default: refuse)
 Bad input is refused before any work, in one line, exit status 2.
 """
@@ -54,12 +60,15 @@ def main(argv=None):
     from hybridrl.robust import export_robust
 
     t0 = time.perf_counter()
-    print(f"{PROG}: composing {cfg['student']} with the observer (T_o {cfg['T_o']} s, "
-          f"T_o_bellows {cfg['T_o_bellows']} s, goal integrator T_i {cfg['T_i']} s); the ONNX conversion takes minutes",
-          file=sys.stderr)
+    print(f"{PROG}: composing {cfg['student']} with the {cfg['observer']} observer (T_o "
+          f"{cfg['T_o']} s, T_o_bellows {cfg['T_o_bellows']} s, goal integrator T_i {cfg['T_i']} s"
+          f", safety {cfg['safety'] and cfg['observer'] == 'endpoint'})", file=sys.stderr)
     out = export_robust(cfg["student"], cfg["out"], T_o=cfg["T_o"],
                         T_o_bellows=cfg["T_o_bellows"], channels=cfg["channels"],
-                        T_i=cfg["T_i"], gate=cfg["gate"], w_max=cfg["w_max"], onnx=cfg["onnx"])
+                        T_i=cfg["T_i"], gate=cfg["gate"], w_max=cfg["w_max"], onnx=cfg["onnx"],
+                        observer=cfg["observer"], safety=cfg["safety"],
+                        safety_margin=cfg["safety_margin"], brake_accel=cfg["brake_accel"],
+                        safety_gain=cfg["safety_gain"])
     print(f"{PROG}: wrote {', '.join(out.values())} in {time.perf_counter() - t0:.0f} s",
           file=sys.stderr)
     print(json.dumps(out))

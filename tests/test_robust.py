@@ -214,8 +214,10 @@ def test_exported_program_matches_the_module_and_loads_as_a_stateful_policy(tmp_
 # ----------------------------------------------------------------------------------------------
 # the committed robust students: the ONNX graph alone in closed loop
 # ----------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("name", ["n2_robust_student", "n3_widened_robust_student"])
-def test_committed_onnx_alone_in_closed_loop_matches_the_python_composition(name):
+@pytest.mark.parametrize("name", ["n2_robust_student_step", "n3_widened_robust_student_step"])
+def test_committed_step_onnx_alone_in_closed_loop_matches_the_python_composition(name):
+    """The step-observer files (the robust students before issue 31's compact graph, kept for
+    reference and for the numba runtime): graph, Python composition and FastRobustPolicy."""
     import onnxruntime as ort
 
     path = MODELS / f"{name}.onnx"
@@ -263,7 +265,7 @@ def test_fast_prepare_computes_ahead_without_changing_a_decision():
     """``prepare(carry_next)`` runs the observer's model step ahead; the next ``step`` with that
     carry gives the same action and carry bit for bit, and a prediction made for another carry
     is not used (the step recomputes it)."""
-    path = MODELS / "n2_robust_student.onnx"
+    path = MODELS / "n2_robust_student_step.onnx"
     fast = FastRobustPolicy(path)
     meta = fast.metadata
     env = HybridArmEnv(presets(2).replace(payload=0.25), batch_size=1, seed=11,
