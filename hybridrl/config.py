@@ -512,7 +512,7 @@ class ExportRobustConfig:
     w_max: float = key(ge=0, default=0.03)
     observer: str = key(choices=("endpoint", "step"), default="endpoint")
     safety: bool = key(default=True)
-    safety_margin: float = key(ge=0, default=0.05)
+    safety_margin: float = key(ge=0, default=0.08)
     brake_accel: float = key(gt=0, default=20.0)
     safety_gain: float = key(gt=0, default=20.0)
     onnx: bool = key(default=True)

@@ -283,10 +283,13 @@ def pipeline_bound(root: Path) -> str:
 # robust students (issue 21): the tables of scripts/experiments/robust_students.py
 # ---------------------------------------------------------------------------------------------
 # issue 21's "Done when": (min settled success %, collisions must be 0) per condition
-GOALS = {"nominal": (99.0, False), "payload0.10": (97.0, True), "payload0.25": (97.0, True),
+# (min settled %, collisions must be 0): issue 21's success goals; issue 31 asks for 0
+# collisions in every one of them and in the conditions past them (success as it comes out)
+GOALS = {"nominal": (99.0, True), "payload0.10": (97.0, True), "payload0.25": (97.0, True),
          "payload0.35": (97.0, True), "mass0.8": (97.0, True), "mass1.4": (97.0, True),
-         "mass1.6": (97.0, True), "payload0.25+mass1.4": (95.0, False),
-         "payload0.25@100": (95.0, False), "payload0.25+noise1": (95.0, False)}
+         "mass1.6": (97.0, True), "payload0.25+mass1.4": (95.0, True),
+         "payload0.25@100": (95.0, True), "payload0.25+noise1": (95.0, True),
+         "payload0.45": (0.0, True), "payload0.35+mass1.6": (0.0, True)}
 
 
 def robust_pooled(runs: list, policy: str, condition: str) -> dict | None:
@@ -326,7 +329,8 @@ def robust_table(data: dict) -> str:
     lines = [head, "|" + "---|" * (1 + goals + len(pols))]
     for c in conds:
         g = GOALS.get(c)
-        gs = "-" if g is None else f">= {g[0]:g} %" + (", 0 coll." if g[1] else "")
+        gs = "-" if g is None else ", ".join(([f">= {g[0]:g} %"] if g[0] > 0 else [])
+                                             + (["0 coll."] if g[1] else []))
         cells = []
         for p in pols:
             q = robust_pooled(runs, p, c)
@@ -352,7 +356,8 @@ def robust_table(data: dict) -> str:
                  f"({'/'.join(map(str, eps))} goals each) with its Wilson 95 % interval, "
                  "collisions, the median final distance to the goal (the mean of the seeds' "
                  "medians), the misses' count and final distance (min-max)"
-                 + ("; **missed:** a robust policy below issue 21's goal" if goals else "")
+                 + ("; **missed:** a robust policy below issue 21's success goal or with a "
+                    "collision (issue 31)" if goals else "")
                  + f". From `{data.get('path', '')}` (`robust_students.py table=JSON`), run on "
                  f"{cpu_label(data.get('cpu'))}.")
     return "\n".join(lines)

@@ -241,7 +241,7 @@ def export_robust(student_path, path_stem, T_o: float = T_O_STUDENT,
                   lambda_P: float | None = None, T_i: float = T_I_STUDENT,
                   gate: float = GATE_STUDENT, w_max: float = W_MAX_STUDENT,
                   onnx: bool = True, observer: str = "endpoint", safety: bool = True,
-                  safety_margin: float = 0.05, brake_accel: float = 20.0,
+                  safety_margin: float = 0.08, brake_accel: float = 20.0,
                   safety_gain: float = 20.0) -> dict:
     """Compose the exported student ``student_path`` (an ``.onnx`` of ``hybridrl.policy``) with
     the observer and write ``<stem>.pt2``, ``<stem>.onnx`` (signature of the module docstring,

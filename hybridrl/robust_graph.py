@@ -282,7 +282,7 @@ class CompactRobustPolicy(nn.Module):
     def __init__(self, student, p: ArmParams, student_obs_dim: int, T_o: float = 0.04,
                  T_o_bellows: float = 0.10, channels: str = "all", jump_limit: float = 20.0,
                  T_i: float = 0.5, gate: float = 0.03, w_max: float = 0.03, p_ee=None,
-                 p_goal=None, safety: bool = True, safety_margin: float = 0.05,
+                 p_goal=None, safety: bool = True, safety_margin: float = 0.08,
                  brake_accel: float = 20.0, safety_gain: float = 20.0,
                  dtype: torch.dtype = torch.float32):
         super().__init__()
@@ -404,7 +404,7 @@ class CompactRobustPolicy(nn.Module):
         nb, na = sizes[0], sizes[1]
         col = {name: index[("base", name)] for g, name in
                [(g, nm) for g in ["base"] for (nm, _, _) in lin.groups["base"]]}
-        ang_names = [nm for (nm, _, _) in lin.groups["ang"]]
+        ang_names = [nm for (nm, _, _) in lin.groups.get("ang", [])]
         for k, nm in enumerate(ang_names):
             col[("cos",) + nm] = nb + k
             col[("sin",) + nm] = nb + na + k
@@ -417,9 +417,9 @@ class CompactRobustPolicy(nn.Module):
         for j in range(n):
             col[("tau_c", j)] = o + j
         o += n
-        for k, (nm, _, _) in enumerate(lin.groups["svel"]):
+        for k, (nm, _, _) in enumerate(lin.groups.get("svel", [])):
             col[("v",) + nm] = o + k  # relu(svel): the velocity toward the bound
-        x0_width = o + len(lin.groups["svel"])
+        x0_width = o + len(lin.groups.get("svel", []))
         # r = sum over monomials (tuples of X0 columns) of coefficient rows [2N]
         # the MatMul's outputs: [r (2N) | cap_hi (2N) | cap_lo (2N) | |e|^2 (1)]
         n_out = 3 * nq + 1

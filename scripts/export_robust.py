@@ -17,7 +17,7 @@ Keys (``key=value``; types and ranges: ``hybridrl.config.ExportRobustConfig``):
                observer with closed-form rigid terms, ~45 ONNX nodes); step: the teacher's
                observer on the plant's own 5 ms step (hybridrl.robust.RobustPolicy, ~7,500 nodes)
   safety       true (default, endpoint only): the braking barrier on the pitch torques, in the
-               graph; safety_margin (rad, 0.05), brake_accel (rad/s^2, 20), safety_gain
+               graph; safety_margin (rad, 0.08), brake_accel (rad/s^2, 20), safety_gain
                (1/rad, 20): hybridrl.robust_graph.CompactRobustPolicy
   onnx         false: write the .pt2 and .json only
   overwrite    true: replace existing files at out (default: refuse)

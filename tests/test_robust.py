@@ -187,7 +187,7 @@ def test_exported_program_matches_the_module_and_loads_as_a_stateful_policy(tmp_
     from hybridrl.policy import export
 
     export(actor, tmp_path / "student", {"N": 1, "task": "raw", "obs_options": {}})
-    out = export_robust(path, tmp_path / "robust", onnx=False)
+    out = export_robust(path, tmp_path / "robust", onnx=False, observer="step")
     lp = load_policy(out["pt2"])
     assert lp.stateful and lp.carry_dim == carry_dim(1)
     assert lp.metadata["obs_options"]["obs_state"] is True

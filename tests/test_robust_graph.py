@@ -264,3 +264,35 @@ def test_bad_settings_are_refused_before_any_work():
                      ({"T_o": 0.001}, "T_o"), ({"channels": "bellows"}, "channels")):
         with pytest.raises(ValueError, match=word):
             CompactRobustPolicy(actor, p, actor.obs_dim, **kw)
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_export_writes_a_compact_graph_that_loads_and_runs_in_the_protocol(tmp_path, n):
+    from hybridrl.eval.protocol import PolicyAdapter, evaluate
+    from hybridrl.policy import export, load_policy
+    from hybridrl.robust import export_robust
+
+    actor = _student(n)
+    export(actor, tmp_path / "student", {"N": n, "task": "raw", "obs_options": {}})
+    out = export_robust(tmp_path / "student.onnx", tmp_path / "robust")
+    assert len(onnx.load(out["onnx"]).graph.node) <= 60
+    lo, lt = load_policy(out["onnx"]), load_policy(out["pt2"])
+    assert lo.stateful and lo.carry_dim == carry_dim(n) == lt.carry_dim
+    env = HybridArmEnv(presets(n).replace(payload=0.2), batch_size=3, seed=4, obs_state=True)
+    td = env.reset()
+    c0, c1 = lo.initial_carry(3), lt.initial_carry(3)
+    for _ in range(15):
+        c_prev = c0
+        a0, c0 = lo(td["observation"], c_prev)
+        a1, c1 = lt(td["observation"], c1)
+        assert torch.allclose(a0, a1, atol=1e-5) and torch.allclose(c0, c1, rtol=1e-4, atol=1e-5)
+        # one arm's call (batch 1: the bound, batch-fixed session) is the batched call's row
+        a_one, c_one = lo(td["observation"][:1], c_prev[:1])
+        assert torch.allclose(a_one, a0[:1], atol=1e-6) and torch.allclose(c_one, c0[:1],
+                                                                          atol=1e-6)
+        td = td.clone()
+        td["action"] = a0
+        td = env.step(td)["next"]
+    r = evaluate(PolicyAdapter(lo), presets(n), episodes=3, seed=1000, max_steps=10,
+                 env_kwargs={"obs_state": True})
+    assert r.episodes == 3

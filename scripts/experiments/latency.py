@@ -32,9 +32,9 @@ one intra-op thread, sequential).  Per N in ``arms`` (default ``[n2,n3]``):
   a burst of another process's load does not fall on one backend only.
 
 * **The robust student** per N (``ROBUST``: the student inside the disturbance observer with
-  the goal integrator, ``hybridrl.robust``): ``bench_policy.bench_robust`` run on it,
-  ``FastRobustPolicy.step`` as the whole decision and as its latency with the observer's model
-  step computed ahead (``prepare``, untimed) - wall time only.
+  the goal integrator and the safety layer, ``hybridrl.robust_graph``):
+  ``bench_policy.bench_robust`` run on it, its ONNX graph's one-arm call (batch fixed at 1,
+  bound buffers) - wall time only.
 
 Every row gives the median and the 95th percentile, wall clock and thread CPU time (the latter
 robust to preemption on a shared machine); the machine's load average is recorded before and
@@ -377,17 +377,12 @@ def main(argv=None):
             rb = bench_policy.bench_robust(rob, min(a.repeats, 3000), a.warmup,
                                            rounds=min(a.rounds, 10))
             det["robust"] = rb
-            for name, ent, lab in (
-                    ("robust_whole", bench_policy.STEP, "robust student, whole decision"),
-                    ("robust_latency", bench_policy.STEP_AHEAD,
-                     "robust student, latency (model step ahead)")):
-                e = rb["entries"][ent]
-                row(name, lab, {"median_ms": e["median_us"] / 1e3, "p95_ms": e["p95_us"] / 1e3,
-                               "n": e["calls"]},
-                    f"{rob.name}: observer + goal integrator + student, FastRobustPolicy.step, "
-                    "one observation and carry" + (", prepare() run ahead, untimed"
-                                                   if name == "robust_latency" else ""),
-                    cpu=False)
+            e = rb["entries"][f"{rob.name} (one arm: batch 1, bound)"]
+            row("robust_onnx", "robust student, ONNX Runtime",
+                {"median_ms": e["median_us"] / 1e3, "p95_ms": e["p95_us"] / 1e3,
+                 "n": e["calls"]},
+                f"{rob.name}: observer + goal integrator + safety layer + student in one ONNX "
+                "graph, one observation and carry (LoadedPolicy.run_one_stateful)", cpu=False)
         if "recommended" in st:
             f = st["recommended_file"]
             row("student_recommended", "student, recommended, ONNX Runtime",
