@@ -391,6 +391,10 @@ def robust_latency_table(paths: list) -> str:
                 line += "; graphs " + ", ".join(f"`{k}` {v['nodes']} nodes ({v['nodes_optimized']} "
                                                  "as ONNX Runtime optimizes it)"
                                                  for k, v in g.items())
+            ref = next((v["median_us"] for k, v in r["entries"].items()
+                        if k.startswith("reference: the student's folded graph")), None)
+            if ref:
+                line += f"; {one / ref:.2f}x the student's own folded graph in the same run"
             if r.get("ratios"):
                 line += "; ratios " + ", ".join(f"{k} {v:.1f}x" for k, v in r["ratios"].items())
             notes.append(line + ".")

@@ -176,8 +176,9 @@ def plot(paths: list, out: Path) -> list:
             hi = np.array([0 if q is None else 100 * (q["success"]["high"] - q["success"]["rate"])
                            for q in qs])
             xs = x - 0.4 + w * (k + 0.5)
+            step = Path(pol).stem.endswith("_step")  # the step-observer file it replaced
             ax.bar(xs, rate_, w, yerr=[lo, hi], capsize=2, label=Path(pol).stem,
-                   color=f"C{_kind(pol)}")
+                   color="C4" if step else f"C{_kind(pol)}", hatch="//" if step else None)
             for xi, q in zip(xs, qs):
                 if q is not None and q["collisions"]:
                     ax.text(xi, 101, f"{q['collisions']}c", ha="center", va="bottom",
