@@ -277,9 +277,13 @@ def test_every_committed_pt2_passes_and_loads(path):
     with zipfile.ZipFile(path) as z:
         program = next(i for i in z.infolist() if i.filename.endswith("/models/model.json"))
     if program.file_size > 1 << 20:
-        # the stateful robust students: their 6-9 MB programs take 25-35 s to deserialize;
-        # the check above is what this test is for, they are loaded by hand after a change
+        # the step-observer robust students (models/*_step.pt2): their 6-9 MB programs take
+        # 25-35 s to deserialize; the check above is what this test is for
         return
     policy = load_policy(path)
+    if policy.stateful:  # a robust student: (observation, carry) -> (action, carry_next)
+        a, c = policy(torch.zeros(2, policy.metadata["obs_dim"]), policy.initial_carry(2))
+        assert torch.isfinite(a).all() and c.shape == (2, policy.carry_dim)
+        return
     obs_dim = policy.metadata["network"]["obs_dim"]
     assert torch.isfinite(policy(torch.zeros(2, obs_dim))).all()

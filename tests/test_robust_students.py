@@ -60,7 +60,7 @@ def test_a_small_run_scores_the_file_and_the_table_marks_a_miss(tmp_path):
         r["policy"] = "robust_x.onnx"
         r["success"] = {**r["success"], "k": 3, "rate": 0.5}
     text = rs.table(data)
-    assert "| nominal | >= 99 % | **missed:** 50.0 %" in text
+    assert "| nominal | >= 99 %, 0 coll. | **missed:** 50.0 %" in text
     # the figure of the saved run: one panel, written beside the JSON by default
     data["runs"].append({**data["runs"][0], "policy": "teacher:n2:raw"})
     fig_json = tmp_path / "fig_runs.json"
