@@ -22,9 +22,10 @@ obs [B, D] -> action [B, 2N] for either file (ONNX Runtime for .onnx), which
 preallocated, bound buffers: ``LoadedPolicy.run_one``).
 ``export_folded(actor, "out/student_folded.onnx")`` writes the same network as a deployment
 graph (normalization folded into the first layer, the head cut to mu).  Loading never unpickles: checkpoints load with
-``weights_only=True`` and a .pt2 archive is checked for pickled payloads before
-``torch.export.load`` (``check_pt2_archive``); an archive holding compiled code (an
-AOTInductor package) is refused, since loading it would run that code.
+``weights_only=True`` and a .pt2 archive is checked against an allowlist of the members and
+formats this module writes before ``torch.export.load`` (``check_pt2_archive``): a pickled
+payload, compiled code (an AOTInductor package), an unknown member or a string of the program
+that loading would evaluate is refused.
 """
 
 from __future__ import annotations

@@ -98,10 +98,9 @@ def carry_layout(n: int) -> dict:
 # ---------------------------------------------------------------------------------------------
 # closed-form M(q), b(q, q'): identification against the reference implementation
 # ---------------------------------------------------------------------------------------------
-def _trig_monos(k: int):
-    """The (cos, sin) monomials of one angle with degree <= 2, independent as functions:
-    1, c, s, c^2, c s (s^2 = 1 - c^2).  As exponent pairs (a, b) of c^a s^b."""
-    return [(0, 0), (1, 0), (0, 1), (2, 0), (1, 1)]
+# the (cos, sin) monomials of one angle with degree <= 2, independent as functions: 1, c, s,
+# c^2, c s (s^2 = 1 - c^2), as exponent pairs (a, b) of c^a s^b
+TRIG_MONOS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1))
 
 
 @lru_cache(maxsize=8)
@@ -151,7 +150,7 @@ def closed_form(p: ArmParams, seed: int = 0) -> dict:
     # geometric monomials: trig (per angle) x L monomials of total degree <= 2
     trig = [()]
     for i in angles:
-        trig = [t + (("c", i),) * a + (("s", i),) * bb for t in trig for a, bb in _trig_monos(i)]
+        trig = [t + (("c", i),) * a + (("s", i),) * bb for t in trig for a, bb in TRIG_MONOS]
     lmon = [()] + [(("u", j),) for j in range(n)] + [(("u", j), ("u", k)) for j in range(n)
                                                       for k in range(j, n)]
     geo = [t + m for t in trig for m in lmon]
@@ -515,7 +514,6 @@ class CompactRobustPolicy(nn.Module):
         self.register_buffer("active", torch.tensor(mask, dtype=f64).to(dtype))
         self._all_active = bool(mask.all())
         self.register_buffer("lim", torch.tensor(lim, dtype=f64).to(dtype))
-        self._x0_width = x0_width
         # the student, its input normalization folded into the first layer (float64)
         lins = [m for m in student.trunk if isinstance(m, nn.Linear)] + [student.head]
         Ws = [m.weight.detach().double() for m in lins]
@@ -563,7 +561,6 @@ class CompactRobustPolicy(nn.Module):
         idx += [off[4] + col["one"]]  # valid = 1
         idx += [off[3] + k for k in range(3)]  # w
         self.register_buffer("carry_idx", torch.tensor(idx, dtype=torch.long))
-        self._wlin_on = T_i > 0
 
     def config(self) -> dict:
         return {**self.settings, "observer": "endpoint", "student_obs_dim": self.student_obs_dim,
