@@ -157,17 +157,9 @@ def closed_form(p: ArmParams, seed: int = 0) -> dict:
     pairs = [(a, c) for a in range(nq) for c in range(a, nq)]
 
     def values(monos, th, L, qd):
-        base = {}
-        for i in range(n):
-            base[("c", i)], base[("s", i)] = np.cos(th[:, i]), np.sin(th[:, i])
-            base[("u", i)] = (L[:, i] - uc) / us
-        for k in range(nq):
-            base[("qd", k)] = qd[:, k]
-        out = np.ones((th.shape[0], len(monos)))
-        for c, m in enumerate(monos):
-            for f in m:
-                out[:, c] *= base[f]
-        return out
+        q = np.zeros((th.shape[0], nq))
+        q[:, 0::2], q[:, 1::2] = th, L
+        return _monomial_values(monos, q, qd, uc, us)
 
     S = max(200, 4 * len(geo))
     th, L, q = configs(S)
@@ -219,26 +211,30 @@ def closed_form(p: ArmParams, seed: int = 0) -> dict:
             "b_coef": b_coef, "fit_error": {"M": float(errM), "b": float(errb)}}
 
 
-def closed_form_terms(cf: dict, q: np.ndarray, qd: np.ndarray):
-    """M [S, 2N, 2N] and b [S, 2N] of the closed form ``cf`` (``closed_form``) at q, qd [S, 2N]
-    (float64 numpy): the polynomials evaluated directly, for checks against the reference."""
+def _monomial_values(monos, q: np.ndarray, qd: np.ndarray, u_center: float,
+                     u_scale: float) -> np.ndarray:
+    """The closed form's monomials (``closed_form``'s factor tuples) at q, qd [S, 2N] (float64)
+    -> [S, len(monos)]."""
     n = q.shape[1] // 2
     base = {}
     for i in range(n):
         base[("c", i)], base[("s", i)] = np.cos(q[:, 2 * i]), np.sin(q[:, 2 * i])
-        base[("u", i)] = (q[:, 2 * i + 1] - cf["u_center"]) / cf["u_scale"]
+        base[("u", i)] = (q[:, 2 * i + 1] - u_center) / u_scale
     for k in range(2 * n):
         base[("qd", k)] = qd[:, k]
+    out = np.ones((q.shape[0], len(monos)))
+    for c, m in enumerate(monos):
+        for f in m:
+            out[:, c] *= base[f]
+    return out
 
-    def values(monos):
-        out = np.ones((q.shape[0], len(monos)))
-        for c, m in enumerate(monos):
-            for f in m:
-                out[:, c] *= base[f]
-        return out
 
-    M = np.einsum("sm,mij->sij", values(cf["M_monos"]), cf["M_coef"])
-    return M, values(cf["b_monos"]) @ cf["b_coef"]
+def closed_form_terms(cf: dict, q: np.ndarray, qd: np.ndarray):
+    """M [S, 2N, 2N] and b [S, 2N] of the closed form ``cf`` (``closed_form``) at q, qd [S, 2N]
+    (float64 numpy): the polynomials evaluated directly, for checks against the reference."""
+    uc, us = cf["u_center"], cf["u_scale"]
+    M = np.einsum("sm,mij->sij", _monomial_values(cf["M_monos"], q, qd, uc, us), cf["M_coef"])
+    return M, _monomial_values(cf["b_monos"], q, qd, uc, us) @ cf["b_coef"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -577,7 +573,9 @@ class CompactRobustPolicy(nn.Module):
         lin = torch.addmm(self.b_lin, v, self.W_lin.t())
         base, ang, L, kdL, tau_aug, dn, wlin, svel = torch.split(lin, self._sizes, 1)
         cs, sn = torch.cos(ang), torch.sin(ang)
-        # eq. (1): c = k_c L^2 + c_0 (L scaled by sqrt(k_c) in the Gemm), phi = acos(c) - delta,
+        # eq. (1) as plant.integrate._geometry computes it (the crease force against
+        # kresling.crease_force in tests/test_robust_graph.py), written for few graph nodes:
+        # c = k_c L^2 + c_0 (L scaled by sqrt(k_c) in the Gemm), phi = acos(c) - delta,
         # dphi/dL = k_d L / sin(acos(c)); c is kept off +-1 (|c| <= 0.98 in the length box) so
         # that dphi stays finite for a length outside it (the zero carry's): every column of X0
         # reaches the student's first layer, where a zero weight times inf would be NaN
